@@ -25,29 +25,41 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=64)
     parser.add_argument("--steps", type=int, default=32)
     args = parser.parse_args()
-    ds = WindowDataset.from_path(f"data/demos/{args.env_id}", horizon=64)
-    batch = ds.sample(args.windows, generator=torch.Generator().manual_seed(0))
-    norm = ds.action_normalizer
-    target = norm.denormalize(batch["action"])
+    datasets: dict[str, WindowDataset] = {}
+
+    def windows(frame: str):
+        """The same demo windows (same seed, same order) in ``frame``, and their absolute joint targets."""
+        if frame not in datasets:
+            datasets[frame] = WindowDataset.from_path(f"data/demos/{args.env_id}", horizon=64, action_frame=frame)
+        ds = datasets[frame]
+        batch = ds.sample(args.windows, generator=torch.Generator().manual_seed(0))
+        return ds, batch, ds.action_normalizer.denormalize(batch["action"]) + reference(batch, frame)
+
+    def reference(batch, frame: str) -> torch.Tensor:
+        return batch["action_reference"].unsqueeze(1) if frame == "relative" else 0.0
+
+    _, batch, target = windows("absolute")
     valid = batch["valid"]
     schedule = CosineSchedule()
     grid = denoising_grid(schedule.num_timesteps, args.steps).flip(0)
     hold = target[:, :1].expand_as(target)
-    print("| checkpoint | training step | joint error, first 8 tokens (rad) | joint error, all tokens | gripper sign agreement |")
-    print("|---|---|---|---|---|")
-    print(f"| hold the first action | - | {(hold - target)[:, :8, :7].abs().mean():.4f} | "
+    print("| checkpoint | action frame | training step | joint error, first 8 tokens (rad) | joint error, all tokens | gripper sign agreement |")
+    print("|---|---|---|---|---|---|")
+    print(f"| hold the first action | - | - | {(hold - target)[:, :8, :7].abs().mean():.4f} | "
           f"{(hold - target)[..., :7].abs()[valid].mean():.4f} | - |")
     for path in args.checkpoints:
         head, ckpt = load_diffusion_head(path)
-        x = torch.randn(batch["action"].shape, generator=torch.Generator().manual_seed(1))
+        frame = ckpt.get("action_frame", "absolute")
+        ds, own, _ = windows(frame)
+        x = torch.randn(own["action"].shape, generator=torch.Generator().manual_seed(1))
         with torch.no_grad():
             for hi, lo in zip(grid[:-1], grid[1:]):
                 t = torch.full(x.shape[:2], int(hi))
-                eps = head(x, t, batch["observation"])
+                eps = head(x, t, own["observation"])
                 x = schedule.ddim_step(x, eps, t, torch.full_like(t, int(lo)), eta=0.0)
-        err = (norm.denormalize(x) - target)[..., :7].abs()
-        sign = ((x[..., 7] * batch["action"][..., 7]) > 0)[valid].float().mean()
-        print(f"| {path} | {ckpt.get('step')} | {err[:, :8].mean():.4f} | {err[valid].mean():.4f} | {sign:.1%} |")
+        err = (ds.action_normalizer.denormalize(x) + reference(own, frame) - target)[..., :7].abs()
+        sign = ((x[..., 7] * own["action"][..., 7]) > 0)[valid].float().mean()
+        print(f"| {path} | {frame} | {ckpt.get('step')} | {err[:, :8].mean():.4f} | {err[valid].mean():.4f} | {sign:.1%} |")
 
 
 if __name__ == "__main__":

@@ -61,6 +61,7 @@ class TrainingData:
     observation_dim: int
     action_normalizer: Normalizer
     observation_normalizer: Normalizer
+    action_frame: str = "absolute"
 
 
 def make_training_data(
@@ -99,6 +100,7 @@ def make_training_data(
             label_missing=bool(task.label_missing),
             min_valid=task.min_valid,
             stride=int(task.stride),
+            action_frame=str(task.get("action_frame", "absolute")),
         )
         buffer = dataset.replay_buffer(batch_size=batch_size)
         return TrainingData(
@@ -107,6 +109,7 @@ def make_training_data(
             observation_dim=dataset.observation_dim,
             action_normalizer=dataset.action_normalizer,
             observation_normalizer=dataset.observation_normalizer,
+            action_frame=dataset.action_frame,
         )
     raise ValueError(f"unknown task kind {task.kind!r} (expected 'synthetic' or 'demos').")
 
@@ -195,6 +198,7 @@ def _make_loss(
         clip_x0=lcfg.clip_x0,
         context_encoder=encoder,
         generator=torch.Generator(device=device),
+        relative_actions=data.action_frame == "relative",
     ).to(device)
 
 
@@ -311,6 +315,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
                 "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
                 "rng": capture_rng_state(),
+                "action_frame": data.action_frame,
                 "normalization": {
                     "action": data.action_normalizer.state_dict(),
                     "observation": data.observation_normalizer.state_dict(),

@@ -18,6 +18,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 
+from forge_tree.data.action_frames import ACTION_FRAMES, action_reference
 from forge_tree.data.normalizer import Normalizer
 from forge_tree.data.trajectories import Episode, read_trajectories, trajectory_files
 
@@ -106,6 +107,9 @@ def _episode_windows(
     phase = ep.phase if ep.phase is not None else np.zeros(T, dtype=np.int64)
     return {
         "observation": ep.observations[starts],
+        "action_reference": action_reference(
+            torch.as_tensor(ep.observations[starts]), ep.actions.shape[-1]
+        ).numpy(),
         "action": ep.actions[idx_c],
         "stage_id": stage[idx_c] - stage[starts][:, None],
         "phase": phase[idx_c],
@@ -120,7 +124,8 @@ class WindowDataset:
     """All windows of a set of demonstrations, normalized, as one TensorDict.
 
     Keys of each window (see ``docs/interfaces.md``): ``observation [d_obs]`` (normalized),
-    ``action [L, 8]`` (normalized), ``stage_id [L]`` (stage index relative to the window's first
+    ``action [L, 8]`` (normalized), ``action_reference [8]`` (raw; what a ``"relative"`` token is
+    relative to, see :func:`action_reference`), ``stage_id [L]`` (stage index relative to the window's first
     token), ``phase [L]``, ``stage_end [L]``, ``stage_goal [L, 3]``, ``final_goal [3]``, ``valid [L]``.
 
     Args:
@@ -131,7 +136,10 @@ class WindowDataset:
         min_valid: the fewest real (non-padding) tokens a window may have.
         stride: step between window starts.
         action_normalizer, observation_normalizer: statistics to use (computed from ``episodes`` when
-            omitted).
+            omitted; relative action statistics come from the window tokens).
+        action_frame: ``"absolute"`` (tokens are the recorded joint targets) or ``"relative"``
+            (joint targets minus the joint positions at the window's first step, so a plan only
+            has to say where to move from where the arm is; the gripper stays absolute).
 
     Examples:
         >>> ds = WindowDataset.from_path("data/demos/StackCube-v1", horizon=64)  # doctest: +SKIP
@@ -150,7 +158,10 @@ class WindowDataset:
         stride: int = 1,
         action_normalizer: Normalizer | None = None,
         observation_normalizer: Normalizer | None = None,
+        action_frame: str = "absolute",
     ) -> None:
+        if action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame must be one of {list(ACTION_FRAMES)}, got {action_frame!r}")
         if not episodes:
             raise ValueError("WindowDataset needs at least one episode")
         if horizon < 2:
@@ -165,18 +176,24 @@ class WindowDataset:
             )
         if action_normalizer is None or observation_normalizer is None:
             a, o = load_or_compute_normalizers(episodes)
-            action_normalizer = action_normalizer or a
+            action_normalizer = action_normalizer or (a if action_frame == "absolute" else None)
             observation_normalizer = observation_normalizer or o
-        self.horizon = horizon
-        self.action_normalizer = action_normalizer
-        self.observation_normalizer = observation_normalizer
-        self.env_id = episodes[0].env_id
         parts = [
             _episode_windows(e, episode_tcp_positions(e), horizon=horizon, min_valid=min_valid, stride=stride)
             for e in episodes
             if len(e) >= min_valid
         ]
         cat = {k: torch.as_tensor(np.concatenate([p[k] for p in parts])) for k in parts[0]}
+        cat["action_reference"] = cat["action_reference"].float()
+        if action_frame == "relative":
+            cat["action"] = cat["action"].float() - cat["action_reference"].unsqueeze(1)
+            if action_normalizer is None:
+                action_normalizer = Normalizer.from_data(cat["action"][cat["valid"]])
+        self.horizon = horizon
+        self.action_frame = action_frame
+        self.action_normalizer = action_normalizer
+        self.observation_normalizer = observation_normalizer
+        self.env_id = episodes[0].env_id
         with torch.no_grad():
             cat["observation"] = observation_normalizer.normalize(cat["observation"].float())
             cat["action"] = action_normalizer.normalize(cat["action"].float())
@@ -196,6 +213,8 @@ class WindowDataset:
         if not episodes:
             raise ValueError(f"{path} holds no episodes")
         a, o = load_or_compute_normalizers(episodes, cache_dir=path if Path(path).is_dir() else None)
+        if kwargs.get("action_frame", "absolute") != "absolute":
+            a = None  # relative statistics depend on the horizon: computed from the windows
         return cls(episodes, horizon=horizon, action_normalizer=a, observation_normalizer=o, **kwargs)
 
     def __len__(self) -> int:

@@ -74,6 +74,7 @@ def make_policy(
         StateEncoder(observation_dim),
         Normalizer.from_state_dict(norm["action"]),
         observation_normalizer=Normalizer.from_state_dict(norm["observation"]),
+        action_frame=str(ckpt.get("action_frame", "absolute")),
         variant=policy_variant,
         scene_graph_fn=scene_graph_fn if policy_variant in ("mctd", "df") else None,
         kinematics=kinematics,

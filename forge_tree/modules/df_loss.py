@@ -84,6 +84,9 @@ class DiffusionForcingLoss(LossModule):
             training. Defaults to the global generator.
         validate (bool, optional): check inputs for NaN/inf (one host sync per call). Defaults
             to ``True``.
+        relative_actions (bool, optional): tokens are relative to the batch's
+            ``action_reference`` (see :class:`~forge_tree.data.windows.WindowDataset`), which FK
+            adds back before the geometric terms. Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -128,6 +131,9 @@ class DiffusionForcingLoss(LossModule):
             final_goal (NestedKey): TCP position at the window's last valid token. Defaults to
                 ``"final_goal"``.
             valid (NestedKey): False on padding. Defaults to ``"valid"``.
+            action_reference (NestedKey): joint positions ``[B, D]`` that relative tokens are
+                relative to (read only with ``relative_actions=True``). Defaults to
+                ``"action_reference"``.
         """
 
         action: NestedKey = "action"
@@ -138,6 +144,7 @@ class DiffusionForcingLoss(LossModule):
         stage_goal: NestedKey = "stage_goal"
         final_goal: NestedKey = "final_goal"
         valid: NestedKey = "valid"
+        action_reference: NestedKey = "action_reference"
 
     default_keys = _AcceptedKeys
 
@@ -165,6 +172,7 @@ class DiffusionForcingLoss(LossModule):
         context_encoder: TensorDictModuleBase | None = None,
         generator: torch.Generator | None = None,
         validate: bool = True,
+        relative_actions: bool = False,
     ) -> None:
         super().__init__()
         if timestep_mode not in TIMESTEP_MODES:
@@ -203,6 +211,7 @@ class DiffusionForcingLoss(LossModule):
         self.context_encoder = context_encoder
         self.generator = generator
         self.validate = validate
+        self.relative_actions = bool(relative_actions)
 
     @property
     def out_keys(self) -> list[NestedKey]:
@@ -218,6 +227,8 @@ class DiffusionForcingLoss(LossModule):
         in_keys = [keys.action, keys.valid, keys.stage_id]
         if self._geometric:
             in_keys += [keys.stage_end, keys.stage_goal, keys.final_goal]
+            if self.relative_actions:
+                in_keys.append(keys.action_reference)
         if self.context_encoder is not None:
             in_keys += list(self.context_encoder.in_keys)
         else:
@@ -370,6 +381,10 @@ class DiffusionForcingLoss(LossModule):
         rows = torch.arange(batch, device=valid.device)
         # FK only on the tokens that are anchored: the last valid one and the stage ends
         joints = self.action_normalizer.denormalize(torch.cat([x0_hat[rows, last], x0_hat[ends]]))
+        if self.relative_actions:
+            reference = tensordict.get(keys.action_reference).to(joints)
+            count = ends.sum(-1)
+            joints = joints + torch.cat([reference, reference.repeat_interleave(count, dim=0)])
         with torch.autocast(device_type=x0_hat.device.type, enabled=False):
             pos3 = self.kinematics.tcp_position(joints.float())
         loss_eot = (pos3[:batch] - final_goal).pow(2).sum(-1).mean()

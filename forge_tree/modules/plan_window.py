@@ -7,7 +7,7 @@ import torch
 
 from forge_tree.modules.schedules import CosineSchedule
 
-__all__ = ["PlanWindow", "fresh_window", "predicted_boundaries", "shift_window"]
+__all__ = ["PlanWindow", "fresh_window", "offset_window", "predicted_boundaries", "shift_window"]
 
 
 @dataclass
@@ -122,6 +122,29 @@ def shift_window(
     new_x = torch.cat([torch.where(keep, old_x, warm_x), noise[kept:]])
     new_t = torch.cat([torch.maximum(old_t, warm_t), torch.full_like(t[kept:], schedule.num_timesteps)])
     return PlanWindow(new_x, new_t)
+
+
+def offset_window(window: PlanWindow, offset: torch.Tensor, schedule: CosineSchedule) -> PlanWindow:
+    """The same plan with every clean token moved by ``offset [D]`` (normalized units).
+
+    Used when relative tokens change their reference (the joint positions they are relative to):
+    a token at level ``t`` is ``sqrt(abar_t) x0 + sqrt(1 - abar_t) eps``, so moving ``x0`` by
+    ``offset`` moves it by ``sqrt(abar_t) * offset``, and its noise is left as it was. Clean
+    tokens (and ``x0_hat``) move by ``offset`` exactly.
+
+    Examples:
+        >>> import torch
+        >>> from forge_tree.modules.plan_window import PlanWindow, offset_window
+        >>> from forge_tree.modules.schedules import CosineSchedule
+        >>> window = PlanWindow(torch.zeros(4, 2), torch.tensor([0, 0, 500, 1000]))
+        >>> moved = offset_window(window, torch.tensor([1.0, -1.0]), CosineSchedule())
+        >>> moved.x[:2].tolist(), bool(moved.x[3].abs().max() < 0.05)
+        ([[1.0, -1.0], [1.0, -1.0]], True)
+    """
+    offset = torch.as_tensor(offset, dtype=window.x.dtype, device=window.x.device)
+    x = window.x + schedule.abar(window.t, window.x).sqrt() * offset
+    x0_hat = None if window.x0_hat is None else window.x0_hat + offset
+    return PlanWindow(x, window.t.clone(), x0_hat, window.pointer)
 
 
 def predicted_boundaries(gripper: torch.Tensor, *, threshold: float = 0.0) -> list[int]:

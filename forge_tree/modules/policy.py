@@ -12,6 +12,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
 
+from forge_tree.data.action_frames import ACTION_FRAMES, action_reference
 from forge_tree.data.normalizer import Normalizer
 from forge_tree.modules.encoders import FrozenEncoder
 from forge_tree.modules.keys import KeyedModule
@@ -24,7 +25,13 @@ from forge_tree.modules.plan_objectives import (
     scene_graph_objectives,
     smoothness_objectives,
 )
-from forge_tree.modules.plan_window import PlanWindow, fresh_window, predicted_boundaries, shift_window
+from forge_tree.modules.plan_window import (
+    PlanWindow,
+    fresh_window,
+    offset_window,
+    predicted_boundaries,
+    shift_window,
+)
 from forge_tree.modules.replanners import (
     FullSequenceReplanner,
     ReplanResult,
@@ -89,6 +96,7 @@ class _EnvState:
     window: PlanWindow | None
     episode: _Episode
     step_count: int | None = None
+    reference: torch.Tensor | None = None  # raw offset of relative tokens, set at each replan
 
 
 def _module_device(module: Any, fallback: torch.device) -> torch.device:
@@ -136,6 +144,12 @@ class ForgeTreePolicy(KeyedModule):
     tokens are clean. At an episode start every token is ``N(0, I)`` at ``T``. Committed tokens
     never change between replans.
 
+    With ``action_frame="relative"`` (heads trained on windows with that frame, see
+    :class:`~forge_tree.data.windows.WindowDataset`) a token is a joint target minus the joint
+    positions observed at the replan step (:func:`~forge_tree.data.action_frames.action_reference`).
+    The policy adds them back, and when it replans it moves the kept tokens to the new reference
+    (:func:`~forge_tree.modules.plan_window.offset_window`) before warm-starting them.
+
     Variants (same head and encoder): ``"diffusion_policy"`` (fresh window each replan, plain
     DDIM from ``T`` to 0 over the whole window, ``ceil(num_inference_steps / stride)`` NFE, no
     search, no guidance), ``"df"`` (stage-aware partial denoising along predicted stage
@@ -166,6 +180,8 @@ class ForgeTreePolicy(KeyedModule):
 
     Keyword Args:
         variant (str, optional): one of :data:`VARIANTS`. Defaults to ``"mctd"``.
+        action_frame (str, optional): ``"absolute"`` or ``"relative"`` tokens, as the head was
+            trained. Defaults to ``"absolute"``.
         observation_normalizer (Normalizer, optional): applied to observations before the encoder.
         scene_graph_fn (callable, optional): ``scene_graph_fn(scene, instruction) -> SceneGraph``
             for one env's ``scene`` TensorDict (batch ``[]``); needed by ``"mctd"`` and guided ``"df"``.
@@ -245,6 +261,7 @@ class ForgeTreePolicy(KeyedModule):
         action_normalizer: Normalizer,
         *,
         variant: str = "mctd",
+        action_frame: str = "absolute",
         observation_normalizer: Normalizer | None = None,
         scene_graph_fn: SceneGraphFn | None = None,
         use_instruction: bool = False,
@@ -275,6 +292,8 @@ class ForgeTreePolicy(KeyedModule):
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; choose one of {list(VARIANTS)}.")
+        if action_frame not in ACTION_FRAMES:
+            raise ValueError(f"unknown action_frame {action_frame!r}; choose one of {list(ACTION_FRAMES)}.")
         if num_simulations < 1:
             raise ValueError(f"num_simulations (the search budget) must be >= 1, got {num_simulations}.")
         if variant == "mctd" and scene_graph_fn is None:
@@ -301,6 +320,7 @@ class ForgeTreePolicy(KeyedModule):
             )
 
         self.variant = variant
+        self.action_frame = action_frame
         self.head = head
         if isinstance(encoder, nn.Module) and not isinstance(encoder, FrozenEncoder):
             encoder = FrozenEncoder(encoder)
@@ -511,8 +531,22 @@ class ForgeTreePolicy(KeyedModule):
             )
         return context
 
-    def _objectives(self, scene: TensorDictBase | None, instruction: str) -> PlanObjectives | None:
-        denormalize = self.action_normalizer.denormalize
+    def denormalize(self, tokens: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
+        """Joint targets of normalized ``tokens [..., D]`` (plus ``reference`` for relative tokens)."""
+        targets = self.action_normalizer.denormalize(tokens)
+        return targets if reference is None else targets + reference.to(targets)
+
+    def _reference(self, observation: torch.Tensor) -> torch.Tensor | None:
+        if self.action_frame == "absolute":
+            return None
+        return action_reference(observation.float(), self.action_dim).to(self.device)
+
+    def _objectives(
+        self, scene: TensorDictBase | None, instruction: str, reference: torch.Tensor | None
+    ) -> PlanObjectives | None:
+        def denormalize(tokens: torch.Tensor) -> torch.Tensor:
+            return self.denormalize(tokens, reference)
+
         if self.variant == "mctd_no_scene_graph":
             return smoothness_objectives(denormalize, weights=self.objective_weights)
         if not self._uses_scene:
@@ -522,11 +556,17 @@ class ForgeTreePolicy(KeyedModule):
             graph, denormalize, self.boundaries, weights=self.objective_weights, breakdown=self.trace
         )
 
-    def _next_window(self, window: PlanWindow | None, generator: torch.Generator | None) -> PlanWindow:
+    def _next_window(
+        self, state: _EnvState, reference: torch.Tensor | None, generator: torch.Generator | None
+    ) -> PlanWindow:
+        window = state.window
         if window is None or not self.replanner.warm_start:
             return fresh_window(
                 self.horizon, self.action_dim, self.schedule.num_timesteps, generator=generator, device=self.device
             )
+        if reference is not None and state.reference is not None:
+            offset = (state.reference - reference) / self.action_normalizer.std.to(reference)
+            window = offset_window(window, offset, self.schedule)
         return shift_window(window, self.n_exec, self.schedule, level=self.warm_start_level, generator=generator)
 
     def _replan(
@@ -552,8 +592,9 @@ class ForgeTreePolicy(KeyedModule):
         for row, i in enumerate(due):
             state = self._envs[i]
             start = time.perf_counter()
-            window = self._next_window(state.window, generator)
-            objectives = self._objectives(None if scenes is None else scenes[i], instructions[i])
+            reference = self._reference(observation[i])
+            window = self._next_window(state, reference, generator)
+            objectives = self._objectives(None if scenes is None else scenes[i], instructions[i], reference)
             result = self.replanner.replan(
                 window, context[row], objectives, self.boundaries,
                 n_exec=self.n_exec, generator=generator, trace=self.trace,
@@ -562,6 +603,7 @@ class ForgeTreePolicy(KeyedModule):
                 logger.warning("ForgeTreePolicy: env %d kept its current plan (the planner found no candidate).", i)
             state.window = result.window
             state.window.pointer = 0
+            state.reference = reference
             state.episode.record(result, time.perf_counter() - start, trace=self.trace)
             nfe[i] = result.nfe
 
@@ -585,12 +627,12 @@ class ForgeTreePolicy(KeyedModule):
         nfe = torch.zeros(n, dtype=torch.int64)
         if due:
             self._replan(due, observation, tensordict, nfe)
-        tokens = []
+        targets = []
         for state in self._envs:
-            tokens.append(state.window.x[state.window.pointer])
+            targets.append(self.denormalize(state.window.x[state.window.pointer], state.reference))
             state.window.pointer += 1
             state.episode.actions += 1
-        action = self.clip(self.action_normalizer.denormalize(torch.stack(tokens)))
+        action = self.clip(torch.stack(targets))
         tensordict.set(keys.action, action.reshape(*batch, self.action_dim).to(raw.device))
         tensordict.set(keys.nfe, nfe.reshape(*batch, 1).to(raw.device))
         return tensordict

@@ -236,7 +236,7 @@ def export_inference_checkpoint(
         weights = {k[len(prefix) :]: v for k, v in ckpt["ema"].items() if k.startswith(prefix)}
     else:
         weights = ckpt["model"]
-    keep = ("step", "model_config", "normalization", "encoder", "config")
+    keep = ("step", "model_config", "action_frame", "normalization", "encoder", "config")
     state = {k: ckpt[k] for k in keep if k in ckpt}
     state.update(model=weights, weights="ema" if use_ema else "raw", source=str(src))
     return save_checkpoint(dst, state)

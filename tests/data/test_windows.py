@@ -51,7 +51,8 @@ def test_stage_end_and_goals_hand_checked(dataset, stackcube_episodes):
 
 
 def test_normalization_round_trip_and_stats_stored(dataset, stackcube_demo_dir):
-    x = torch.randn(5, 8) * dataset.action_normalizer.std + dataset.action_normalizer.mean
+    z = torch.randn(5, 8, generator=torch.Generator().manual_seed(0)).clamp(-2.9, 2.9)  # inside the clip
+    x = z * dataset.action_normalizer.std + dataset.action_normalizer.mean
     z = dataset.action_normalizer.normalize(x)
     assert torch.allclose(dataset.action_normalizer.denormalize(z), x, atol=1e-5)
     stored = torch.load(stackcube_demo_dir / "normalization.pt", weights_only=True)
@@ -93,3 +94,23 @@ def test_fk_fallback_when_no_tcp_recorded(stackcube_episodes):
     ep = stackcube_episodes[0]
     bare = type(ep)(**{**ep.__dict__, "tcp_pose": None})
     assert np.abs(episode_tcp_positions(bare) - ep.tcp_pose[:, :3]).max() < 1e-3
+
+
+def test_relative_frame_tokens_are_targets_minus_the_first_joint_positions(dataset, stackcube_demo_dir):
+    relative = WindowDataset.from_path(stackcube_demo_dir, horizon=64, action_frame="relative")
+    assert relative.action_frame == "relative"
+    w, a = relative.windows, dataset.windows
+    raw_obs = dataset.observation_normalizer.denormalize(w["observation"][:50])
+    torch.testing.assert_close(w["action_reference"][:50, :7], raw_obs[:, :7], atol=1e-4, rtol=0)
+    assert (w["action_reference"][:, 7] == 0).all()  # the gripper command stays absolute
+    back = relative.action_normalizer.denormalize(w["action"]) + w["action_reference"].unsqueeze(1)
+    absolute = dataset.action_normalizer.denormalize(a["action"])
+    # equal wherever neither frame clipped the token at 3 sigma
+    unclipped = (w["action"].abs() < 2.999) & (a["action"].abs() < 2.999) & w["valid"].unsqueeze(-1)
+    assert unclipped.expand_as(w["action"])[w["valid"]].float().mean() > 0.95
+    torch.testing.assert_close(back[unclipped], absolute[unclipped], atol=1e-4, rtol=0)
+    # relative statistics are those of the valid window tokens
+    valid_tokens = relative.action_normalizer.denormalize(w["action"])[w["valid"]]
+    assert valid_tokens[:, :7].mean(0).abs().max() < 0.1
+    with pytest.raises(ValueError, match="action_frame"):
+        WindowDataset.from_path(stackcube_demo_dir, horizon=64, action_frame="delta")

@@ -287,3 +287,27 @@ def test_context_encoder_fills_a_missing_context(normalizer, kinematics):
     assert "context" not in td.keys()
     with pytest.raises(KeyError, match="context"):
         _loss(normalizer, kinematics).loss_terms(td, t, noise)
+
+
+def test_relative_tokens_add_the_reference_back_before_fk(normalizer, kinematics):
+    """Relative tokens with per-window references give, window by window, the terms of absolute
+    tokens whose normalizer mean is shifted by that window's reference."""
+    batch = _batch(3)
+    gen = torch.Generator().manual_seed(4)
+    reference = torch.cat([torch.randn(2, 7, generator=gen) * 0.2, torch.zeros(2, 1)], dim=-1)
+    batch["action_reference"] = reference
+    timestep = torch.randint(1, 1000, (2, 8), generator=gen)
+    noise = torch.randn(2, 8, 8, generator=gen)
+    relative = _loss(normalizer, kinematics, relative_actions=True)
+    assert "action_reference" in relative.in_keys
+    both = relative.loss_terms(batch, timestep, noise)
+    rows = []
+    for i in range(2):
+        shifted = Normalizer(normalizer.mean + reference[i], normalizer.std, clip_sigma=None)
+        rows.append(_loss(shifted, kinematics).loss_terms(batch[i : i + 1], timestep[i : i + 1], noise[i : i + 1]))
+    for key in ("loss_eot", "loss_stage"):
+        expected = (rows[0][key] + rows[1][key]) / 2
+        torch.testing.assert_close(both[key], expected)
+    absolute = _loss(normalizer, kinematics).loss_terms(batch, timestep, noise)
+    assert not torch.allclose(absolute["loss_eot"], both["loss_eot"])  # the reference matters
+    torch.testing.assert_close(absolute["loss_noise"], both["loss_noise"])

@@ -371,3 +371,44 @@ def test_rollout_with_init_tracker_resets_the_plan(pick_env):
     assert rollout["planner_nfe"][0, 0].item() > 0  # a new episode: planned again at its first step
     episodes = policy.pop_stats()
     assert [e["actions"] for e in episodes] == [3, 5]
+
+
+def _small_joint_observations(seed: int) -> TensorDict:
+    td = observation_td((2,), seed=seed)
+    td["observation"] = td["observation"] * 0.05  # joint offsets well inside the limits
+    return td
+
+
+@pytest.mark.parametrize("variant", ["diffusion_policy", "df"])
+def test_relative_frame_adds_the_observed_joints_back(variant):
+    absolute = make_policy(variant)
+    relative = make_policy(variant, action_frame="relative")
+    td = _small_joint_observations(0)
+    a, r = absolute(td.clone())["action"], relative(td.clone())["action"]
+    expected = a + torch.cat([td["observation"][:, :7], torch.zeros(2, 1)], dim=-1)
+    torch.testing.assert_close(r, expected)
+
+
+def test_relative_replan_keeps_the_plan_in_joint_space():
+    # warm start at level 0 with 2 n_exec clean tokens: the replan spends no NFE, so the tokens after
+    # it are the old plan moved to the new reference, i.e. the same joint targets as before
+    policy = make_policy(
+        "df", action_frame="relative", warm_start_level=0, segment_lengths=(2 * N_EXEC, 2 * N_EXEC)
+    )
+    first = _small_joint_observations(0)
+    for _ in range(N_EXEC):
+        policy(first.clone())
+    before = [policy.plan_window(i) for i in range(2)]
+    old_ref = torch.cat([first["observation"][:, :7], torch.zeros(2, 1)], dim=-1)
+    moved = _small_joint_observations(1)  # the arm is somewhere else at the replan
+    for step in range(N_EXEC):
+        out = policy(moved.clone())
+        assert (out["planner_nfe"] == 0).all()
+        for i in range(2):
+            planned = policy.clip(policy.denormalize(before[i].x[N_EXEC + step], old_ref[i]))
+            torch.testing.assert_close(out["action"][i], planned)
+
+
+def test_unknown_action_frame_is_refused():
+    with pytest.raises(ValueError, match="action_frame"):
+        make_policy("df", action_frame="delta")

@@ -5,3 +5,4 @@ demo_dir: data/demos/StackCube-v1
 label_missing: false  # run the stage parser on trajectories without stage labels
 min_valid: null       # fewest real tokens per window (default: horizon // 4)
 stride: 1
+action_frame: absolute  # absolute: joint targets | relative: joint targets minus the window's first joint positions
