@@ -190,6 +190,7 @@ def _make_loss(
         timestep_mode=lcfg.timestep_mode,
         stage_levels=tuple(lcfg.stage_levels),
         mixed_low_prob=float(lcfg.mixed_low_prob),
+        noisy_future=bool(lcfg.get("noisy_future", False)),
         noise_coef=float(lcfg.noise_coef),
         eot_coef=float(lcfg.eot_coef),
         stage_coef=float(lcfg.stage_coef),

@@ -74,6 +74,10 @@ class DiffusionForcingLoss(LossModule):
         stage_levels (tuple of int, optional): level range of noised stages. Defaults to
             ``(400, 900)``.
         mixed_low_prob (float, optional): see ``"mixed"``. Defaults to ``0.5``.
+        noisy_future (bool, optional): in ``"stage"`` and ``"mixed"``, the tokens after the noised
+            stages get one level in ``[level, T]`` per window instead of staying clean, as at test
+            time, where the plan past the segment being denoised is still noisy (warm-started or at
+            ``T``). Defaults to ``False`` (the paper's clean context).
         noise_coef, eot_coef, stage_coef, traj_coef, smooth_coef (float, optional): term weights.
             Default to ``1, 5, 3, 1, 0.1``.
         clip_x0 (float, optional): clamp of ``x0_hat`` for the geometric terms; ``None`` disables
@@ -163,6 +167,7 @@ class DiffusionForcingLoss(LossModule):
         timestep_mode: TimestepMode = "stage",
         stage_levels: tuple[int, int] = (400, 900),
         mixed_low_prob: float = 0.5,
+        noisy_future: bool = False,
         noise_coef: float = 1.0,
         eot_coef: float = 5.0,
         stage_coef: float = 3.0,
@@ -190,6 +195,7 @@ class DiffusionForcingLoss(LossModule):
         self.stage_levels = (lo, hi)
         self.timestep_mode = timestep_mode
         self.mixed_low_prob = float(mixed_low_prob)
+        self.noisy_future = bool(noisy_future)
         self.coefs = {
             "noise": float(noise_coef),
             "eot": float(eot_coef),
@@ -275,8 +281,37 @@ class DiffusionForcingLoss(LossModule):
                 )
             else:
                 level = self._randint(lo, hi, (batch,), device)
-            t = torch.where(self._noised_stages(stage_id, valid), level[:, None], 0)
+            noised = self._noised_stages(stage_id, valid)
+            if self.noisy_future:
+                noised = self._consecutive(noised, stage_id, valid)
+            t = torch.where(noised, level[:, None], 0)
+            if self.noisy_future:
+                t = torch.where(self._after_last(noised), self._future_levels(level), t)
         return torch.where(valid, t, 0)
+
+    @staticmethod
+    def _consecutive(noised: torch.Tensor, stage_id: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """The chosen stages moved together: the first chosen one and, if two were chosen, the next."""
+        big = torch.iinfo(stage_id.dtype).max
+        first = torch.where(noised, stage_id, big).min(dim=1).values
+        last = torch.where(noised, stage_id, -1).max(dim=1).values
+        count = 1 + (last > first).long()
+        sid = stage_id - first[:, None]
+        return (sid >= 0) & (sid < count[:, None]) & valid
+
+    @staticmethod
+    def _after_last(mask: torch.Tensor) -> torch.Tensor:
+        """True on the tokens after each row's last True token of ``mask [B, L]``."""
+        length = mask.shape[1]
+        index = torch.arange(length, device=mask.device)
+        last = torch.where(mask, index, -1).max(dim=1).values
+        return (index[None, :] > last[:, None]) & (last[:, None] >= 0)
+
+    def _future_levels(self, level: torch.Tensor) -> torch.Tensor:
+        """One level per window in ``[level, T]``: the plan after the denoised segment is noisier."""
+        T = self.schedule.num_timesteps
+        u = self._rand(level.shape[0], device=level.device)
+        return (level + (u * (T - level + 1)).floor().long()).clamp_max(T)[:, None]
 
     def _noised_stages(self, stage_id: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """Token mask of 1 or 2 uniformly chosen stages among those present (valid) in each window."""

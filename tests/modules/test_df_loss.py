@@ -179,6 +179,39 @@ def test_stage_modes_noise_one_or_two_whole_stages_at_one_level(normalizer, kine
         assert 0.4 < low < 0.6 and levels.max() > 900
 
 
+@pytest.mark.parametrize("mode", ["stage", "mixed"])
+def test_noisy_future_puts_the_tokens_after_the_noised_stages_at_a_higher_level(normalizer, kinematics, mode):
+    loss = _loss(
+        normalizer, kinematics, timestep_mode=mode, noisy_future=True, generator=torch.Generator().manual_seed(1)
+    )
+    B, L = 400, 12
+    stage_id = torch.tensor([0] * 3 + [1] * 4 + [2] * 5).expand(B, L)
+    valid = torch.ones(B, L, dtype=torch.bool)
+    valid[::2, 9:] = False
+    t = loss.sample_timesteps(stage_id, valid)
+    assert (t[~valid] == 0).all()
+    saw_future = saw_clean_past = 0
+    for b in range(B):
+        row, sid = t[b][valid[b]], stage_id[b][valid[b]]
+        assert (row[1:] >= row[:-1]).all()  # clean past, then the segment's level, then the noisier future
+        for s in sid.unique():
+            assert row[sid == s].unique().numel() == 1  # whole stages
+        levels = row[row > 0].unique()
+        assert 1 <= levels.numel() <= 2
+        first_noised = int(sid[row > 0][0])
+        chosen = sid[row == levels[0]].unique()
+        assert chosen.tolist() == list(range(first_noised, first_noised + chosen.numel()))
+        assert chosen.numel() <= 2 or levels.numel() == 1  # (the future's level may equal the segment's)
+        saw_future += int(levels.numel() == 2)
+        saw_clean_past += int((row == 0).any())
+    assert saw_future > 50 and saw_clean_past > 50
+
+
+def test_noisy_future_off_keeps_the_paper_pattern(normalizer, kinematics):
+    on = _loss(normalizer, kinematics, generator=torch.Generator().manual_seed(0))
+    assert not on.noisy_future
+
+
 def test_random_all_and_full_sequence_patterns(normalizer, kinematics):
     B, L = 200, 16
     stage_id = torch.zeros(B, L, dtype=torch.long)
