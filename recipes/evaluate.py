@@ -43,7 +43,7 @@ def _runs(cfg: DictConfig) -> list[tuple[str, int | None]]:
 
 
 def _checkpoint(cfg: DictConfig, variant: str) -> Path:
-    head = HEAD_FOR_VARIANT[variant]
+    head = cfg.heads.get(variant, HEAD_FOR_VARIANT[variant]) if "heads" in cfg else HEAD_FOR_VARIANT[variant]
     if head not in cfg.checkpoints:
         raise ValueError(f"no checkpoint configured for the {head!r} head that {variant!r} needs")
     return Path(to_absolute_path(cfg.checkpoint_dir)) / cfg.checkpoints[head]
@@ -95,7 +95,8 @@ def main(cfg: DictConfig) -> None:
         bar.close()
         if cfg.video and episodes and "frames" in episodes[0]:
             _write_video(out_dir / f"{name}.mp4", episodes[0]["frames"])
-        summary = {"task": cfg.env_id, "variant": variant, "budget": budget, **summarize_episodes(episodes)}
+        summary = {"task": cfg.env_id, "variant": variant, "budget": budget,
+                   "checkpoint": _checkpoint(cfg, variant).name, **summarize_episodes(episodes)}
         write_run(out_dir, name, summary, episodes)
         rows.append(summary)
         log.info("%s: success %.0f%% over %d episodes", name, 100 * summary["success"], summary["episodes"])

@@ -5,6 +5,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
+from forge_tree.data.action_frames import ACTION_FRAMES
 from forge_tree.data.normalizer import Normalizer
 from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.modules.encoders import StateEncoder
@@ -46,6 +47,9 @@ def load_head(path: str | os.PathLike, *, env_id: str, observation_dim: int) -> 
         raise CheckpointError(
             f"{path} has {action['mean'].numel()}-D actions; evaluation drives pd_joint_pos (7 joints + gripper)"
         )
+    frame = ckpt.get("action_frame", "absolute")
+    if frame not in ACTION_FRAMES:
+        raise CheckpointError(f"{path} has action_frame {frame!r}; expected one of {list(ACTION_FRAMES)}")
     obs_dim = ckpt["normalization"]["observation"]["mean"].numel()
     if obs_dim != observation_dim:
         raise CheckpointError(f"{path} expects {obs_dim}-D observations, {env_id} gives {observation_dim}")

@@ -14,6 +14,7 @@ _COLUMNS = (
     ("task", "task", "{}"),
     ("variant", "variant", "{}"),
     ("budget", "budget", "{}"),
+    ("checkpoint", "head", "{}"),
     ("episodes", "N", "{}"),
     ("success", "success", "{:.0%}"),
     ("success_ci", "95% CI", "{}"),

@@ -12,6 +12,12 @@ checkpoints:              # trained head per training mode, relative to checkpoi
   stage: df_stage.pt
   full_sequence: dp_full_sequence.pt
   random_all: df_random_all.pt
+heads:                    # which head (a key of checkpoints) each variant plans with, e.g. heads.mctd=full_sequence
+  diffusion_policy: full_sequence
+  df: stage
+  mctd: stage
+  mctd_no_scene_graph: stage
+  mctd_no_stage: random_all
 policy:                   # ForgeTreePolicy options shared by all variants
   n_exec: 8
   warm_start_level: 600

@@ -28,6 +28,7 @@ def test_evaluate_smoke_run(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     rows = json.loads((out / "summary.json").read_text())
     assert [(r["variant"], r["budget"]) for r in rows] == [("diffusion_policy", None), ("mctd", 1)]
+    assert [r["checkpoint"] for r in rows] == ["dp_full_sequence.pt", "df_stage.pt"]
     for r in rows:
         assert r["episodes"] == 2
         assert 0.0 <= r["success_ci_low"] <= r["success"] <= r["success_ci_high"] <= 1.0
@@ -43,6 +44,13 @@ def test_unknown_variant_fails_before_any_episode(tmp_path):
     result = _evaluate("variants=[alphago]", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
     assert "unknown variant 'alphago'" in result.stderr
+    assert not (tmp_path / "summary.json").exists()
+
+
+def test_a_variant_paired_with_an_unknown_head_fails_before_any_episode(tmp_path):
+    result = _evaluate("variants=[mctd]", "heads.mctd=ensemble", f"out_dir={tmp_path}", timeout=120)
+    assert result.returncode != 0
+    assert "no checkpoint configured for the 'ensemble' head that 'mctd' needs" in result.stderr
     assert not (tmp_path / "summary.json").exists()
 
 
@@ -71,3 +79,20 @@ def test_wilson_interval_against_hand_values():
     s = summarize_episodes([rec, {**rec, "success_any": False, "terminal_error": float("nan")}])
     assert s["success"] == 0.5 and s["success_end"] == 0.0 and s["nfe_per_action"] == 2.0
     assert s["plan_time_mean_s"] == 1.0 and s["terminal_error_m"] == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("name", ["df_stage.pt", "dp_full_sequence.pt"])
+def test_the_checkpoint_action_frame_reaches_the_policy(name):
+    _, ckpt = load_head(CKPT / name, env_id="StackCube-v1", observation_dim=48)
+    policy = make_policy("df", CKPT / name, env_id="StackCube-v1", observation_dim=48)
+    assert policy.action_frame == ckpt.get("action_frame", "absolute")
+
+
+def test_checkpoint_with_an_unknown_action_frame_is_refused(tmp_path):
+    import torch
+
+    ckpt = torch.load(CKPT / "df_stage.pt", weights_only=False)
+    ckpt["action_frame"] = "polar"
+    torch.save(ckpt, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="action_frame 'polar'"):
+        load_head(tmp_path / "bad.pt", env_id="StackCube-v1", observation_dim=48)
