@@ -8,7 +8,7 @@ setup:
 
 # FORGE-Tree (DF+MCTD) against the Diffusion Policy baseline on StackCube, shipped checkpoints.
 demo: setup
-	$(PY) recipes/evaluate.py env_id=StackCube-v1 episodes=2 max_steps=120 variants=[diffusion_policy,mctd] budgets=[1] policy.max_children=4 out_dir=results/demo
+	$(PY) recipes/evaluate.py env_id=StackCube-v1 episodes=2 max_steps=120 variants=[diffusion_policy,mctd] budgets=[1] heads.mctd=full_sequence policy.max_children=4 out_dir=results/demo
 
 test: setup
 	$(PY) -m pytest -q

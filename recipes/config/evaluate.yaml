@@ -19,7 +19,7 @@ heads:                    # which head (a key of checkpoints) each variant plans
   mctd_no_scene_graph: stage
   mctd_no_stage: random_all
 policy:                   # ForgeTreePolicy options shared by all variants
-  n_exec: 8
+  n_exec: 32              # tokens executed per replan; 32 beat 8 and 16 on tuning seeds 50000+ (docs/results.md)
   warm_start_level: 600
   num_inference_steps: 32
   stride: 4
