@@ -78,6 +78,9 @@ class DiffusionForcingLoss(LossModule):
             stages get one level in ``[level, T]`` per window instead of staying clean, as at test
             time, where the plan past the segment being denoised is still noisy (warm-started or at
             ``T``). Defaults to ``False`` (the paper's clean context).
+        smooth_gripper (bool, optional): include the gripper token (the last dimension) in the
+            smoothness term. Its command is a +-1 step, so penalizing its acceleration teaches the
+            head to hedge near 0. Defaults to ``True`` (every dimension, as in the paper).
         noise_coef, eot_coef, stage_coef, traj_coef, smooth_coef (float, optional): term weights.
             Default to ``1, 5, 3, 1, 0.1``.
         clip_x0 (float, optional): clamp of ``x0_hat`` for the geometric terms; ``None`` disables
@@ -168,6 +171,7 @@ class DiffusionForcingLoss(LossModule):
         stage_levels: tuple[int, int] = (400, 900),
         mixed_low_prob: float = 0.5,
         noisy_future: bool = False,
+        smooth_gripper: bool = True,
         noise_coef: float = 1.0,
         eot_coef: float = 5.0,
         stage_coef: float = 3.0,
@@ -196,6 +200,7 @@ class DiffusionForcingLoss(LossModule):
         self.timestep_mode = timestep_mode
         self.mixed_low_prob = float(mixed_low_prob)
         self.noisy_future = bool(noisy_future)
+        self.smooth_gripper = bool(smooth_gripper)
         self.coefs = {
             "noise": float(noise_coef),
             "eot": float(eot_coef),
@@ -374,7 +379,8 @@ class DiffusionForcingLoss(LossModule):
         x0_hat = torch.where(vmask, x0_hat, 0.0)
         num_valid = valid.sum().clamp_min(1)
         loss_traj = (x0_hat - x0.float()).pow(2).mean(-1).mul(valid).sum() / num_valid
-        accel = x0_hat[:, 2:] - 2 * x0_hat[:, 1:-1] + x0_hat[:, :-2]
+        smoothed = x0_hat if self.smooth_gripper else x0_hat[..., :-1]
+        accel = smoothed[:, 2:] - 2 * smoothed[:, 1:-1] + smoothed[:, :-2]
         triples = valid[:, 2:] & valid[:, 1:-1] & valid[:, :-2]
         loss_smooth = (accel.pow(2).sum(-1) * triples).sum() / triples.sum().clamp_min(1)
         out.update(

@@ -344,3 +344,20 @@ def test_relative_tokens_add_the_reference_back_before_fk(normalizer, kinematics
     absolute = _loss(normalizer, kinematics).loss_terms(batch, timestep, noise)
     assert not torch.allclose(absolute["loss_eot"], both["loss_eot"])  # the reference matters
     torch.testing.assert_close(absolute["loss_noise"], both["loss_noise"])
+
+
+def test_smooth_gripper_false_leaves_the_gripper_step_out_of_the_smoothness_term(normalizer, kinematics):
+    batch = _batch(5)
+    action = torch.zeros(2, 8, 8)
+    action[:, 4:, 7] = 2.0  # the gripper switches once; the joints hold still
+    batch["action"] = action
+    clean = torch.zeros(2, 8, dtype=torch.long)  # level 0: x0_hat is the clean token, whatever eps is
+    noise = torch.zeros(2, 8, 8)
+    with_gripper = _loss(normalizer, kinematics, timestep_mode="mixed").loss_terms(batch, clean, noise)
+    without = _loss(normalizer, kinematics, timestep_mode="mixed", smooth_gripper=False).loss_terms(batch, clean, noise)
+    # the step gives second differences +2 and -2 (squares 4 + 4) on triples (2,3,4) and (3,4,5); window 1
+    # is padding from token 5, so only its first triple counts: (8 + 4) / valid triples, weighted by 0.1
+    triples = (batch["valid"][:, 2:] & batch["valid"][:, 1:-1] & batch["valid"][:, :-2]).sum()
+    torch.testing.assert_close(with_gripper["loss_smooth"], torch.tensor(0.1 * (8.0 + 4.0) / float(triples)))
+    assert float(without["loss_smooth"]) == 0.0
+    torch.testing.assert_close(with_gripper["loss_traj"], without["loss_traj"])
