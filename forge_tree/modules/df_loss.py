@@ -79,8 +79,8 @@ class DiffusionForcingLoss(LossModule):
             time, where the plan past the segment being denoised is still noisy (warm-started or at
             ``T``). Defaults to ``False`` (the paper's clean context).
         smooth_gripper (bool, optional): include the gripper token (the last dimension) in the
-            smoothness term. Its command is a +-1 step, so penalizing its acceleration teaches the
-            head to hedge near 0. Defaults to ``True`` (every dimension, as in the paper).
+            smoothness term, whose command is a +-1 step. Defaults to ``True`` (every dimension, as
+            in the paper).
         noise_coef, eot_coef, stage_coef, traj_coef, smooth_coef (float, optional): term weights.
             Default to ``1, 5, 3, 1, 0.1``.
         clip_x0 (float, optional): clamp of ``x0_hat`` for the geometric terms; ``None`` disables
