@@ -43,7 +43,7 @@ def _runs(cfg: DictConfig) -> list[tuple[str, int | None]]:
 
 
 def _checkpoint(cfg: DictConfig, variant: str) -> Path:
-    head = cfg.heads.get(variant, HEAD_FOR_VARIANT[variant]) if "heads" in cfg else HEAD_FOR_VARIANT[variant]
+    head = cfg.get("heads", {}).get(variant, HEAD_FOR_VARIANT[variant])
     if head not in cfg.checkpoints:
         raise ValueError(f"no checkpoint configured for the {head!r} head that {variant!r} needs")
     return Path(to_absolute_path(cfg.checkpoint_dir)) / cfg.checkpoints[head]
