@@ -209,6 +209,11 @@ class SceneAdapter:
         position = graph.objects["position"][..., graph.index(self.task.subject), :]
         return (position - self.task.target(graph)).norm(dim=-1)
 
+    def lift_height(self, graph: SceneGraph) -> Tensor:
+        """``[*S]`` height (m) of the bottom of the task's manipulated object above the table (z = 0)."""
+        i = graph.index(self.task.subject)
+        return graph.objects["position"][..., i, 2] - graph.object_half_height[..., i]
+
     @torch.no_grad()
     def progress(
         self,
@@ -234,7 +239,8 @@ class SceneAdapter:
         Returns:
             A TensorDict of batch ``[*S]``: ``satisfaction`` (mean ``sat_r``), ``satisfied`` (every
             relation holds), ``relation_sat`` and ``violation`` (``{relation_name: [*S]}``),
-            ``terminal_error`` (m); with ``joints``, ``collision`` (the planner's penalty of the current
+            ``terminal_error`` (m), ``lift_height`` (m, the manipulated object's bottom above the
+            table); with ``joints``, ``collision`` (the planner's penalty of the current
             configuration, m^2, margins included) and ``in_collision`` (a link capsule penetrates an
             object or the table, no margins; contacts the task needs are exempt).
         """
@@ -250,6 +256,7 @@ class SceneAdapter:
                 "relation_sat": TensorDict({n: sat[..., i] for i, n in enumerate(names)}, batch_size=batch),
                 "violation": TensorDict({n: phi[..., i] for i, n in enumerate(names)}, batch_size=batch),
                 "terminal_error": self.terminal_error(graph),
+                "lift_height": self.lift_height(graph),
             },
             batch_size=batch,
         )
@@ -290,7 +297,8 @@ class TaskProgress:
     Called on a TensorDict of batch ``[N]`` holding ``scene``, ``observation`` (its first 9 entries are
     the robot's joint positions, for the collision check) and ``instruction`` (default: the task's),
     it returns one plain dict per env: ``relation_sat`` (mean ``sat_r``), ``satisfied`` (every relation
-    holds), ``terminal_error`` (m, the manipulated object to where the task wants it), ``collision`` (a
+    holds), ``terminal_error`` (m, the manipulated object to where the task wants it), ``lift_height``
+    (m, that object's bottom above the table), ``collision`` (a
     link penetrates an object or the table), ``collision_penalty`` (m^2) and ``sat_<relation name>``.
 
     Args:
@@ -343,8 +351,8 @@ class TaskProgress:
             "relation_sat": progress["satisfaction"].tolist(),
             "satisfied": progress["satisfied"].tolist(),
             "terminal_error": progress["terminal_error"].tolist(),
+            "lift_height": progress["lift_height"].tolist(),
         }
-        columns["terminal_error"] = columns["terminal_error"]
         if "collision" in progress.keys():
             columns["collision"] = progress["in_collision"].tolist()
             columns["collision_penalty"] = progress["collision"].tolist()

@@ -6,7 +6,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["wilson_interval", "summarize_episodes"]
+__all__ = ["wilson_interval", "summarize_episodes", "LIFTED_HEIGHT_M"]
+
+LIFTED_HEIGHT_M = 0.02
+"""An episode lifted its object where the object's bottom rose this high (m) above the table."""
 
 
 def wilson_interval(successes: int, n: int, *, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -33,12 +36,21 @@ def _nanmean(values: Sequence[float]) -> float:
     return float(arr[np.isfinite(arr)].mean()) if np.isfinite(arr).any() else float("nan")
 
 
+def _lifted_share(heights: Sequence[float]) -> float:
+    arr = np.asarray(heights, dtype=float)
+    known = arr[np.isfinite(arr)]
+    return float((known >= LIFTED_HEIGHT_M).mean()) if known.size else float("nan")
+
+
 def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     """Aggregate per-episode records into the metrics of one (task, variant) run.
 
     Each record holds ``success_any`` and ``success_end`` (bools), ``steps``, ``plan_times`` (seconds
     per replan), ``nfe`` (network evaluations) and ``actions``, ``collisions``, ``terminal_error`` (final
-    distance of the manipulated object to its target, NaN without one) and ``relation_sat`` (final mean relation satisfaction).
+    distance of the manipulated object to its target, NaN without one) and ``relation_sat`` (final mean
+    relation satisfaction); optionally the partial progress ``best_terminal_error`` (smallest over the
+    episode) and ``max_lift_height`` (m). ``lifted`` is the share of episodes whose object rose
+    :data:`LIFTED_HEIGHT_M` or more above the table, among those that report a height.
     """
     n = len(episodes)
     if n == 0:
@@ -62,5 +74,7 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float
         "collisions_per_episode": float(np.mean([e["collisions"] for e in episodes])),
         "terminal_error_m": _nanmean([e["terminal_error"] for e in episodes]),
         "relation_satisfaction": _nanmean([e["relation_sat"] for e in episodes]),
+        "best_terminal_error_m": _nanmean([e.get("best_terminal_error", math.nan) for e in episodes]),
+        "lifted": _lifted_share([e.get("max_lift_height", math.nan) for e in episodes]),
         "steps_mean": float(np.mean([e["steps"] for e in episodes])),
     }

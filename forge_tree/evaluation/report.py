@@ -24,6 +24,8 @@ _COLUMNS = (
     ("nfe_per_action", "NFE/action", "{:.1f}"),
     ("collisions_per_episode", "collision steps/ep", "{:.1f}"),
     ("terminal_error_m", "terminal error (m)", "{:.3f}"),
+    ("best_terminal_error_m", "best error (m)", "{:.3f}"),
+    ("lifted", "lifted", "{:.0%}"),
     ("relation_satisfaction", "relation sat", "{:.2f}"),
 )
 

@@ -16,7 +16,7 @@ __all__ = ["EvaluationPolicy", "run_episodes"]
 logger = logging.getLogger(__name__)
 
 # metrics_fn(tensordict of one step's "next" state, flattened to [N]) -> per env dict of
-# {"collision": bool, "relation_sat": float, "terminal_error": float}
+# {"collision": bool, "relation_sat": float, "terminal_error": float, "lift_height": float}
 MetricsFn = Callable[[TensorDictBase], Sequence[dict[str, float]]]
 
 
@@ -62,8 +62,10 @@ def run_episodes(
 
     Each record holds ``seed``, ``success_any``, ``success_end``, ``first_success_step``, ``steps``,
     ``actions``, ``nfe``, ``plan_times`` (s per replan), ``collisions`` (steps flagged by
-    ``metrics_fn``), ``terminal_error`` and ``relation_sat`` (at the last step), ``wall_s`` and, with
-    ``record_frames``, ``frames``.
+    ``metrics_fn``), ``terminal_error`` and ``relation_sat`` (at the last step), the partial progress
+    over the episode (``best_terminal_error``, the smallest terminal error at any step, and
+    ``max_lift_height``, how high the manipulated object's bottom rose above the table), ``wall_s`` and,
+    with ``record_frames``, ``frames``.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -114,6 +116,8 @@ def _run_round(
     steps = np.zeros(n, int)
     collisions = np.zeros(n, int)
     last_metrics: list[dict[str, float]] = [{} for _ in range(n)]
+    best_error = np.full(n, np.inf)
+    max_lift = np.full(n, -np.inf)
     frames: list[np.ndarray] = []
     for step in range(max_steps):
         with torch.no_grad():
@@ -134,6 +138,8 @@ def _run_round(
                 if active[i]:
                     collisions[i] += int(bool(m.get("collision", False)))
                     last_metrics[i] = m
+                    best_error[i] = min(best_error[i], m.get("terminal_error", np.inf))
+                    max_lift[i] = max(max_lift[i], m.get("lift_height", -np.inf))
         if record_frames:
             frames.append(_frame(env))
         finished |= hold >= success_hold_steps
@@ -157,6 +163,8 @@ def _run_round(
             "collisions": int(collisions[i]),
             "terminal_error": float(last_metrics[i].get("terminal_error", math.nan)),
             "relation_sat": float(last_metrics[i].get("relation_sat", math.nan)),
+            "best_terminal_error": float(best_error[i]) if np.isfinite(best_error[i]) else math.nan,
+            "max_lift_height": float(max_lift[i]) if np.isfinite(max_lift[i]) else math.nan,
             "wall_s": wall,
         }
         if record_frames:

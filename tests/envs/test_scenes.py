@@ -132,6 +132,9 @@ class TestAdapter:
         assert held["relation_sat", "released_cubeA"].item() < 1.0
         far = adapter.progress(_stack_scene((0.3, 0.4, 0.02)))
         assert far["terminal_error"].item() == pytest.approx((0.3**2 + 0.4**2 + 0.04**2) ** 0.5, abs=1e-6)
+        # a 2 cm half-size cube: on the table its bottom is at 0, on another cube at 4 cm
+        assert far["lift_height"].item() == pytest.approx(0.0, abs=1e-6)
+        assert stacked["lift_height"].item() == pytest.approx(0.04, abs=1e-6)
 
     def test_graphs_share_one_robot_model(self):
         first, second = scene_graph_for("StackCube-v1"), scene_graph_for("PickCube-v1")
@@ -163,11 +166,13 @@ class TestAdapter:
         assert progress.batch_size == (1,)
         assert not progress["satisfied"].any()  # nothing is solved at reset
         assert (progress["terminal_error"] > 0.01).all() and torch.isfinite(progress["terminal_error"]).all()
+        assert (progress["lift_height"].abs() < 0.01).all()  # the manipulated object rests on the table
         assert set(progress["relation_sat"].keys()) == {relation_name(r) for r in TASK_RELATIONS[env_id]}
         assert not progress["in_collision"].any() and (progress["collision"] >= 0).all()
         (metrics,) = task_progress(env_id)(td)  # what the evaluation runner reads, per env
         assert metrics["collision"] is False and metrics["satisfied"] is False
-        assert metrics["terminal_error"] == metrics["terminal_error"] == pytest.approx(progress["terminal_error"].item())
+        assert metrics["terminal_error"] == pytest.approx(progress["terminal_error"].item())
+        assert metrics["lift_height"] == pytest.approx(progress["lift_height"].item())
         assert 0.0 < metrics["relation_sat"] <= 1.0
 
 

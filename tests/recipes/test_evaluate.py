@@ -1,4 +1,5 @@
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -36,6 +37,8 @@ def test_evaluate_smoke_run(tmp_path):
     episodes = json.loads((out / "mctd_b1.json").read_text())["episodes"]
     assert [e["seed"] for e in episodes] == [100000, 100001]  # disjoint from demo seeds (0, 1, ...)
     assert all(e["steps"] == 8 for e in episodes)
+    for e in episodes:  # partial progress: the best step is no worse than the last, the cube starts on the table
+        assert e["best_terminal_error"] <= e["terminal_error"] and e["max_lift_height"] > -0.01
     assert (out / "summary.md").read_text().startswith("| task |")
     assert (out / "success.png").stat().st_size > 0
 
@@ -79,6 +82,10 @@ def test_wilson_interval_against_hand_values():
     s = summarize_episodes([rec, {**rec, "success_any": False, "terminal_error": float("nan")}])
     assert s["success"] == 0.5 and s["success_end"] == 0.0 and s["nfe_per_action"] == 2.0
     assert s["plan_time_mean_s"] == 1.0 and s["terminal_error_m"] == pytest.approx(0.1)
+    assert math.isnan(s["best_terminal_error_m"]) and math.isnan(s["lifted"])  # not reported: not zero
+    lifted = {**rec, "best_terminal_error": 0.02, "max_lift_height": 0.05}
+    s = summarize_episodes([lifted, {**lifted, "best_terminal_error": 0.04, "max_lift_height": 0.019}])
+    assert s["best_terminal_error_m"] == pytest.approx(0.03) and s["lifted"] == 0.5
 
 
 @pytest.mark.parametrize("name", ["df_stage.pt", "dp_full_sequence.pt"])
