@@ -199,8 +199,10 @@ class ForgeTreePolicy(KeyedModule):
         temperature (float, optional): noise temperature of ``"df"``. Defaults to ``1.0``.
         segment_lengths (tuple of int, optional): ``(min, max)`` ``"df"`` segment. Defaults to ``(8, 16)``.
         num_simulations (int, optional): MCTD budget per decision, ``>= 1``. Defaults to ``16``.
-        meta_actions (MetaActionSpace or sequence of MetaAction, optional): MCTD grid. Defaults to
-            ``MetaActionSpace()`` (without guidance for ``"mctd_no_scene_graph"``).
+        meta_actions (MetaActionSpace, mapping or sequence of MetaAction, optional): MCTD grid; a
+            mapping holds :class:`MetaActionSpace` keyword arguments (what a hydra config gives),
+            e.g. ``{"lengths": [64], "start_window": 0}`` for whole-window edits from the frontier.
+            Defaults to ``MetaActionSpace()`` (without guidance for ``"mctd_no_scene_graph"``).
         max_children (int, optional): children kept per expansion (by ``r_fast``). Defaults to ``8``.
         c_puct (float, optional): P-UCT exploration constant. Defaults to ``1.0``.
         max_time_s (float, optional): wall-clock cap per search. Defaults to ``None``.
@@ -277,7 +279,7 @@ class ForgeTreePolicy(KeyedModule):
         temperature: float = 1.0,
         segment_lengths: tuple[int, int] = (8, 16),
         num_simulations: int = 16,
-        meta_actions: MetaActionSpace | Sequence[MetaAction] | None = None,
+        meta_actions: MetaActionSpace | Mapping[str, Any] | Sequence[MetaAction] | None = None,
         max_children: int | None = 8,
         c_puct: float = 1.0,
         max_time_s: float | None = None,
@@ -366,7 +368,7 @@ class ForgeTreePolicy(KeyedModule):
         temperature: float,
         segment_lengths: tuple[int, int],
         num_simulations: int,
-        meta_actions: MetaActionSpace | Sequence[MetaAction] | None,
+        meta_actions: MetaActionSpace | Mapping[str, Any] | Sequence[MetaAction] | None,
         max_children: int | None,
         c_puct: float,
         max_time_s: float | None,
@@ -386,6 +388,16 @@ class ForgeTreePolicy(KeyedModule):
             return StageReplanner(
                 sampler, stride=stride, guidance=guidance, temperature=temperature, segment_lengths=segment_lengths
             )
+        if isinstance(meta_actions, Mapping):
+            grid = dict(meta_actions)
+            if self.variant == "mctd_no_scene_graph" and any(float(w) != 0 for w in grid.get("guidance", ())):
+                raise ValueError("variant 'mctd_no_scene_graph' has no potential to guide with; use guidance=[0.0].")
+            if self.variant == "mctd_no_scene_graph":
+                grid.setdefault("guidance", (0.0,))
+            try:
+                meta_actions = MetaActionSpace(**grid)
+            except TypeError as err:
+                raise ValueError(f"meta_actions {grid} are not MetaActionSpace options: {err}") from None
         if meta_actions is None:
             meta_actions = MetaActionSpace() if self.variant == "mctd" else MetaActionSpace(guidance=(0.0,))
         planner = MCTDPlanner(

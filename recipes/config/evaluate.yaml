@@ -25,6 +25,7 @@ policy:                   # ForgeTreePolicy options shared by all variants
   stride: 4
   eta: 1.0
   max_children: 8
+  meta_actions: null      # MCTD grid, MetaActionSpace options, e.g. {lengths: [64], start_window: 0}
   seed: 0
 success_hold_steps: 10
 out_dir: results/${env_id}

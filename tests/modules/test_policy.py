@@ -281,6 +281,21 @@ def test_bad_options_are_refused():
         make_policy("df", n_exec=L + 1)
 
 
+def test_meta_actions_from_a_config_mapping():
+    # what hydra passes: whole-window edits from the frontier, so one decision leaves the window clean
+    policy = make_policy("mctd", meta_actions={"lengths": [L], "strides": [4], "guidance": [0.0, 1.0], "start_window": 0})
+    assert policy.replanner.planner.meta_actions.lengths == (L,)
+    policy(observation_td((1,)))
+    window = policy.plan_window(0)
+    assert (window.t == 0).all() and policy.stats()[0]["replan_nfe"][0] > 0
+    with pytest.raises(ValueError, match="not MetaActionSpace options"):
+        make_policy("mctd", meta_actions={"lenghts": [8]})
+    with pytest.raises(ValueError, match="no potential"):
+        make_policy("mctd_no_scene_graph", meta_actions={"guidance": [1.0]})
+    no_graph = make_policy("mctd_no_scene_graph", meta_actions={"lengths": [8]})
+    assert no_graph.replanner.planner.meta_actions.guidance == (0.0,)
+
+
 def test_planner_fallback_warns_and_keeps_the_plan(caplog):
     # the only meta-action edits tokens 16..23; once they are clean no candidate is left
     policy = make_policy("mctd_no_scene_graph", meta_actions=[MetaAction(16, 8, 4)])
