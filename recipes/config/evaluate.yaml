@@ -20,12 +20,18 @@ heads:                    # which head (a key of checkpoints) each variant plans
   mctd_no_stage: random_all
 policy:                   # ForgeTreePolicy options shared by all variants
   n_exec: 32              # tokens executed per replan; 32 beat 8 and 16 on tuning seeds 50000+ (docs/results.md)
-  warm_start_level: 600
+  warm_start_level: 1000  # replan from pure noise: on PickCube tuning seeds 50000-50019 a whole-window MCTD
+                          # sample succeeded 8/20 from fresh windows, 2/20 warm-started at 600 (docs/results.md)
   num_inference_steps: 32
   stride: 4
   eta: 1.0
   max_children: 8
-  meta_actions: null      # MCTD grid, MetaActionSpace options, e.g. {lengths: [64], start_window: 0}
+  meta_actions:           # MCTD grid (MetaActionSpace options; null: the library's segment grid)
+    lengths: [64]         # whole-window edits from the frontier: the full-sequence head never saw a
+    start_window: 0       # window part clean, part noisy, and segment-wise sampling cost it success
+    strides: [4]
+    guidance: [0.0, 1.0]
+    temperatures: [1.0, 0.75, 0.5, 0.25]
   seed: 0
 success_hold_steps: 10
 out_dir: results/${env_id}

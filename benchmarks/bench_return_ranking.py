@@ -1,0 +1,145 @@
+"""Does the scene-graph return rank candidate plans the way the simulator does?
+
+MCTD can only beat a single Diffusion Policy sample if its return prefers the plans that succeed.
+This measures that directly. At the replan steps of Diffusion Policy rollouts (tuning seeds, never the
+evaluation seeds) it samples ``--candidates`` whole-window plans as MCTD's whole-window children
+are made (``PartialDenoise``, eta 1, from pure noise), scores them with the policy's scene-graph
+return ``R``, and then plays each one out in ManiSkill from the same saved simulator state: the
+plan's first ``n_exec`` tokens, then the Diffusion Policy to the end of the episode. It prints how
+often the candidates succeed: on average (a random pick), the one ``R`` ranks first (what MCTD at a
+budget that visits every child executes), the one it ranks last, and the share of states where the
+top-ranked candidate does at least as well as the average.
+
+    .venv/bin/python benchmarks/bench_return_ranking.py PickCube-v1 --seeds 10 --candidates 8
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from forge_tree.envs.maniskill import ManiSkillEnv  # noqa: E402
+from forge_tree.envs.scenes import scene_graph_for, task_progress  # noqa: E402
+from forge_tree.envs.task_specs import get_task_spec  # noqa: E402
+from forge_tree.evaluation.factory import make_policy  # noqa: E402
+from forge_tree.modules.meta_actions import MetaAction  # noqa: E402
+from forge_tree.modules.plan_window import fresh_window  # noqa: E402
+
+TUNING_SEED = 50000  # evaluation seeds start at 100000, demo seeds at 0
+
+
+def _step(env, td, action):
+    td = td.clone()
+    td.set("action", action.reshape(1, -1))
+    return env.step(td).get("next")
+
+
+def _play_out(env, dp, td, first_tokens, steps_left, progress):
+    """Execute ``first_tokens`` (joint targets), then the Diffusion Policy; (success, best terminal error)."""
+    success, best = False, np.inf
+    dp.reset()
+    for i in range(steps_left):
+        if i < len(first_tokens):
+            td = _step(env, td, first_tokens[i])
+        else:
+            with torch.no_grad():
+                td = _step(env, td, dp(td.clone())["action"])
+        success |= bool(td["success"].any())
+        best = min(best, progress(td)[0]["terminal_error"])
+    return success, best
+
+
+def rank_states(env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_exec: int) -> list[dict]:
+    spec = get_task_spec(env_id)
+    horizon_steps = spec.max_episode_steps
+    env = ManiSkillEnv(env_id, max_episode_steps=10 * horizon_steps, terminate_on_success=False)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    scene_fn = scene_graph_for(env_id)
+    common = dict(n_exec=n_exec, num_inference_steps=32, stride=4, seed=0)
+    dp = make_policy("diffusion_policy", checkpoint, env_id=env_id, observation_dim=obs_dim, options=common)
+    mctd = make_policy("mctd", checkpoint, env_id=env_id, observation_dim=obs_dim, scene_graph_fn=scene_fn,
+                       options={**common, "eta": 1.0})
+    denoiser = mctd.replanner.planner.denoiser
+    progress = task_progress(env_id)
+    generator = torch.Generator().manual_seed(0)
+    rows = []
+    for s in range(seeds):
+        env.set_seed(TUNING_SEED + s)
+        td = env.reset()
+        dp.reset()
+        for step in range(horizon_steps):
+            if step % n_exec == 0 and step + n_exec < horizon_steps:
+                snapshot = env.unwrapped.get_state_dict()
+                observation = td["observation"]
+                # the pieces of one MCTD expansion (private helpers: this is a diagnostic)
+                context = mctd._encode(observation.to(mctd.device), None)[0]
+                reference = mctd._reference(observation[0])
+                objectives = mctd._objectives(td["scene"][0], env.instruction, reference)
+                window = fresh_window(mctd.horizon, mctd.action_dim, mctd.schedule.num_timesteps, generator=generator)
+                actions = [MetaAction(0, mctd.horizon, 4)] * candidates
+                with torch.no_grad():
+                    out = denoiser(window.x, window.t, context, actions, generator=generator)
+                    ret = objectives.reward_fn(out.x)
+                ret = (ret[0] if isinstance(ret, tuple) else ret).double().cpu().numpy()
+                outcomes = []
+                for k in range(candidates):
+                    env.unwrapped.set_state_dict(snapshot)
+                    tokens = mctd.clip(mctd.denormalize(out.x[k, :n_exec], reference))
+                    outcomes.append(_play_out(env, dp, td, tokens, horizon_steps - step, progress))
+                env.unwrapped.set_state_dict(snapshot)
+                dp.reset()
+                success = np.array([o[0] for o in outcomes], float)
+                error = np.array([o[1] for o in outcomes])
+                rows.append({"seed": TUNING_SEED + s, "step": step, "ret": ret, "success": success, "error": error})
+            with torch.no_grad():
+                td = _step(env, td, dp(td.clone())["action"])
+    env.close()
+    return rows
+
+
+def summarize(rows: list[dict]) -> dict[str, float]:
+    top = np.array([r["success"][int(np.argmax(r["ret"]))] for r in rows])
+    bottom = np.array([r["success"][int(np.argmin(r["ret"]))] for r in rows])
+    mean = np.array([r["success"].mean() for r in rows])
+    err_top = np.array([r["error"][int(np.argmax(r["ret"]))] for r in rows])
+    err_mean = np.array([r["error"].mean() for r in rows])
+    return {
+        "states": len(rows),
+        "random pick": mean.mean(),
+        "top by R": top.mean(),
+        "bottom by R": bottom.mean(),
+        "top >= mean": float((top >= mean).mean()),
+        "best err, top (m)": err_top.mean(),
+        "best err, mean (m)": err_mean.mean(),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("env_id", nargs="?", default="PickCube-v1")
+    parser.add_argument("--checkpoint", default=None, help="default: checkpoints/<env_id>/dp_full_sequence.pt")
+    parser.add_argument("--seeds", type=int, default=4)
+    parser.add_argument("--candidates", type=int, default=8)
+    parser.add_argument("--n-exec", type=int, default=32)
+    args = parser.parse_args()
+    checkpoint = args.checkpoint or f"checkpoints/{args.env_id}/dp_full_sequence.pt"
+    if not Path(checkpoint).is_file():
+        print(f"skipped: no checkpoint {checkpoint}")
+        return
+    torch.set_num_threads(1)
+    rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, candidates=args.candidates, n_exec=args.n_exec)
+    stats = summarize(rows)
+    print(f"{args.env_id}: {args.candidates} whole-window candidates per replan state, tuning seeds "
+          f"{TUNING_SEED}..{TUNING_SEED + args.seeds - 1}, success of the play-out (candidate, then Diffusion Policy)")
+    print("| " + " | ".join(stats) + " |")
+    print("|" + "---|" * len(stats))
+    print("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in stats.values()) + " |")
+
+
+if __name__ == "__main__":
+    main()
