@@ -86,6 +86,7 @@ def rank_states(env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_
                     out = denoiser(window.x, window.t, context, actions, generator=generator)
                     ret = objectives.reward_fn(out.x)
                 ret = (ret[0] if isinstance(ret, tuple) else ret).double().cpu().numpy()
+                typicality = _typicality(denoiser, out.x, context, generator).numpy()
                 outcomes = []
                 for k in range(candidates):
                     env.unwrapped.set_state_dict(snapshot)
@@ -95,15 +96,32 @@ def rank_states(env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_
                 dp.reset()
                 success = np.array([o[0] for o in outcomes], float)
                 error = np.array([o[1] for o in outcomes])
-                rows.append({"seed": TUNING_SEED + s, "step": step, "ret": ret, "success": success, "error": error})
+                rows.append({"seed": TUNING_SEED + s, "step": step, "ret": ret, "typicality": typicality,
+                             "success": success, "error": error})
             with torch.no_grad():
                 td = _step(env, td, dp(td.clone())["action"])
     env.close()
     return rows
 
 
+@torch.no_grad()
+def _typicality(denoiser, plans: torch.Tensor, context: torch.Tensor, generator: torch.Generator,
+                levels: tuple[int, ...] = (200, 500)) -> torch.Tensor:
+    """``-||eps_hat - eps||^2`` of each plan re-noised to ``levels`` (the same noise for every plan): how
+    well the head denoises it back, a likelihood proxy (higher: more typical of the demonstrations)."""
+    score = torch.zeros(plans.shape[0])
+    for level in levels:
+        noise = torch.randn(plans.shape[1:], generator=generator).expand_as(plans)
+        t = torch.full(plans.shape[:2], level, dtype=torch.long)
+        x_t = denoiser.schedule.q_sample(plans, t, noise)
+        eps = denoiser.eps_fn(x_t, t, context.expand(plans.shape[0], -1))
+        score -= (eps - noise).pow(2).mean((-1, -2)).cpu()
+    return score / len(levels)
+
+
 def summarize(rows: list[dict]) -> dict[str, float]:
     top = np.array([r["success"][int(np.argmax(r["ret"]))] for r in rows])
+    typical = np.array([r["success"][int(np.argmax(r["typicality"]))] for r in rows])
     bottom = np.array([r["success"][int(np.argmin(r["ret"]))] for r in rows])
     mean = np.array([r["success"].mean() for r in rows])
     err_top = np.array([r["error"][int(np.argmax(r["ret"]))] for r in rows])
@@ -113,6 +131,7 @@ def summarize(rows: list[dict]) -> dict[str, float]:
         "random pick": mean.mean(),
         "top by R": top.mean(),
         "bottom by R": bottom.mean(),
+        "top by typicality": typical.mean(),
         "top >= mean": float((top >= mean).mean()),
         "best err, top (m)": err_top.mean(),
         "best err, mean (m)": err_mean.mean(),

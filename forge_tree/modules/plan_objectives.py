@@ -28,8 +28,10 @@ __all__ = [
     "ObjectiveWeights",
     "PlanObjectives",
     "joint_roughness",
+    "plan_typicality",
     "scene_graph_objectives",
     "smoothness_objectives",
+    "with_typicality",
 ]
 
 Denormalize = Callable[[torch.Tensor], torch.Tensor]
@@ -46,6 +48,7 @@ class ObjectiveWeights:
         collision: fast-reward weight of the straight-line collision proxy.
         smoothness: scene-free return weight of the joint roughness (rad^2).
         likelihood: scene-free return weight of ``mean(x0^2) / 2`` on normalized tokens.
+        typicality: return weight of :func:`plan_typicality` (0: not computed), added to either set.
 
     Examples:
         >>> from forge_tree.modules.plan_objectives import ObjectiveWeights
@@ -58,6 +61,7 @@ class ObjectiveWeights:
     collision: float = 10.0
     smoothness: float = 1.0
     likelihood: float = 0.1
+    typicality: float = 0.0
 
 
 class PlanObjectives(NamedTuple):
@@ -89,6 +93,85 @@ def joint_roughness(joints: torch.Tensor) -> torch.Tensor:
     if arm.shape[-2] < 3:
         return arm.new_zeros(arm.shape[:-2])
     return (arm[..., 2:, :] - 2 * arm[..., 1:-1, :] + arm[..., :-2, :]).square().sum(-1).mean(-1)
+
+
+@torch.no_grad()
+def plan_typicality(
+    eps_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
+    schedule,
+    context: torch.Tensor,
+    plans: torch.Tensor,
+    *,
+    levels: Sequence[int] = (200, 500),
+    seed: int = 0,
+) -> torch.Tensor:
+    """How well the eps-model denoises each plan back: ``-mean ||eps(x_t, t) - eps||^2`` over ``levels``.
+
+    Every plan is re-noised with the same noise (drawn from ``seed``), so the scores of candidates
+    differ only by the plans: a diffusion-loss estimate of how typical of the training data a plan is
+    (higher is more typical), at one batched network evaluation per level.
+
+    Args:
+        eps_fn: the eps-model ``(x_t [B, L, D], t [B, L], context [B, d_c]) -> eps``.
+        schedule: its noise schedule (``q_sample``).
+        context: ``[d_c]`` conditioning of the env the plans are for.
+        plans: clean normalized plans ``[B, L, D]``.
+
+    Keyword Args:
+        levels: noise levels of the estimate.
+        seed: seed of the shared noise.
+
+    Returns:
+        ``[B]`` scores (<= 0).
+
+    Examples:
+        >>> import torch
+        >>> from forge_tree.modules.plan_objectives import plan_typicality
+        >>> from forge_tree.modules.schedules import CosineSchedule
+        >>> zero = lambda x, t, c: torch.zeros_like(x)  # predicts no noise: every plan scores -E[eps^2]
+        >>> scores = plan_typicality(zero, CosineSchedule(), torch.zeros(2), torch.randn(3, 16, 8))
+        >>> bool(torch.allclose(scores, scores[0].expand(3)))
+        True
+    """
+    if plans.dim() != 3:
+        raise ValueError(f"plans must be [B, L, D], got shape {tuple(plans.shape)}.")
+    generator = torch.Generator(device=plans.device).manual_seed(seed)
+    batch = plans.shape[0]
+    score = plans.new_zeros(batch)
+    for level in levels:
+        noise = torch.randn(plans.shape[1:], generator=generator, device=plans.device, dtype=plans.dtype)
+        noise = noise.expand_as(plans)
+        t = torch.full(plans.shape[:2], int(level), dtype=torch.long, device=plans.device)
+        eps = eps_fn(schedule.q_sample(plans, t, noise), t, context.reshape(1, -1).expand(batch, -1))
+        score = score - (eps - noise).square().mean((-1, -2))
+    return score / len(levels)
+
+
+def with_typicality(
+    objectives: PlanObjectives, typicality_fn: Callable[[torch.Tensor], torch.Tensor], weight: float
+) -> PlanObjectives:
+    """``objectives`` with ``weight * typicality_fn(x0_hat)`` added to the return (and to its breakdown).
+
+    Examples:
+        >>> import torch
+        >>> from forge_tree.modules.plan_objectives import smoothness_objectives, with_typicality
+        >>> objectives = with_typicality(smoothness_objectives(lambda z: z), lambda x0: -x0.abs().mean((-1, -2)), 2.0)
+        >>> [round(r, 4) for r in objectives.reward_fn(torch.ones(1, 4, 8)).tolist()]
+        [-2.05]
+    """
+    base = objectives.reward_fn
+
+    def reward_fn(x0_hat: torch.Tensor):
+        out = base(x0_hat)
+        typicality = typicality_fn(x0_hat)
+        if isinstance(out, tuple):
+            ret, breakdown = out
+            breakdown = breakdown.clone() if hasattr(breakdown, "clone") else dict(breakdown)
+            breakdown["typicality"] = typicality
+            return ret + weight * typicality, breakdown
+        return out + weight * typicality
+
+    return objectives._replace(reward_fn=reward_fn)
 
 
 def smoothness_objectives(

@@ -22,8 +22,10 @@ from forge_tree.modules.meta_actions import MetaAction, MetaActionSpace
 from forge_tree.modules.plan_objectives import (
     ObjectiveWeights,
     PlanObjectives,
+    plan_typicality,
     scene_graph_objectives,
     smoothness_objectives,
+    with_typicality,
 )
 from forge_tree.modules.plan_window import (
     PlanWindow,
@@ -209,7 +211,9 @@ class ForgeTreePolicy(KeyedModule):
         max_decisions (int, optional): searches per replan. Defaults to ``None`` (until clean).
         planner_options (mapping, optional): further :class:`~forge_tree.modules.mctd.MCTDPlanner`
             keyword arguments (``backup``, ``rollout_depth``, ...).
-        objective_weights (ObjectiveWeights, optional): prior, fast reward and scene-free return weights.
+        objective_weights (ObjectiveWeights or mapping, optional): prior, fast reward and scene-free
+            return weights, and the weight of the plans' typicality under the head in the return
+            (:func:`~forge_tree.modules.plan_objectives.plan_typicality`, off by default).
         gripper_threshold (float, optional): de-normalized gripper below this is closed. Defaults to ``0.0``.
         seed (int, optional): seeds a private generator (same seed, same actions).
         generator (torch.Generator, optional): the generator to use instead of ``seed``.
@@ -285,7 +289,7 @@ class ForgeTreePolicy(KeyedModule):
         max_time_s: float | None = None,
         max_decisions: int | None = None,
         planner_options: Mapping[str, Any] | None = None,
-        objective_weights: ObjectiveWeights | None = None,
+        objective_weights: ObjectiveWeights | Mapping[str, float] | None = None,
         gripper_threshold: float = 0.0,
         seed: int | None = None,
         generator: torch.Generator | None = None,
@@ -335,6 +339,13 @@ class ForgeTreePolicy(KeyedModule):
         self.n_exec = int(n_exec)
         self.warm_start_level = int(warm_start_level)
         self.gripper_threshold = float(gripper_threshold)
+        if isinstance(objective_weights, Mapping):
+            try:
+                objective_weights = ObjectiveWeights(**objective_weights)
+            except TypeError as err:
+                raise ValueError(
+                    f"objective_weights {dict(objective_weights)} are not ObjectiveWeights fields: {err}"
+                ) from None
         self.objective_weights = objective_weights or ObjectiveWeights()
         self.trace = trace
         self._seed = seed
@@ -554,19 +565,30 @@ class ForgeTreePolicy(KeyedModule):
         return action_reference(observation.float(), self.action_dim).to(self.device)
 
     def _objectives(
-        self, scene: TensorDictBase | None, instruction: str, reference: torch.Tensor | None
+        self,
+        scene: TensorDictBase | None,
+        instruction: str,
+        reference: torch.Tensor | None,
+        context: torch.Tensor | None = None,
     ) -> PlanObjectives | None:
         def denormalize(tokens: torch.Tensor) -> torch.Tensor:
             return self.denormalize(tokens, reference)
 
         if self.variant == "mctd_no_scene_graph":
-            return smoothness_objectives(denormalize, weights=self.objective_weights)
-        if not self._uses_scene:
+            objectives = smoothness_objectives(denormalize, weights=self.objective_weights)
+        elif not self._uses_scene:
             return None
-        graph = self.scene_graph_fn(scene, instruction)
-        return scene_graph_objectives(
-            graph, denormalize, self.boundaries, weights=self.objective_weights, breakdown=self.trace
-        )
+        else:
+            graph = self.scene_graph_fn(scene, instruction)
+            objectives = scene_graph_objectives(
+                graph, denormalize, self.boundaries, weights=self.objective_weights, breakdown=self.trace
+            )
+        weight = self.objective_weights.typicality
+        if weight != 0 and context is not None:
+            objectives = with_typicality(
+                objectives, lambda x0: plan_typicality(self.head, self.schedule, context, x0), weight
+            )
+        return objectives
 
     def _next_window(
         self, state: _EnvState, reference: torch.Tensor | None, generator: torch.Generator | None
@@ -606,7 +628,9 @@ class ForgeTreePolicy(KeyedModule):
             start = time.perf_counter()
             reference = self._reference(observation[i])
             window = self._next_window(state, reference, generator)
-            objectives = self._objectives(None if scenes is None else scenes[i], instructions[i], reference)
+            objectives = self._objectives(
+                None if scenes is None else scenes[i], instructions[i], reference, context[row]
+            )
             result = self.replanner.replan(
                 window, context[row], objectives, self.boundaries,
                 n_exec=self.n_exec, generator=generator, trace=self.trace,

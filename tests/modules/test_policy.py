@@ -427,3 +427,31 @@ def test_relative_replan_keeps_the_plan_in_joint_space():
 def test_unknown_action_frame_is_refused():
     with pytest.raises(ValueError, match="action_frame"):
         make_policy("df", action_frame="delta")
+
+
+def test_typicality_term_against_a_hand_computation():
+    from forge_tree.modules.plan_objectives import plan_typicality
+
+    schedule = CosineSchedule()
+    plans = torch.randn(3, 8, 4, generator=torch.Generator().manual_seed(1))
+    scores = plan_typicality(lambda x, t, c: x, schedule, torch.zeros(2), plans, levels=(300,), seed=5)
+    noise = torch.randn(8, 4, generator=torch.Generator().manual_seed(5))
+    abar = schedule.abar(torch.tensor(300), plans)
+    x_t = abar.sqrt() * plans + (1 - abar).sqrt() * noise
+    assert torch.allclose(scores, -(x_t - noise).square().mean((-1, -2)), atol=1e-6)
+
+
+def test_typicality_weight_reaches_the_return_and_its_breakdown():
+    head = CountingHead(tiny_head())
+    plain = make_policy("mctd", head=head, trace=True)
+    typical = make_policy("mctd", head=head, trace=True, objective_weights={"typicality": 5.0})
+    for policy in (plain, typical):
+        policy(observation_td((1,)))
+    plain_children = plain.stats()[0]["traces"][0]["decisions"][0]["children"]
+    children = typical.stats()[0]["traces"][0]["decisions"][0]["children"]
+    for base, child in zip(plain_children, children):  # same seed: same plans, return + 5 * typicality
+        score = child["breakdown"]["typicality"]
+        assert child["return"] == pytest.approx(base["return"] + 5.0 * score, abs=1e-5)
+        assert score < 0
+    with pytest.raises(ValueError, match="not ObjectiveWeights fields"):
+        make_policy("mctd", objective_weights={"typicallity": 1.0})
