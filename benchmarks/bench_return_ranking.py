@@ -28,6 +28,7 @@ from forge_tree.envs.scenes import scene_graph_for, task_progress  # noqa: E402
 from forge_tree.envs.task_specs import get_task_spec  # noqa: E402
 from forge_tree.evaluation.factory import make_policy  # noqa: E402
 from forge_tree.modules.meta_actions import MetaAction  # noqa: E402
+from forge_tree.modules.plan_objectives import plan_typicality  # noqa: E402
 from forge_tree.modules.plan_window import fresh_window  # noqa: E402
 
 TUNING_SEED = 50000  # evaluation seeds start at 100000, demo seeds at 0
@@ -86,7 +87,7 @@ def rank_states(env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_
                     out = denoiser(window.x, window.t, context, actions, generator=generator)
                     ret = objectives.reward_fn(out.x)
                 ret = (ret[0] if isinstance(ret, tuple) else ret).double().cpu().numpy()
-                typicality = _typicality(denoiser, out.x, context, generator).numpy()
+                typicality = plan_typicality(denoiser.eps_fn, denoiser.schedule, context, out.x).numpy()
                 outcomes = []
                 for k in range(candidates):
                     env.unwrapped.set_state_dict(snapshot)
@@ -102,21 +103,6 @@ def rank_states(env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_
                 td = _step(env, td, dp(td.clone())["action"])
     env.close()
     return rows
-
-
-@torch.no_grad()
-def _typicality(denoiser, plans: torch.Tensor, context: torch.Tensor, generator: torch.Generator,
-                levels: tuple[int, ...] = (200, 500)) -> torch.Tensor:
-    """``-||eps_hat - eps||^2`` of each plan re-noised to ``levels`` (the same noise for every plan): how
-    well the head denoises it back, a likelihood proxy (higher: more typical of the demonstrations)."""
-    score = torch.zeros(plans.shape[0])
-    for level in levels:
-        noise = torch.randn(plans.shape[1:], generator=generator).expand_as(plans)
-        t = torch.full(plans.shape[:2], level, dtype=torch.long)
-        x_t = denoiser.schedule.q_sample(plans, t, noise)
-        eps = denoiser.eps_fn(x_t, t, context.expand(plans.shape[0], -1))
-        score -= (eps - noise).pow(2).mean((-1, -2)).cpu()
-    return score / len(levels)
 
 
 def summarize(rows: list[dict]) -> dict[str, float]:

@@ -298,8 +298,8 @@ class TaskProgress:
     the robot's joint positions, for the collision check) and ``instruction`` (default: the task's),
     it returns one plain dict per env: ``relation_sat`` (mean ``sat_r``), ``satisfied`` (every relation
     holds), ``terminal_error`` (m, the manipulated object to where the task wants it), ``lift_height``
-    (m, that object's bottom above the table), ``collision`` (a
-    link penetrates an object or the table), ``collision_penalty`` (m^2) and ``sat_<relation name>``.
+    (m, that object's bottom above the table), ``collision`` (a link penetrates an object or the
+    table), ``collision_penalty`` (m^2) and ``sat_<relation name>``.
 
     Args:
         adapter: the task's :class:`SceneAdapter`.
