@@ -55,7 +55,9 @@ def _play_out(env, dp, td, first_tokens, steps_left, progress):
     return success, best
 
 
-def rank_states(env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_exec: int) -> list[dict]:
+def rank_states(
+    env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_exec: int, repeats: int = 1
+) -> list[dict]:
     spec = get_task_spec(env_id)
     horizon_steps = spec.max_episode_steps
     env = ManiSkillEnv(env_id, max_episode_steps=10 * horizon_steps, terminate_on_success=False)
@@ -88,17 +90,23 @@ def rank_states(env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_
                     ret = objectives.reward_fn(out.x)
                 ret = (ret[0] if isinstance(ret, tuple) else ret).double().cpu().numpy()
                 typicality = plan_typicality(denoiser.eps_fn, denoiser.schedule, context, out.x).numpy()
-                outcomes = []
+                outcomes = []  # [candidates][repeats]: the Diffusion Policy's noise differs between repeats
                 for k in range(candidates):
-                    env.unwrapped.set_state_dict(snapshot)
                     tokens = mctd.clip(mctd.denormalize(out.x[k, :n_exec], reference))
-                    outcomes.append(_play_out(env, dp, td, tokens, horizon_steps - step, progress))
+                    repeated = []
+                    for _ in range(repeats):
+                        env.unwrapped.set_state_dict(snapshot)
+                        repeated.append(_play_out(env, dp, td, tokens, horizon_steps - step, progress))
+                    outcomes.append(repeated)
                 env.unwrapped.set_state_dict(snapshot)
                 dp.reset()
-                success = np.array([o[0] for o in outcomes], float)
-                error = np.array([o[1] for o in outcomes])
+                trials = np.array([[o[0] for o in rep] for rep in outcomes], float)  # [candidates, repeats]
+                success = trials.mean(1)
+                error = np.array([np.mean([o[1] for o in rep]) for rep in outcomes])
+                plans = mctd.clip(mctd.denormalize(out.x, reference))
                 rows.append({"seed": TUNING_SEED + s, "step": step, "ret": ret, "typicality": typicality,
-                             "success": success, "error": error})
+                             "success": success, "trials": trials, "error": error, "plans": plans.cpu(),
+                             "scene": td["scene"][0].cpu(), "instruction": env.instruction})
             with torch.no_grad():
                 td = _step(env, td, dp(td.clone())["action"])
     env.close()
@@ -110,17 +118,27 @@ def summarize(rows: list[dict]) -> dict[str, float]:
     typical = np.array([r["success"][int(np.argmax(r["typicality"]))] for r in rows])
     bottom = np.array([r["success"][int(np.argmin(r["ret"]))] for r in rows])
     mean = np.array([r["success"].mean() for r in rows])
+    oracle = np.array([r["success"].max() for r in rows])
     err_top = np.array([r["error"][int(np.argmax(r["ret"]))] for r in rows])
     err_mean = np.array([r["error"].mean() for r in rows])
+    stats = {}
+    if rows and rows[0]["trials"].shape[1] > 1:
+        # how much of a play-out's outcome the candidate decides: agreement of two play-outs of the
+        # same candidate against two play-outs of different candidates from the same state
+        same = np.mean([(r["trials"][:, 0] == r["trials"][:, 1]).mean() for r in rows])
+        other = np.mean([(r["trials"][:, 0] == np.roll(r["trials"][:, 1], 1)).mean() for r in rows])
+        stats = {"agree, same candidate": same, "agree, other candidate": other}
     return {
         "states": len(rows),
         "random pick": mean.mean(),
         "top by R": top.mean(),
         "bottom by R": bottom.mean(),
         "top by typicality": typical.mean(),
+        "any candidate (oracle)": oracle.mean(),
         "top >= mean": float((top >= mean).mean()),
         "best err, top (m)": err_top.mean(),
         "best err, mean (m)": err_mean.mean(),
+        **stats,
     }
 
 
@@ -131,13 +149,18 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--candidates", type=int, default=8)
     parser.add_argument("--n-exec", type=int, default=32)
+    parser.add_argument("--repeats", type=int, default=1, help="play-outs per candidate (>1: also report agreement)")
+    parser.add_argument("--save", default=None, help="torch.save the per-state rows (plans, scene, outcomes) here")
     args = parser.parse_args()
     checkpoint = args.checkpoint or f"checkpoints/{args.env_id}/dp_full_sequence.pt"
     if not Path(checkpoint).is_file():
         print(f"skipped: no checkpoint {checkpoint}")
         return
     torch.set_num_threads(1)
-    rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, candidates=args.candidates, n_exec=args.n_exec)
+    rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, candidates=args.candidates, n_exec=args.n_exec,
+                       repeats=args.repeats)
+    if args.save:
+        torch.save(rows, args.save)
     stats = summarize(rows)
     print(f"{args.env_id}: {args.candidates} whole-window candidates per replan state, tuning seeds "
           f"{TUNING_SEED}..{TUNING_SEED + args.seeds - 1}, success of the play-out (candidate, then Diffusion Policy)")

@@ -13,7 +13,7 @@ from torch import nn
 
 from forge_tree.modules.meta_actions import MetaAction, MetaActionSpace
 from forge_tree.modules.search_tree import SearchNode, rollout_probabilities
-from forge_tree.modules.segment_sampler import PartialDenoise, PotentialFn
+from forge_tree.modules.segment_sampler import PartialDenoise, PotentialFn, segment_mask
 
 __all__ = ["MCTDPlanner", "PlanOutput", "PlanState"]
 
@@ -170,6 +170,16 @@ class MCTDPlanner(nn.Module):
         rollout_temperature (float, optional): softmax temperature of rollouts. Defaults to ``1.0``.
         likelihood_weight (float, optional): weight of ``likelihood_fn`` in ``r_fast``.
             Defaults to ``1.0``.
+        widen (bool, optional): progressive widening of terminal children. When a simulation
+            reaches a node whose children are all visited and terminal (whole-window edits, for
+            instance), the node draws one more batch of children of the same meta-actions and
+            appends them, so a budget above the child count adds candidates instead of
+            re-scoring the same plans. New children differ from the old ones only by the
+            sampler's noise: use ``eta > 0`` or ``fresh_noise``. Defaults to ``False``.
+        fresh_noise (bool, optional): before denoising, re-draw for each child the tokens of its
+            segment that are still at the top level ``T`` (pure noise, so the re-draw does not
+            change their distribution); children of one node then differ even at ``eta = 0``.
+            Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -206,6 +216,8 @@ class MCTDPlanner(nn.Module):
         rollout_depth: int = 0,
         rollout_temperature: float = 1.0,
         likelihood_weight: float = 1.0,
+        widen: bool = False,
+        fresh_noise: bool = False,
     ) -> None:
         super().__init__()
         if meta_actions is None:
@@ -244,13 +256,15 @@ class MCTDPlanner(nn.Module):
         self.rollout_depth = int(rollout_depth)
         self.rollout_temperature = float(rollout_temperature)
         self.likelihood_weight = float(likelihood_weight)
+        self.widen = bool(widen)
+        self.fresh_noise = bool(fresh_noise)
 
     def extra_repr(self) -> str:
         return (
             f"meta_actions={self.meta_actions!r}, num_simulations={self.num_simulations}, "
             f"max_time_s={self.max_time_s}, c_puct={self.c_puct}, backup={self.backup!r}, "
             f"select_by={self.select_by!r}, max_children={self.max_children}, max_depth={self.max_depth}, "
-            f"rollout_depth={self.rollout_depth}"
+            f"rollout_depth={self.rollout_depth}, widen={self.widen}, fresh_noise={self.fresh_noise}"
         )
 
     def forward(self, *args, **kwargs) -> PlanOutput:
@@ -442,18 +456,35 @@ class MCTDPlanner(nn.Module):
 
     def _expand(self, node: SearchNode, search: _Search) -> bool:
         """Creates all children of ``node`` in one batched denoising call; False if none applies."""
+        children = self._children(node, search)
+        if children is None:
+            return False
+        node.expand(**children)
+        return True
+
+    def _widen(self, node: SearchNode, search: _Search) -> None:
+        """Appends one more batch of children of the node's meta-actions (see ``widen``)."""
+        children = self._children(node, search)
+        if children is not None:
+            node.add_children(**children)
+
+    def _children(self, node: SearchNode, search: _Search) -> dict | None:
+        """The keyword arguments of :meth:`SearchNode.expand` for ``node``'s children, or None."""
         actions = self._candidates(node, search)
         if not actions:
-            return False
+            return None
         psi, r_fast = self._action_scores(node, actions, search)
         if self.max_children is not None and len(actions) > self.max_children:
             order = torch.argsort(-torch.nan_to_num(r_fast, nan=-math.inf), stable=True)
             keep = torch.sort(order[: self.max_children]).values
             actions = [actions[i] for i in keep.tolist()]
             psi, r_fast = psi[keep], r_fast[keep]
+        x, t = node.x, node.t
+        if self.fresh_noise:
+            x, t = self._fresh_noise(node, actions, search), t.expand(len(actions), -1)
         out = self.denoiser(
-            node.x,
-            node.t,
+            x,
+            t,
             search.context,
             actions,
             prefix_len=search.prefix_len,
@@ -465,8 +496,8 @@ class MCTDPlanner(nn.Module):
         terminal = ~(out.t[:, search.prefix_len :] > 0).any(-1).cpu()
         if self.max_depth is not None and node.depth + 1 >= self.max_depth:
             terminal = torch.ones_like(terminal)
-        node.expand(
-            actions,
+        return dict(
+            actions=actions,
             x=out.x,
             t=out.t,
             x0_hat=out.x0_hat,
@@ -476,11 +507,24 @@ class MCTDPlanner(nn.Module):
             terminal=terminal,
             breakdown=breakdown,
         )
-        return True
+
+    def _fresh_noise(self, node: SearchNode, actions: list[MetaAction], search: _Search) -> torch.Tensor:
+        """``node.x`` per child, its segment's top-level tokens re-drawn from ``N(0, I)``."""
+        horizon = node.x.shape[-2]
+        start = torch.tensor([a.start for a in actions], device=node.x.device)
+        length = torch.tensor([a.length for a in actions], device=node.x.device)
+        redraw = segment_mask(start, length, horizon, prefix_len=search.prefix_len)
+        redraw = redraw & (node.t == self.denoiser.schedule.num_timesteps)
+        noise = torch.randn(
+            (len(actions), *node.x.shape), generator=search.generator, device=node.x.device, dtype=node.x.dtype
+        )
+        return torch.where(redraw.unsqueeze(-1), noise, node.x)
 
     def _simulate(self, root: SearchNode, search: _Search) -> None:
         node, path = root, []
         while True:
+            if self.widen and bool(node.terminal.all()) and bool((node.child_visits > 0).all()):
+                self._widen(node, search)
             index = node.select(c_puct=self.c_puct)
             path.append((node, index))
             if bool(node.terminal[index]):

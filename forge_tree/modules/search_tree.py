@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from typing import Any, Mapping
 
 import torch
 
@@ -148,18 +148,43 @@ class SearchNode:
         breakdown: Mapping[str, torch.Tensor] | None = None,
     ) -> None:
         """Stores all children: their plans ``[A, ...]`` and per-child prior, fast reward, return."""
-        self.actions = list(actions)
-        self.child_x, self.child_t, self.child_x0 = x, t, x0_hat
+        self.actions = []
+        self.child_x, self.child_t, self.child_x0 = x[:0], t[:0], x0_hat[:0]
+        empty = torch.zeros(0, dtype=torch.float64)
+        self.prior, self.r_fast, self.ret = empty, empty, empty
+        self.terminal = torch.zeros(0, dtype=torch.bool)
+        self.breakdown = {k: v.detach().to("cpu", torch.float64)[:0] for k, v in (breakdown or {}).items()}
+        self.child_visits = torch.zeros(0, dtype=torch.int64)
+        self.value_sum, self.q = empty, empty
+        self.add_children(
+            actions, x=x, t=t, x0_hat=x0_hat, prior=prior, r_fast=r_fast, ret=ret, terminal=terminal,
+            breakdown=breakdown,
+        )
+
+    def add_children(self, actions: list[MetaAction], **children: Any) -> None:
+        """Appends unvisited children to an expanded node (progressive widening).
+
+        Takes the keyword arguments of :meth:`expand`. The priors of the old and new children are
+        renormalized together; a breakdown term that either batch lacks is dropped.
+        """
+        if not self.expanded:
+            raise RuntimeError("add_children needs an expanded node; call expand first.")
         as_stat = lambda v: v.detach().to("cpu", torch.float64).flatten()  # noqa: E731
-        self.prior = as_stat(prior)
-        self.r_fast = as_stat(r_fast)
-        self.ret = _finite_or_neg_inf(as_stat(ret))
-        self.terminal = terminal.detach().cpu().flatten().clone()
-        self.breakdown = {k: v.detach().to("cpu", torch.float64) for k, v in (breakdown or {}).items()}
-        n = len(self.actions)
-        self.child_visits = torch.zeros(n, dtype=torch.int64)
-        self.value_sum = torch.zeros(n, dtype=torch.float64)
-        self.q = torch.zeros(n, dtype=torch.float64)
+        self.actions = self.actions + list(actions)
+        self.child_x = torch.cat([self.child_x, children["x"]])
+        self.child_t = torch.cat([self.child_t, children["t"]])
+        self.child_x0 = torch.cat([self.child_x0, children["x0_hat"]])
+        prior = torch.cat([self.prior, as_stat(children["prior"])])
+        self.prior = prior / prior.sum() if len(self.prior) else prior  # expand keeps its prior as given
+        self.r_fast = torch.cat([self.r_fast, as_stat(children["r_fast"])])
+        self.ret = torch.cat([self.ret, _finite_or_neg_inf(as_stat(children["ret"]))])
+        self.terminal = torch.cat([self.terminal, children["terminal"].detach().cpu().flatten().to(torch.bool)])
+        new = {k: v.detach().to("cpu", torch.float64) for k, v in (children.get("breakdown") or {}).items()}
+        self.breakdown = {k: torch.cat([v, new[k]]) for k, v in self.breakdown.items() if k in new}
+        n = len(actions)
+        self.child_visits = torch.cat([self.child_visits, torch.zeros(n, dtype=torch.int64)])
+        self.value_sum = torch.cat([self.value_sum, torch.zeros(n, dtype=torch.float64)])
+        self.q = torch.cat([self.q, torch.zeros(n, dtype=torch.float64)])
 
     def select(self, *, c_puct: float) -> int:
         """Index of the child to descend into (see :func:`select_child`)."""

@@ -32,6 +32,10 @@ policy:                   # ForgeTreePolicy options shared by all variants
     strides: [4]
     guidance: [0.0, 1.0]
     temperatures: [1.0, 0.75, 0.5, 0.25]
+  planner_options:        # further MCTDPlanner options
+    widen: false          # true: once every (terminal) child is visited, draw a new batch, so a budget
+                          # above the child count adds candidates instead of re-scoring the same 8
+    fresh_noise: false    # true: children re-draw their pure-noise tokens (they differ even at eta 0)
   seed: 0
 success_hold_steps: 10
 out_dir: results/${env_id}

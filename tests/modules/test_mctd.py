@@ -302,3 +302,84 @@ def test_bad_inputs_name_the_problem(denoiser, space):
         planner.plan(x.expand(2, L, D), t.expand(2, L), torch.zeros(2, 1), reward_fn=mean_token)
     with pytest.raises(ValueError, match="reward_fn must return one return per plan"):
         planner.plan(x, t, torch.zeros(1), reward_fn=lambda x0: x0.sum())
+
+
+def _whole_window(temperatures=(1.0,)) -> list[MetaAction]:
+    return [MetaAction(0, L, 8, 0.0, tau) for tau in temperatures]
+
+
+def test_without_widening_terminal_children_are_rescored_not_resampled(denoiser):
+    x, t = _noisy_plan(0)
+    planner = MCTDPlanner(denoiser, meta_actions=_whole_window((1.0, 0.5)), num_simulations=6)
+    out = planner.plan(x, t, torch.zeros(1), reward_fn=mean_token, generator=torch.Generator().manual_seed(0), trace=True)
+    assert len(out.trace) == 2 and sum(e["visits"] for e in out.trace) == 6
+
+
+def test_widening_adds_a_batch_of_children_once_all_are_visited_and_terminal(denoiser):
+    x, t = _noisy_plan(1)
+    actions = _whole_window((1.0, 0.5))
+    for budget, children in ((2, 2), (3, 4), (6, 6), (7, 8)):
+        planner = MCTDPlanner(denoiser, meta_actions=actions, num_simulations=budget, widen=True)
+        out = planner.plan(
+            x, t, torch.zeros(1), reward_fn=mean_token, generator=torch.Generator().manual_seed(0), trace=True
+        )
+        assert len(out.trace) == children, budget
+        visits = [e["visits"] for e in out.trace]
+        assert sum(visits) == budget and max(visits) == 1  # every simulation scored a new candidate
+        assert [e["temperature"] for e in out.trace] == [1.0, 0.5] * (children // 2)
+        returns = [e["return"] for e in out.trace]
+        assert len(set(returns)) == children  # fresh sampler noise (eta = 1): all plans differ
+        scored = [r for r, v in zip(returns, visits) if v]
+        assert out.best_ret == pytest.approx(max(scored))
+        assert out.ret == pytest.approx(max(scored))  # one visit each: ties broken by value
+
+
+def test_widening_keeps_priors_normalized_and_segment_children_unwidened(denoiser, space):
+    node = SearchNode(torch.zeros(4, 2), torch.full((4,), 10))
+    batch = dict(
+        x=torch.zeros(2, 4, 2), t=torch.zeros(2, 4, dtype=torch.long), x0_hat=torch.zeros(2, 4, 2),
+        prior=torch.tensor([0.75, 0.25]), r_fast=torch.zeros(2), ret=torch.tensor([0.5, 0.25]),
+        terminal=torch.tensor([True, True]), breakdown={"a": torch.ones(2), "b": torch.ones(2)},
+    )
+    node.expand([MetaAction(0, 4, 1)] * 2, **batch)
+    node.add_children([MetaAction(0, 4, 1)] * 2, **{**batch, "breakdown": {"a": torch.zeros(2)}})
+    assert node.prior.tolist() == [0.375, 0.125, 0.375, 0.125]
+    assert node.child_visits.tolist() == [0, 0, 0, 0] and node.ret.tolist() == [0.5, 0.25, 0.5, 0.25]
+    assert list(node.breakdown) == ["a"] and node.breakdown["a"].tolist() == [1, 1, 0, 0]
+    with pytest.raises(RuntimeError, match="expanded"):
+        SearchNode(torch.zeros(4, 2), torch.full((4,), 10)).add_children([], **batch)
+    # segment edits leave noisy tokens: their children are not terminal and are never widened
+    x, t = _noisy_plan(2)
+    planner = MCTDPlanner(denoiser, meta_actions=space, num_simulations=24, widen=True)
+    plain = MCTDPlanner(denoiser, meta_actions=space, num_simulations=24)
+    kwargs = dict(boundaries=[7, 15], reward_fn=mean_token, trace=True)
+    a = planner.plan(x, t, torch.zeros(1), generator=torch.Generator().manual_seed(3), **kwargs)
+    b = plain.plan(x, t, torch.zeros(1), generator=torch.Generator().manual_seed(3), **kwargs)
+    assert a.trace == b.trace
+
+
+def test_fresh_noise_makes_deterministic_children_differ(schedule, mixture_eps):
+    eta0 = PartialDenoise(mixture_eps(schedule, [-1.0, 1.0]), schedule, num_inference_steps=16, context_dim=1, eta=0.0)
+    x, t = _noisy_plan(3)
+    actions = _whole_window((1.0, 0.5, 0.25))
+    kwargs = dict(reward_fn=mean_token, trace=True)
+    same = MCTDPlanner(eta0, meta_actions=actions, num_simulations=3).plan(
+        x, t, torch.zeros(1), generator=torch.Generator().manual_seed(0), **kwargs
+    )
+    assert len({e["return"] for e in same.trace}) == 1  # eta 0: temperature has no effect
+    fresh = MCTDPlanner(eta0, meta_actions=actions, num_simulations=3, fresh_noise=True).plan(
+        x, t, torch.zeros(1), generator=torch.Generator().manual_seed(0), **kwargs
+    )
+    assert len({e["return"] for e in fresh.trace}) == 3
+    # only top-level tokens inside the segment are re-drawn: a clean prefix and clean tokens stay
+    t_mixed = t.clone()
+    t_mixed[:4] = 0
+    t_mixed[12:] = 500
+    planner = MCTDPlanner(eta0, meta_actions=[MetaAction(4, L, 8)], fresh_noise=True)
+    search_x = planner._fresh_noise(
+        SearchNode(x, t_mixed), [MetaAction(4, 12, 8)] * 2,
+        type("S", (), {"prefix_len": 4, "generator": torch.Generator().manual_seed(0)})(),
+    )
+    assert torch.equal(search_x[:, :4], x[:4].expand(2, -1, -1))
+    assert torch.equal(search_x[:, 12:], x[12:].expand(2, -1, -1))
+    assert not torch.equal(search_x[0, 4:12], x[4:12]) and not torch.equal(search_x[0, 4:12], search_x[1, 4:12])

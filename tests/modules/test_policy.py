@@ -296,6 +296,19 @@ def test_meta_actions_from_a_config_mapping():
     assert no_graph.replanner.planner.meta_actions.guidance == (0.0,)
 
 
+def test_widening_through_planner_options_spends_the_budget_on_new_candidates():
+    whole_window = {"lengths": [L], "strides": [4], "guidance": [0.0], "start_window": 0}
+    nfe = {}
+    for widen in (False, True):
+        policy = make_policy("mctd", meta_actions=whole_window, num_simulations=3, planner_options={"widen": widen})
+        assert policy.replanner.planner.widen is widen
+        policy(observation_td((1,)))
+        nfe[widen] = policy.stats()[0]["replan_nfe"][0]
+    # one whole-window child (guidance 0, temperature 1): without widening the budget re-scores it,
+    # with widening each of the 3 simulations denoises a new one
+    assert nfe[True] - 1 == 3 * (nfe[False] - 1)
+
+
 def test_planner_fallback_warns_and_keeps_the_plan(caplog):
     # the only meta-action edits tokens 16..23; once they are clean no candidate is left
     policy = make_policy("mctd_no_scene_graph", meta_actions=[MetaAction(16, 8, 4)])
