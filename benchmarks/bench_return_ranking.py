@@ -7,10 +7,14 @@ are made (``PartialDenoise``, eta 1, from pure noise), scores them with the poli
 return ``R``, and then plays each one out in ManiSkill from the same saved simulator state: the
 plan's first ``n_exec`` tokens, then the Diffusion Policy to the end of the episode. It prints how
 often the candidates succeed: on average (a random pick), the one ``R`` ranks first (what MCTD at a
-budget that visits every child executes), the one it ranks last, and the share of states where the
-top-ranked candidate does at least as well as the average.
+budget that visits every child executes), the one it ranks last, the best one (an oracle), and the
+share of states where the top-ranked candidate does at least as well as the average. A second table
+says why: how far apart the candidates' executed TCP paths are, how often ``R`` orders two
+candidates the way their outcomes do (0.5: no signal), and with ``--repeats 2`` how much of an
+outcome the candidate decides and what picking by one simulator play-out would reach.
 
     .venv/bin/python benchmarks/bench_return_ranking.py PickCube-v1 --seeds 10 --candidates 8
+    .venv/bin/python benchmarks/bench_return_ranking.py PickCube-v1 --load rows.pt  # a saved run
 """
 from __future__ import annotations
 
@@ -121,13 +125,6 @@ def summarize(rows: list[dict]) -> dict[str, float]:
     oracle = np.array([r["success"].max() for r in rows])
     err_top = np.array([r["error"][int(np.argmax(r["ret"]))] for r in rows])
     err_mean = np.array([r["error"].mean() for r in rows])
-    stats = {}
-    if rows and rows[0]["trials"].shape[1] > 1:
-        # how much of a play-out's outcome the candidate decides: agreement of two play-outs of the
-        # same candidate against two play-outs of different candidates from the same state
-        same = np.mean([(r["trials"][:, 0] == r["trials"][:, 1]).mean() for r in rows])
-        other = np.mean([(r["trials"][:, 0] == np.roll(r["trials"][:, 1], 1)).mean() for r in rows])
-        stats = {"agree, same candidate": same, "agree, other candidate": other}
     return {
         "states": len(rows),
         "random pick": mean.mean(),
@@ -138,8 +135,45 @@ def summarize(rows: list[dict]) -> dict[str, float]:
         "top >= mean": float((top >= mean).mean()),
         "best err, top (m)": err_top.mean(),
         "best err, mean (m)": err_mean.mean(),
-        **stats,
     }
+
+
+def concordance(rows: list[dict], key: str = "ret") -> float:
+    """P(score of a candidate that did better > score of one that did worse), pairs within a state."""
+    wins = pairs = 0.0
+    for r in rows:
+        success, score = r["success"], np.asarray(r[key], float)
+        better = success[:, None] > success[None, :]
+        wins += ((score[:, None] > score[None, :]) & better).sum() + 0.5 * ((score[:, None] == score[None, :]) & better).sum()
+        pairs += better.sum()
+    return wins / pairs if pairs else float("nan")
+
+
+def diagnostics(rows: list[dict], env_id: str, n_exec: int) -> dict[str, float]:
+    """Why the return can or cannot help: candidate spread, the return's concordance, a play-out ceiling."""
+    scene_fn = scene_graph_for(env_id)
+    spread = []
+    for r in rows:
+        tcp = scene_fn(r["scene"], r["instruction"]).kinematics.tcp_position(r["plans"][:, :n_exec].double())
+        spread.append(1000 * (tcp - tcp.mean(0)).norm(dim=-1).mean().item())
+    stats = {"executed TCP spread (mm)": float(np.mean(spread)), "concordance of R": concordance(rows)}
+    trials = [r.get("trials") for r in rows]
+    if all(t is not None and t.shape[1] > 1 for t in trials):
+        # how much of a play-out's outcome the candidate decides: agreement of two play-outs of the
+        # same candidate against two of different candidates from the same state
+        stats["agree, same candidate"] = np.mean([(t[:, 0] == t[:, 1]).mean() for t in trials])
+        stats["agree, other candidate"] = np.mean([(t[:, 0] == np.roll(t[:, 1], 1)).mean() for t in trials])
+        # the ceiling of a return that knew one simulator play-out: pick by the first, judge on the second
+        stats["top by a play-out (held out)"] = np.mean([t[t[:, 0] == t[:, 0].max(), 1].mean() for t in trials])
+    return stats
+
+
+def _table(stats: dict) -> str:
+    return "\n".join([
+        "| " + " | ".join(stats) + " |",
+        "|" + "---|" * len(stats),
+        "| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in stats.values()) + " |",
+    ])
 
 
 def main() -> None:
@@ -151,22 +185,26 @@ def main() -> None:
     parser.add_argument("--n-exec", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=1, help="play-outs per candidate (>1: also report agreement)")
     parser.add_argument("--save", default=None, help="torch.save the per-state rows (plans, scene, outcomes) here")
+    parser.add_argument("--load", default=None, help="summarize rows saved by --save instead of running")
     args = parser.parse_args()
     checkpoint = args.checkpoint or f"checkpoints/{args.env_id}/dp_full_sequence.pt"
-    if not Path(checkpoint).is_file():
+    torch.set_num_threads(1)
+    if args.load:
+        rows = torch.load(args.load, weights_only=False)
+    elif not Path(checkpoint).is_file():
         print(f"skipped: no checkpoint {checkpoint}")
         return
-    torch.set_num_threads(1)
-    rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, candidates=args.candidates, n_exec=args.n_exec,
-                       repeats=args.repeats)
+    else:
+        rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, candidates=args.candidates,
+                           n_exec=args.n_exec, repeats=args.repeats)
     if args.save:
         torch.save(rows, args.save)
-    stats = summarize(rows)
-    print(f"{args.env_id}: {args.candidates} whole-window candidates per replan state, tuning seeds "
-          f"{TUNING_SEED}..{TUNING_SEED + args.seeds - 1}, success of the play-out (candidate, then Diffusion Policy)")
-    print("| " + " | ".join(stats) + " |")
-    print("|" + "---|" * len(stats))
-    print("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in stats.values()) + " |")
+    seeds = sorted({r["seed"] for r in rows})
+    print(f"{args.env_id}: {len(rows[0]['success'])} whole-window candidates per replan state, tuning seeds "
+          f"{seeds[0]}..{seeds[-1]}, success of the play-out (candidate, then Diffusion Policy)")
+    print(_table(summarize(rows)))
+    print()
+    print(_table(diagnostics(rows, args.env_id, args.n_exec)))
 
 
 if __name__ == "__main__":
