@@ -28,7 +28,8 @@ def wilson_interval(successes: int, n: int, *, z: float = 1.959963984540054) -> 
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # rounding can put a bound a hair past p at 0 or n successes (0/100 gave a low of 1e-17)
+    return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))
 
 
 def _nanmean(values: Sequence[float]) -> float:

@@ -88,7 +88,10 @@ def plot_success(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> 
         if search:
             b = [r["budget"] for r in search]
             s = [r["success"] for r in search]
-            err = [[r["success"] - r["success_ci_low"] for r in search], [r["success_ci_high"] - r["success"] for r in search]]
+            err = [
+                [max(0.0, r["success"] - r["success_ci_low"]) for r in search],
+                [max(0.0, r["success_ci_high"] - r["success"]) for r in search],
+            ]
             ax_b.errorbar(b, s, yerr=err, marker="o", color=color, capsize=3, label=f"{task} DF+MCTD")
             ax_t.plot([r["plan_time_mean_s"] for r in search], s, marker="o", color=color, label=f"{task} DF+MCTD")
         for r in rows:

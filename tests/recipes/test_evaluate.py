@@ -75,6 +75,9 @@ def test_checkpoint_for_another_task_or_space_is_refused():
 
 def test_wilson_interval_against_hand_values():
     assert wilson_interval(0, 10)[0] == 0.0
+    # the bounds never cross the estimate: 0/100 computed a low of 3.5e-18 before, which crashed the plot
+    assert wilson_interval(0, 100)[0] == 0.0 and wilson_interval(100, 100)[1] == 1.0
+    assert all(lo <= k / n <= hi for n in (7, 100, 333) for k in range(n + 1) for lo, hi in [wilson_interval(k, n)])
     lo, hi = wilson_interval(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
     rec = dict(success_any=True, success_end=False, steps=4, plan_times=[0.5, 1.5], nfe=8, actions=4,
@@ -103,3 +106,13 @@ def test_checkpoint_with_an_unknown_action_frame_is_refused(tmp_path):
     torch.save(ckpt, tmp_path / "bad.pt")
     with pytest.raises(CheckpointError, match="action_frame 'polar'"):
         load_head(tmp_path / "bad.pt", env_id="StackCube-v1", observation_dim=48)
+
+
+def test_plot_accepts_bounds_a_hair_past_the_estimate(tmp_path):
+    # summaries written before the Wilson fix carry a low bound of 3.5e-18 at 0 successes
+    from forge_tree.evaluation.report import plot_success
+
+    row = dict(task="PickCube-v1", variant="mctd", budget=16, success=0.0, success_ci_low=3.5e-18,
+               success_ci_high=0.037, plan_time_mean_s=0.3)
+    plot_success([row, {**row, "variant": "diffusion_policy", "budget": None}], tmp_path / "s.png")
+    assert (tmp_path / "s.png").stat().st_size > 0
