@@ -35,7 +35,8 @@ def main() -> None:
     args = parser.parse_args()
     curves = _read(Path(args.run))
     steps = curves["loss"][:, 0]
-    marks = [int(s) for s in (args.window, 500, 1000, 2000, 3000, 5000, 7500, 10000) if s <= steps.max()]
+    fixed = (args.window, 500, 1000, 2000, 3000, 5000, 7500, 10000, 15000, 20000, 50000, 100000, 200000)
+    marks = sorted({int(s) for s in fixed if s <= steps.max()} | {int(steps.max())})
     print(f"| step (mean over the last {args.window}) | " + " | ".join(TERMS) + " |")
     print("|---|" + "---|" * len(TERMS))
     for m in marks:
