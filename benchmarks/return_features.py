@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_return_ranking import concordance  # noqa: E402
 
 from forge_tree.envs.scenes import scene_graph_for  # noqa: E402
+from forge_tree.modules.attach import gripper_switches  # noqa: E402
 
 
 def features(row: dict, graph, n_exec: int) -> dict[str, np.ndarray]:
@@ -35,8 +36,7 @@ def features(row: dict, graph, n_exec: int) -> dict[str, np.ndarray]:
     plan = graph.rollout(joints)
     tcp, closed = plan.tcp_position.detach(), plan.closed
     target = graph.objects["position"][0]  # the task's first object: the one to move
-    before = torch.cat([torch.zeros_like(closed[:, :1]), closed[:, :-1]], dim=1)
-    closing = closed & ~before
+    closing = gripper_switches(joints[..., -1]) & closed  # open before the first token, as in the old rows
     horizon = closed.shape[1]
     first = torch.where(closing.any(1), closing.float().argmax(1), torch.full((len(tcp),), horizon))
     at_close = tcp[torch.arange(len(tcp)), first.clamp(max=horizon - 1)] - target
