@@ -99,6 +99,7 @@ class _EnvState:
     episode: _Episode
     step_count: int | None = None
     reference: torch.Tensor | None = None  # raw offset of relative tokens, set at each replan
+    n_commit: int = 0  # tokens of the current window to execute before the next replan
 
 
 def _module_device(module: Any, fallback: torch.device) -> torch.device:
@@ -192,6 +193,12 @@ class ForgeTreePolicy(KeyedModule):
         kinematics (PandaKinematics, optional): joint limits for clipping. Defaults to a new one.
         horizon (int, optional): window length ``L``. Defaults to the head's ``horizon``.
         n_exec (int, optional): tokens executed between replans. Defaults to ``8``.
+        commit_to_release (int, optional): when the gripper is closed at a replan and the plan opens
+            it at token ``k >= n_exec``, execute this window through token ``k + commit_to_release``
+            (capped at the horizon and at its clean prefix) before replanning. Without it a head that
+            always places its release more than ``n_exec`` tokens ahead never releases: every replan
+            pushes the release back (measured on StackCube, docs/results.md). ``None``: always
+            ``n_exec``. Defaults to ``None``.
         warm_start_level (int, optional): level of warm-started tokens. Defaults to ``600``.
         num_inference_steps (int, optional): base denoising grid size. Defaults to ``32``.
         stride (int, optional): grid jump of ``"diffusion_policy"``, ``"df"`` and of the greedy
@@ -275,6 +282,7 @@ class ForgeTreePolicy(KeyedModule):
         kinematics: PandaKinematics | None = None,
         horizon: int | None = None,
         n_exec: int = 8,
+        commit_to_release: int | None = None,
         warm_start_level: int = 600,
         num_inference_steps: int = 32,
         stride: int = 2,
@@ -337,6 +345,9 @@ class ForgeTreePolicy(KeyedModule):
         self.use_instruction = use_instruction
         self.action_dim = action_normalizer.dim
         self.n_exec = int(n_exec)
+        if commit_to_release is not None and commit_to_release < 0:
+            raise ValueError(f"commit_to_release must be >= 0 tokens (or None), got {commit_to_release}.")
+        self.commit_to_release = None if commit_to_release is None else int(commit_to_release)
         self.warm_start_level = int(warm_start_level)
         self.gripper_threshold = float(gripper_threshold)
         if isinstance(objective_weights, Mapping):
@@ -601,7 +612,22 @@ class ForgeTreePolicy(KeyedModule):
         if reference is not None and state.reference is not None:
             offset = (state.reference - reference) / self.action_normalizer.std.to(reference)
             window = offset_window(window, offset, self.schedule)
-        return shift_window(window, self.n_exec, self.schedule, level=self.warm_start_level, generator=generator)
+        return shift_window(window, state.n_commit, self.schedule, level=self.warm_start_level, generator=generator)
+
+    def _commit_length(self, window: PlanWindow, reference: torch.Tensor | None) -> int:
+        """How many tokens of a new plan to execute: ``n_exec``, or through a planned release."""
+        if self.commit_to_release is None:
+            return self.n_exec
+        closed = self.denormalize(window.x, reference)[:, -1] < self.gripper_threshold
+        if not bool(closed[0]):
+            return self.n_exec
+        opens = (~closed).nonzero().flatten()
+        if not opens.numel() or int(opens[0]) < self.n_exec:
+            return self.n_exec
+        noisy = (window.t > 0).nonzero().flatten()
+        clean_prefix = int(noisy[0]) if noisy.numel() else self.horizon
+        end = min(int(opens[0]) + self.commit_to_release + 1, self.horizon, clean_prefix)
+        return max(self.n_exec, end)
 
     def _replan(
         self, due: list[int], observation: torch.Tensor, tensordict: TensorDictBase, nfe: torch.Tensor
@@ -640,6 +666,7 @@ class ForgeTreePolicy(KeyedModule):
             state.window = result.window
             state.window.pointer = 0
             state.reference = reference
+            state.n_commit = self._commit_length(state.window, reference)
             state.episode.record(result, time.perf_counter() - start, trace=self.trace)
             nfe[i] = result.nfe
 
@@ -659,7 +686,7 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError(f"the input entry {keys.observation!r} contains NaN or inf.")
         self._sync_envs(n)
         self._detect_resets(tensordict, n)
-        due = [i for i, s in enumerate(self._envs) if s.window is None or s.window.pointer >= self.n_exec]
+        due = [i for i, s in enumerate(self._envs) if s.window is None or s.window.pointer >= s.n_commit]
         nfe = torch.zeros(n, dtype=torch.int64)
         if due:
             self._replan(due, observation, tensordict, nfe)

@@ -468,3 +468,65 @@ def test_typicality_weight_reaches_the_return_and_its_breakdown():
         assert score < 0
     with pytest.raises(ValueError, match="not ObjectiveWeights fields"):
         make_policy("mctd", objective_weights={"typicallity": 1.0})
+
+
+class FixedPlanHead(nn.Module):
+    """An eps-model whose clean estimate is always ``plan``: DDIM at eta 0 ends exactly on it."""
+
+    def __init__(self, plan: torch.Tensor, schedule: CosineSchedule) -> None:
+        super().__init__()
+        self.plan, self.schedule, self.context_dim = plan, schedule, D_OBS
+
+    def forward(self, x_t, t, context):
+        abar = self.schedule.abar(t, x_t)
+        return (x_t - abar.sqrt() * self.plan) / (1 - abar).clamp_min(1e-8).sqrt()
+
+
+def _release_plan(*, closed_until: int, closed_from: int = 0) -> torch.Tensor:
+    plan = torch.zeros(L, 8)
+    plan[:, -1] = 1.0
+    plan[closed_from:closed_until, -1] = -1.0  # normalizer(): gripper mean 0, std 1
+    return plan
+
+
+def _calls_until_replan(policy: ForgeTreePolicy, limit: int = 3 * L) -> int:
+    td = TensorDict(observation=torch.zeros(1, D_OBS), batch_size=[1])
+    assert policy(td.clone())["planner_nfe"].item() > 0
+    for call in range(1, limit):
+        if policy(td.clone())["planner_nfe"].item() > 0:
+            return call
+    raise AssertionError("the policy never replanned")
+
+
+@pytest.mark.parametrize(
+    ("commit", "closed_from", "closed_until", "expected"),
+    [
+        (None, 0, 20, N_EXEC),  # off: always n_exec
+        (2, 0, 20, 23),  # holding, release at token 20: execute tokens 0..22
+        (0, 0, 20, 21),  # through the first open token
+        (2, 0, 2, N_EXEC),  # release inside the first n_exec tokens anyway
+        (2, 5, 20, N_EXEC),  # open at the replan: a grasp ahead, not a release
+        (2, 0, L, N_EXEC),  # no release planned
+        (40, 0, 20, L),  # capped at the horizon
+    ],
+)
+def test_commit_to_release_executes_through_a_planned_release(commit, closed_from, closed_until, expected):
+    schedule = CosineSchedule()
+    head = FixedPlanHead(_release_plan(closed_until=closed_until, closed_from=closed_from), schedule)
+    policy = make_policy("diffusion_policy", head=head, schedule=schedule, horizon=L, commit_to_release=commit)
+    assert _calls_until_replan(policy) == expected
+
+
+def test_commit_to_release_stops_at_the_first_noisy_token():
+    schedule = CosineSchedule()
+    head = FixedPlanHead(_release_plan(closed_until=20), schedule)
+    policy = make_policy("diffusion_policy", head=head, schedule=schedule, horizon=L, commit_to_release=2)
+    t = torch.zeros(L, dtype=torch.long)
+    t[12:] = 500
+    window = PlanWindow(_release_plan(closed_until=20), t)
+    assert policy._commit_length(window, None) == 12
+
+
+def test_negative_commit_to_release_is_refused():
+    with pytest.raises(ValueError, match="commit_to_release"):
+        make_policy("diffusion_policy", commit_to_release=-1)
