@@ -116,3 +116,42 @@ def test_plot_accepts_bounds_a_hair_past_the_estimate(tmp_path):
                success_ci_high=0.037, plan_time_mean_s=0.3)
     plot_success([row, {**row, "variant": "diffusion_policy", "budget": None}], tmp_path / "s.png")
     assert (tmp_path / "s.png").stat().st_size > 0
+
+
+def _write_fake_run(directory: Path, seeds: list[int], successes: list[bool]) -> None:
+    from forge_tree.evaluation.report import write_run
+
+    episodes = [
+        {"seed": s, "success_any": ok, "success_end": ok, "steps": 10, "actions": 10, "nfe": 20,
+         "plan_times": [0.1, 0.3], "collisions": 0, "terminal_error": 0.01 if ok else 0.1, "relation_sat": 1.0}
+        for s, ok in zip(seeds, successes)
+    ]
+    summary = {"task": "StackCube-v1", "variant": "mctd", "budget": 16, "checkpoint": "h.pt",
+               **summarize_episodes(episodes)}
+    write_run(directory, "mctd_b16", summary, episodes)
+
+
+def _merge(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / "merge_results.py"), *args],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+
+def test_merge_results_pools_episodes_of_split_runs(tmp_path):
+    _write_fake_run(tmp_path / "a", [100000, 100001], [True, False])
+    _write_fake_run(tmp_path / "b", [100002, 100003, 100004], [True, True, False])
+    result = _merge(str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "m"))
+    assert result.returncode == 0, result.stderr[-3000:]
+    [row] = json.loads((tmp_path / "m" / "summary.json").read_text())
+    assert row["episodes"] == 5 and row["success"] == pytest.approx(3 / 5)
+    low, high = wilson_interval(3, 5)
+    assert (row["success_ci_low"], row["success_ci_high"]) == pytest.approx((low, high))
+    pooled = json.loads((tmp_path / "m" / "mctd_b16.json").read_text())["episodes"]
+    assert [e["seed"] for e in pooled] == [100000, 100001, 100002, 100003, 100004]
+
+
+def test_merge_results_refuses_repeated_seeds(tmp_path):
+    _write_fake_run(tmp_path / "a", [100000, 100001], [True, False])
+    _write_fake_run(tmp_path / "b", [100001], [True])
+    result = _merge(str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "m"))
+    assert result.returncode != 0 and "repeats seeds [100001]" in result.stderr
+    assert not (tmp_path / "m").exists()

@@ -1,0 +1,79 @@
+"""Merge evaluation runs split over processes (seed ranges) into one table and plot.
+
+``recipes/evaluate.py`` writes one ``<run>.json`` per (variant, budget) into its ``out_dir``. Runs of
+the same variant and budget split over several processes (e.g. ``seed=100000 episodes=50`` and
+``seed=100050 episodes=50``, one per core) are merged here by pooling their episodes; the metrics are
+recomputed from the pooled episodes, never averaged from the summaries. Seeds must not repeat.
+
+    .venv/bin/python recipes/merge_results.py results/StackCube-v1/session5/{a,b} --out results/StackCube-v1/session5
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from forge_tree.evaluation.metrics import summarize_episodes
+from forge_tree.evaluation.report import markdown_table, plot_success, write_run
+
+_RUN_KEYS = ("task", "variant", "budget", "checkpoint")
+
+
+def _runs(directory: Path) -> list[tuple[str, dict]]:
+    if not directory.is_dir():
+        raise SystemExit(f"not a directory of evaluation runs: {directory}")
+    found = []
+    for path in sorted(directory.glob("*.json")):
+        if path.name == "summary.json":
+            continue
+        data = json.loads(path.read_text())
+        if not isinstance(data, dict) or "summary" not in data or "episodes" not in data:
+            raise SystemExit(f"{path} is not a run file of recipes/evaluate.py (no 'summary' / 'episodes')")
+        found.append((path.stem, data))
+    if not found:
+        raise SystemExit(f"no run files (<variant>.json) in {directory}")
+    return found
+
+
+def merge(directories: list[Path]) -> dict[str, tuple[dict, list[dict]]]:
+    """``{run name: (identity of the run, pooled episodes)}`` over ``directories``."""
+    merged: dict[str, tuple[dict, list[dict]]] = {}
+    for directory in directories:
+        for name, data in _runs(directory):
+            identity = {k: data["summary"].get(k) for k in _RUN_KEYS}
+            if name in merged:
+                if merged[name][0] != identity:
+                    raise SystemExit(f"{directory / name}.json is {identity}, another directory has {merged[name][0]}")
+                seen = {e["seed"] for e in merged[name][1]}
+                repeated = sorted(seen.intersection(e["seed"] for e in data["episodes"]))
+                if repeated:
+                    raise SystemExit(f"{directory / name}.json repeats seeds {repeated[:5]} of another directory")
+                merged[name][1].extend(data["episodes"])
+            else:
+                merged[name] = (identity, list(data["episodes"]))
+    return merged
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dirs", nargs="+", type=Path, help="out_dirs of recipes/evaluate.py runs")
+    parser.add_argument("--out", type=Path, required=True, help="where the merged runs, summary.md and plot go")
+    args = parser.parse_args()
+    rows = []
+    for name, (identity, episodes) in merge(args.dirs).items():
+        episodes.sort(key=lambda e: e["seed"])
+        summary = {**identity, **summarize_episodes(episodes)}
+        write_run(args.out, name, summary, episodes)
+        rows.append(summary)
+    rows.sort(key=lambda r: (r["task"], r["budget"] is not None, r["budget"] or 0, r["variant"]))
+    table = markdown_table(rows)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.md").write_text(table + "\n")
+    (args.out / "summary.json").write_text(json.dumps(rows, indent=1))
+    plot_success(rows, args.out / "success.png")
+    print(table)
+    print(f"\nmerged {len(args.dirs)} directories into {args.out}/summary.md, summary.json, success.png")
+
+
+if __name__ == "__main__":
+    main()
