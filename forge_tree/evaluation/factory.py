@@ -56,6 +56,15 @@ def load_head(path: str | os.PathLike, *, env_id: str, observation_dim: int) -> 
     return head, ckpt
 
 
+def _without_guidance(options: dict[str, Any]) -> dict[str, Any]:
+    # The ablation's definition: no potential to guide with. Zeroing the weights (rather than
+    # dropping them) keeps as many children per expansion as the full variant has.
+    grid = options.get("meta_actions")
+    if isinstance(grid, Mapping) and any(float(w) != 0 for w in grid.get("guidance", ())):
+        options["meta_actions"] = {**grid, "guidance": [0.0] * len(grid["guidance"])}
+    return options
+
+
 def make_policy(
     variant: str,
     checkpoint: str | os.PathLike,
@@ -66,13 +75,18 @@ def make_policy(
     kinematics: PandaKinematics | None = None,
     options: Mapping[str, Any] | None = None,
 ) -> ForgeTreePolicy:
-    """A :class:`ForgeTreePolicy` for an evaluation ``variant`` (see :data:`EVALUATION_VARIANTS`)."""
+    """A :class:`ForgeTreePolicy` for an evaluation ``variant`` (see :data:`EVALUATION_VARIANTS`).
+
+    For ``"mctd_no_scene_graph"`` the guidance weights of a ``meta_actions`` grid are set to 0 (as
+    many children as ``"mctd"`` gets from the same options, none guided).
+    """
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
     get_task_spec(env_id)
     policy_variant, _ = EVALUATION_VARIANTS[variant]
     head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim)
     norm = ckpt["normalization"]
+    options = _without_guidance(dict(options or {})) if policy_variant == "mctd_no_scene_graph" else options
     return ForgeTreePolicy(
         head,
         StateEncoder(observation_dim),

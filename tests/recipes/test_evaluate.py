@@ -155,3 +155,15 @@ def test_merge_results_refuses_repeated_seeds(tmp_path):
     result = _merge(str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "m"))
     assert result.returncode != 0 and "repeats seeds [100001]" in result.stderr
     assert not (tmp_path / "m").exists()
+
+
+def test_no_scene_graph_ablation_keeps_the_grid_without_guidance():
+    grid = {"lengths": [64], "start_window": 0, "strides": [4], "guidance": [0.0, 1.0], "temperatures": [1.0, 0.5]}
+    options = {"meta_actions": grid, "n_exec": 32}
+    full = make_policy("mctd", CKPT / "df_stage.pt", env_id="StackCube-v1", observation_dim=48,
+                       scene_graph_fn=lambda scene, text: None, options=options)
+    ablation = make_policy("mctd_no_scene_graph", CKPT / "df_stage.pt", env_id="StackCube-v1",
+                           observation_dim=48, options=options)
+    assert full.replanner.planner.meta_actions.guidance == (0.0, 1.0)
+    assert ablation.replanner.planner.meta_actions.guidance == (0.0, 0.0)
+    assert grid["guidance"] == [0.0, 1.0]  # the caller's options are not modified
