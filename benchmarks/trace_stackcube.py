@@ -1,10 +1,17 @@
-"""Where a StackCube-v1 Diffusion Policy episode ends up: cubeA relative to cubeB every 10 steps.
+"""Where a StackCube-v1 Diffusion Policy episode ends up: cubeA relative to cubeB along the episode.
 
-A diagnostic of the hover failure (docs/results.md, session 4). Each seed runs with a freshly seeded
-policy, so an episode does not replay the one ``recipes/evaluate.py`` ran on that seed: the runner
-keeps one policy generator across its episodes.
+A diagnostic of the hover failure (docs/results.md, sessions 4 and 5). Each seed runs with a freshly
+seeded policy, so an episode does not replay the one ``recipes/evaluate.py`` ran on that seed: the
+runner keeps one policy generator across its episodes.
+
+- default: every ``--every`` steps, cubeA - cubeB, the gripper command and ManiSkill's flags;
+- ``--plans``: at every replan, where the new plan opens the gripper (its first open token while
+  the gripper is closed) and where it leaves the TCP relative to cubeB, token 0 and the last token
+  (forward kinematics of the joint targets), and how many tokens run before the next replan.
+- ``--commit-to-release N``: the policy option of that name (``None`` by default here, as before it existed).
 
     .venv/bin/python benchmarks/trace_stackcube.py 100000 100001 --checkpoint checkpoints/StackCube-v1/dp_full_sequence.pt
+    .venv/bin/python benchmarks/trace_stackcube.py 50000 50001 --plans
 """
 from __future__ import annotations
 
@@ -14,8 +21,13 @@ import torch
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.evaluation.factory import make_policy
+from forge_tree.modules.kinematics import PandaKinematics
 
 ENV_ID = "StackCube-v1"
+
+
+def _fmt(vector: torch.Tensor) -> str:
+    return " ".join(f"{float(v):+.3f}" for v in vector)
 
 
 def trace(env: ManiSkillEnv, policy, seed: int, steps: int, every: int) -> None:
@@ -28,10 +40,31 @@ def trace(env: ManiSkillEnv, policy, seed: int, steps: int, every: int) -> None:
             action = policy(td.clone())["action"]
         td = env.step(td.clone().set("action", action.reshape(1, -1))).get("next")
         if (step + 1) % every == 0:
-            offset = (task.cubeA.pose.p[0] - task.cubeB.pose.p[0]).numpy()
+            offset = task.cubeA.pose.p[0] - task.cubeB.pose.p[0]
             flags = task.evaluate()
-            print(f"| {seed} | {step + 1} | {' '.join(f'{v:+.3f}' for v in offset)} | {float(action[0, -1]):+.2f} | "
+            print(f"| {seed} | {step + 1} | {_fmt(offset)} | {float(action[0, -1]):+.2f} | "
                   f"{bool(flags['is_cubeA_grasped'][0])} | {bool(flags['is_cubeA_on_cubeB'][0])} | {bool(flags['success'][0])} |")
+
+
+def trace_plans(env: ManiSkillEnv, policy, seed: int, steps: int, kinematics: PandaKinematics) -> None:
+    env.set_seed(seed)
+    td = env.reset()
+    policy.reset()
+    task = env.unwrapped
+    for step in range(steps):
+        with torch.no_grad():
+            action = policy(td.clone())["action"]
+        window = policy.plan_window()
+        if window.pointer == 1:  # planned in this call
+            joints = policy.denormalize(window.x, policy._envs[0].reference)
+            closed = joints[:, -1] < policy.gripper_threshold
+            opens = (~closed).nonzero().flatten()
+            release = str(int(opens[0])) if bool(closed[0]) and opens.numel() else "-"
+            tcp = kinematics.tcp_position(joints[:, :7].unsqueeze(0))[0] - task.cubeB.pose.p[0]
+            offset = task.cubeA.pose.p[0] - task.cubeB.pose.p[0]
+            print(f"| {seed} | {step} | {_fmt(offset)} | {release} | {_fmt(tcp[0])} | {_fmt(tcp[-1])} | "
+                  f"{policy._envs[0].n_commit} |")
+        td = env.step(td.clone().set("action", action.reshape(1, -1))).get("next")
 
 
 def main() -> None:
@@ -40,17 +73,27 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=f"checkpoints/{ENV_ID}/dp_full_sequence.pt")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--every", type=int, default=40)
+    parser.add_argument("--plans", action="store_true", help="one row per replan: where the plan releases")
+    parser.add_argument("--commit-to-release", type=int, default=None)
     args = parser.parse_args()
     torch.set_num_threads(1)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False)
     obs_dim = env.observation_spec["observation"].shape[-1]
-    options = dict(n_exec=32, num_inference_steps=32, stride=4, seed=0)
+    options = dict(n_exec=32, num_inference_steps=32, stride=4, seed=0, commit_to_release=args.commit_to_release)
     policy = make_policy("diffusion_policy", args.checkpoint, env_id=ENV_ID, observation_dim=obs_dim, options=options)
-    print("| seed | step | cubeA - cubeB (m) | gripper command | grasped | on cubeB | success |")
-    print("|---|---|---|---|---|---|---|")
+    if args.plans:
+        print("| seed | replan step | cubeA - cubeB (m) | first release token | plan TCP - cubeB, token 0 | last token | tokens run |")
+        print("|---|---|---|---|---|---|---|")
+    else:
+        print("| seed | step | cubeA - cubeB (m) | gripper command | grasped | on cubeB | success |")
+        print("|---|---|---|---|---|---|---|")
+    kinematics = PandaKinematics()
     for seed in args.seeds:
         policy.manual_seed(0)
-        trace(env, policy, seed, args.steps, args.every)
+        if args.plans:
+            trace_plans(env, policy, seed, args.steps, kinematics)
+        else:
+            trace(env, policy, seed, args.steps, args.every)
     env.close()
 
 
