@@ -204,6 +204,8 @@ class ForgeTreePolicy(KeyedModule):
         stride (int, optional): grid jump of ``"diffusion_policy"``, ``"df"`` and of the greedy
             completion after a search. Defaults to ``2``.
         eta (float, optional): DDIM stochasticity of ``"df"`` and MCTD. Defaults to ``1.0``.
+        diffusion_policy_eta (float, optional): DDIM stochasticity of ``"diffusion_policy"``.
+            Defaults to ``0.0`` (deterministic DDIM).
         guidance (float, optional): guidance weight of ``"df"``. Defaults to ``0.0``.
         temperature (float, optional): noise temperature of ``"df"``. Defaults to ``1.0``.
         segment_lengths (tuple of int, optional): ``(min, max)`` ``"df"`` segment. Defaults to ``(8, 16)``.
@@ -287,6 +289,7 @@ class ForgeTreePolicy(KeyedModule):
         num_inference_steps: int = 32,
         stride: int = 2,
         eta: float = 1.0,
+        diffusion_policy_eta: float = 0.0,
         guidance: float = 0.0,
         temperature: float = 1.0,
         segment_lengths: tuple[int, int] = (8, 16),
@@ -370,8 +373,9 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError(f"action tokens have {self.action_dim} entries, expected 7 joints + gripper.")
 
         self.replanner = self._make_replanner(
-            num_inference_steps=num_inference_steps, stride=stride, eta=eta, guidance=guidance,
-            temperature=temperature, segment_lengths=segment_lengths, num_simulations=num_simulations,
+            num_inference_steps=num_inference_steps, stride=stride, eta=eta,
+            diffusion_policy_eta=diffusion_policy_eta, guidance=guidance, temperature=temperature,
+            segment_lengths=segment_lengths, num_simulations=num_simulations,
             meta_actions=meta_actions, max_children=max_children, c_puct=c_puct, max_time_s=max_time_s,
             max_decisions=max_decisions, planner_options=dict(planner_options or {}),
         )
@@ -386,6 +390,7 @@ class ForgeTreePolicy(KeyedModule):
         num_inference_steps: int,
         stride: int,
         eta: float,
+        diffusion_policy_eta: float,
         guidance: float,
         temperature: float,
         segment_lengths: tuple[int, int],
@@ -404,7 +409,7 @@ class ForgeTreePolicy(KeyedModule):
             )
 
         if self.variant == "diffusion_policy":
-            return FullSequenceReplanner(denoiser(0.0), stride=stride)
+            return FullSequenceReplanner(denoiser(diffusion_policy_eta), stride=stride)
         sampler = denoiser(eta)
         if self.variant == "df":
             return StageReplanner(

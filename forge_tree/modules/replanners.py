@@ -73,12 +73,14 @@ def predict_clean(denoiser: PartialDenoise, window: PlanWindow, context: torch.T
 
 
 class FullSequenceReplanner(nn.Module):
-    """Diffusion Policy: every replan samples a fresh window with plain DDIM from ``T`` to 0.
+    """Diffusion Policy: every replan samples a fresh window with DDIM from ``T`` to 0.
 
-    Spends ``ceil(num_inference_steps / stride)`` network evaluations per replan.
+    Spends ``ceil(num_inference_steps / stride)`` network evaluations per replan. With the
+    denoiser's ``eta == 0`` (the usual baseline) the sample is a deterministic function of the
+    initial noise; ``eta > 0`` draws fresh noise at every step, as DF and MCTD's sampler does.
 
     Args:
-        denoiser (PartialDenoise): must have ``eta == 0`` (deterministic DDIM).
+        denoiser (PartialDenoise): the sampler (any ``eta``).
 
     Keyword Args:
         stride (int, optional): jump on the denoising grid. Defaults to ``1``.
@@ -98,8 +100,6 @@ class FullSequenceReplanner(nn.Module):
     uses_scene = False
 
     def __init__(self, denoiser: PartialDenoise, *, stride: int = 1) -> None:
-        if denoiser.eta != 0:
-            raise ValueError(f"the Diffusion Policy baseline samples with plain DDIM (eta=0), got eta={denoiser.eta}.")
         super().__init__()
         self.denoiser = denoiser
         self.stride = int(stride)

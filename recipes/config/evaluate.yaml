@@ -27,6 +27,7 @@ policy:                   # ForgeTreePolicy options shared by all variants
   num_inference_steps: 32
   stride: 4
   eta: 1.0
+  diffusion_policy_eta: 0.0  # the baseline's DDIM stochasticity (1.0: as stochastic as DF / MCTD's sampler)
   max_children: 8
   meta_actions:           # MCTD grid (MetaActionSpace options; null: the library's segment grid)
     lengths: [64]         # whole-window edits from the frontier: the full-sequence head never saw a

@@ -530,3 +530,16 @@ def test_commit_to_release_stops_at_the_first_noisy_token():
 def test_negative_commit_to_release_is_refused():
     with pytest.raises(ValueError, match="commit_to_release"):
         make_policy("diffusion_policy", commit_to_release=-1)
+
+
+def test_diffusion_policy_eta_makes_the_baseline_stochastic():
+    def policy_with(eta: float) -> ForgeTreePolicy:
+        return make_policy("diffusion_policy", diffusion_policy_eta=eta, seed=0)
+
+    assert policy_with(0.0).replanner.denoiser.eta == 0.0  # the default baseline: deterministic DDIM
+    assert make_policy("diffusion_policy").replanner.denoiser.eta == 0.0
+    assert policy_with(1.0).replanner.denoiser.eta == 1.0
+    td = observation_td((2,))
+    deterministic, stochastic = policy_with(0.0)(td.clone())["action"], policy_with(1.0)(td.clone())["action"]
+    assert not torch.equal(deterministic, stochastic)  # same x_T, fresh noise at every DDIM step
+    assert torch.equal(stochastic, policy_with(1.0)(td.clone())["action"])  # and seeded
