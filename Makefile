@@ -9,7 +9,7 @@ setup:
 # FORGE-Tree (DF+MCTD) against the Diffusion Policy baseline on StackCube, shipped checkpoints.
 # One torch thread: the head is small, and more threads than free cores made planning ~10x slower.
 demo: setup
-	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py env_id=StackCube-v1 episodes=2 max_steps=120 variants=[diffusion_policy,mctd] budgets=[1,16] heads.mctd=full_sequence out_dir=results/demo
+	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py env_id=StackCube-v1 episodes=6 variants=[diffusion_policy,mctd] budgets=[1,16] heads.mctd=full_sequence out_dir=results/demo
 
 test: setup
 	$(PY) -m pytest -q
