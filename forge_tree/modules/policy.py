@@ -619,20 +619,20 @@ class ForgeTreePolicy(KeyedModule):
             window = offset_window(window, offset, self.schedule)
         return shift_window(window, state.n_commit, self.schedule, level=self.warm_start_level, generator=generator)
 
-    def _commit_length(self, window: PlanWindow, reference: torch.Tensor | None) -> int:
+    def _commit_length(self, window: PlanWindow) -> int:
         """How many tokens of a new plan to execute: ``n_exec``, or through a planned release."""
         if self.commit_to_release is None:
             return self.n_exec
-        closed = self.denormalize(window.x, reference)[:, -1] < self.gripper_threshold
-        if not bool(closed[0]):
-            return self.n_exec
-        opens = (~closed).nonzero().flatten()
-        if not opens.numel() or int(opens[0]) < self.n_exec:
+        gripper = self.action_normalizer.denormalize(window.x)[:, self.action_dim - 1]  # never relative
+        switches = predicted_boundaries(gripper, threshold=self.gripper_threshold)
+        if not bool(gripper[0] < self.gripper_threshold) or not switches:
+            return self.n_exec  # open at the replan (a grasp ahead, not a release), or no switch
+        release = switches[0] + 1  # closed at token 0: the first switch opens the gripper
+        if release < self.n_exec:
             return self.n_exec
         noisy = (window.t > 0).nonzero().flatten()
         clean_prefix = int(noisy[0]) if noisy.numel() else self.horizon
-        end = min(int(opens[0]) + self.commit_to_release + 1, self.horizon, clean_prefix)
-        return max(self.n_exec, end)
+        return max(self.n_exec, min(release + self.commit_to_release + 1, self.horizon, clean_prefix))
 
     def _replan(
         self, due: list[int], observation: torch.Tensor, tensordict: TensorDictBase, nfe: torch.Tensor
@@ -671,7 +671,7 @@ class ForgeTreePolicy(KeyedModule):
             state.window = result.window
             state.window.pointer = 0
             state.reference = reference
-            state.n_commit = self._commit_length(state.window, reference)
+            state.n_commit = self._commit_length(state.window)
             state.episode.record(result, time.perf_counter() - start, trace=self.trace)
             nfe[i] = result.nfe
 

@@ -524,7 +524,7 @@ def test_commit_to_release_stops_at_the_first_noisy_token():
     t = torch.zeros(L, dtype=torch.long)
     t[12:] = 500
     window = PlanWindow(_release_plan(closed_until=20), t)
-    assert policy._commit_length(window, None) == 12
+    assert policy._commit_length(window) == 12
 
 
 def test_negative_commit_to_release_is_refused():
