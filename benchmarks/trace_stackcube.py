@@ -30,7 +30,8 @@ def _fmt(vector: torch.Tensor) -> str:
     return " ".join(f"{float(v):+.3f}" for v in vector)
 
 
-def trace(env: ManiSkillEnv, policy, seed: int, steps: int, every: int) -> None:
+def run(env: ManiSkillEnv, policy, seed: int, steps: int, *, before=None, after=None) -> None:
+    """One episode; ``before(step, task)`` runs after the policy's call, ``after(step, task, action)`` after the env step."""
     env.set_seed(seed)
     td = env.reset()
     policy.reset()
@@ -38,33 +39,39 @@ def trace(env: ManiSkillEnv, policy, seed: int, steps: int, every: int) -> None:
     for step in range(steps):
         with torch.no_grad():
             action = policy(td.clone())["action"]
+        if before is not None:
+            before(step, task)
         td = env.step(td.clone().set("action", action.reshape(1, -1))).get("next")
+        if after is not None:
+            after(step, task, action)
+
+
+def trace(env: ManiSkillEnv, policy, seed: int, steps: int, every: int) -> None:
+    def row(step, task, action):
         if (step + 1) % every == 0:
             offset = task.cubeA.pose.p[0] - task.cubeB.pose.p[0]
             flags = task.evaluate()
             print(f"| {seed} | {step + 1} | {_fmt(offset)} | {float(action[0, -1]):+.2f} | "
                   f"{bool(flags['is_cubeA_grasped'][0])} | {bool(flags['is_cubeA_on_cubeB'][0])} | {bool(flags['success'][0])} |")
 
+    run(env, policy, seed, steps, after=row)
+
 
 def trace_plans(env: ManiSkillEnv, policy, seed: int, steps: int, kinematics: PandaKinematics) -> None:
-    env.set_seed(seed)
-    td = env.reset()
-    policy.reset()
-    task = env.unwrapped
-    for step in range(steps):
-        with torch.no_grad():
-            action = policy(td.clone())["action"]
+    def row(step, task):
         window = policy.plan_window()
-        if window.pointer == 1:  # planned in this call
-            joints = policy.denormalize(window.x, policy._envs[0].reference)
-            closed = joints[:, -1] < policy.gripper_threshold
-            opens = (~closed).nonzero().flatten()
-            release = str(int(opens[0])) if bool(closed[0]) and opens.numel() else "-"
-            tcp = kinematics.tcp_position(joints[:, :7].unsqueeze(0))[0] - task.cubeB.pose.p[0]
-            offset = task.cubeA.pose.p[0] - task.cubeB.pose.p[0]
-            print(f"| {seed} | {step} | {_fmt(offset)} | {release} | {_fmt(tcp[0])} | {_fmt(tcp[-1])} | "
-                  f"{policy._envs[0].n_commit} |")
-        td = env.step(td.clone().set("action", action.reshape(1, -1))).get("next")
+        if window.pointer != 1:  # not planned in this call
+            return
+        joints = policy.denormalize(window.x, policy._envs[0].reference)
+        closed = joints[:, -1] < policy.gripper_threshold
+        opens = (~closed).nonzero().flatten()
+        release = str(int(opens[0])) if bool(closed[0]) and opens.numel() else "-"
+        tcp = kinematics.tcp_position(joints[:, :7].unsqueeze(0))[0] - task.cubeB.pose.p[0]
+        offset = task.cubeA.pose.p[0] - task.cubeB.pose.p[0]
+        print(f"| {seed} | {step} | {_fmt(offset)} | {release} | {_fmt(tcp[0])} | {_fmt(tcp[-1])} | "
+              f"{policy._envs[0].n_commit} |")
+
+    run(env, policy, seed, steps, before=row)
 
 
 def main() -> None:
