@@ -78,7 +78,8 @@ def make_policy(
     """A :class:`ForgeTreePolicy` for an evaluation ``variant`` (see :data:`EVALUATION_VARIANTS`).
 
     For ``"mctd_no_scene_graph"`` the guidance weights of a ``meta_actions`` grid are set to 0 (as
-    many children as ``"mctd"`` gets from the same options, none guided).
+    many children as ``"mctd"`` gets from the same options, none guided). With the option
+    ``hold_when_satisfied`` every variant gets ``scene_graph_fn`` (it judges the goal relations only).
     """
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
@@ -87,6 +88,8 @@ def make_policy(
     head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim)
     norm = ckpt["normalization"]
     options = _without_guidance(dict(options or {})) if policy_variant == "mctd_no_scene_graph" else options
+    # the hold is an execution rule every variant gets alike; it reads the scene graph, not the planner
+    reads_scene = policy_variant in ("mctd", "df") or bool(dict(options or {}).get("hold_when_satisfied"))
     return ForgeTreePolicy(
         head,
         StateEncoder(observation_dim),
@@ -94,7 +97,7 @@ def make_policy(
         observation_normalizer=Normalizer.from_state_dict(norm["observation"]),
         action_frame=str(ckpt.get("action_frame", "absolute")),
         variant=policy_variant,
-        scene_graph_fn=scene_graph_fn if policy_variant in ("mctd", "df") else None,
+        scene_graph_fn=scene_graph_fn if reads_scene else None,
         kinematics=kinematics,
         **dict(options or {}),
     )

@@ -159,6 +159,7 @@ def _run_round(
             "steps": int(steps[i]),
             "actions": int(steps[i]),
             "nfe": int(stats[i].get("nfe", 0)),
+            "held_steps": int(stats[i].get("held_steps", 0)),
             "plan_times": [float(x) for x in stats[i].get("replan_time_s", stats[i].get("plan_times", []))],
             "collisions": int(collisions[i]),
             "terminal_error": float(last_metrics[i].get("terminal_error", math.nan)),

@@ -66,6 +66,7 @@ class _Episode:
     replan_time_s: list[float] = field(default_factory=list)
     replan_decisions: list[int] = field(default_factory=list)
     fallbacks: int = 0
+    held_steps: int = 0
     traces: list[dict] = field(default_factory=list)
 
     def record(self, result: ReplanResult, seconds: float, *, trace: bool) -> None:
@@ -86,6 +87,7 @@ class _Episode:
             "replan_time_s": list(self.replan_time_s),
             "replan_decisions": list(self.replan_decisions),
             "fallbacks": self.fallbacks,
+            "held_steps": self.held_steps,
             "nfe": total,
             "nfe_per_action": total / self.actions if self.actions else 0.0,
             "time_per_action_s": sum(self.replan_time_s) / self.actions if self.actions else 0.0,
@@ -100,6 +102,7 @@ class _EnvState:
     step_count: int | None = None
     reference: torch.Tensor | None = None  # raw offset of relative tokens, set at each replan
     n_commit: int = 0  # tokens of the current window to execute before the next replan
+    last_action: torch.Tensor | None = None  # the joint targets sent last (what a hold repeats)
 
 
 def _module_device(module: Any, fallback: torch.device) -> torch.device:
@@ -169,7 +172,8 @@ class ForgeTreePolicy(KeyedModule):
     Resetting does not reseed the generator (:meth:`manual_seed` does).
 
     Statistics per episode and env (:meth:`stats`, :meth:`pop_stats`): NFE and wall time of every
-    replan (the planning, not the batched encoder call), decisions, fallbacks, NFE per action and,
+    replan (the planning, not the batched encoder call), decisions, fallbacks, held steps (see
+    ``hold_when_satisfied``), NFE per action and,
     with ``trace=True``, a decision trace per replan. Each call also writes the NFE it spent per
     env under ``planner_nfe``.
 
@@ -199,6 +203,12 @@ class ForgeTreePolicy(KeyedModule):
             always places its release more than ``n_exec`` tokens ahead never releases: every replan
             pushes the release back (measured on StackCube, docs/results.md). ``None``: always
             ``n_exec``. Defaults to ``None``.
+        hold_when_satisfied (bool, optional): while every goal relation of the env's scene graph
+            holds in the observed scene (each ``phi_r`` is 0), repeat the last joint targets instead
+            of executing the plan, and plan afresh once a relation breaks. A head trained on demos
+            that end at the goal keeps moving after it and can undo the success (StackCube: it
+            re-grasps the stacked cube, docs/results.md). Needs ``scene_graph_fn``, for any variant.
+            Defaults to ``False``.
         warm_start_level (int, optional): level of warm-started tokens. Defaults to ``600``.
         num_inference_steps (int, optional): base denoising grid size. Defaults to ``32``.
         stride (int, optional): grid jump of ``"diffusion_policy"``, ``"df"`` and of the greedy
@@ -285,6 +295,7 @@ class ForgeTreePolicy(KeyedModule):
         horizon: int | None = None,
         n_exec: int = 8,
         commit_to_release: int | None = None,
+        hold_when_satisfied: bool = False,
         warm_start_level: int = 600,
         num_inference_steps: int = 32,
         stride: int = 2,
@@ -317,6 +328,8 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError("variant 'mctd' needs a scene_graph_fn; use 'mctd_no_scene_graph' without a scene.")
         if variant == "df" and guidance != 0 and scene_graph_fn is None:
             raise ValueError("variant 'df' with guidance != 0 needs a scene_graph_fn for the potential.")
+        if hold_when_satisfied and scene_graph_fn is None:
+            raise ValueError("hold_when_satisfied needs a scene_graph_fn to judge the goal relations with.")
         if seed is not None and generator is not None:
             raise ValueError("give either seed or generator, not both.")
         config = getattr(head, "config", None)
@@ -351,6 +364,7 @@ class ForgeTreePolicy(KeyedModule):
         if commit_to_release is not None and commit_to_release < 0:
             raise ValueError(f"commit_to_release must be >= 0 tokens (or None), got {commit_to_release}.")
         self.commit_to_release = None if commit_to_release is None else int(commit_to_release)
+        self.hold_when_satisfied = bool(hold_when_satisfied)
         self.warm_start_level = int(warm_start_level)
         self.gripper_threshold = float(gripper_threshold)
         if isinstance(objective_weights, Mapping):
@@ -440,15 +454,19 @@ class ForgeTreePolicy(KeyedModule):
     def _sync_keys(self) -> None:
         keys = self.tensor_keys
         self.in_keys = [keys.observation]
-        if self.use_instruction or self._uses_scene:
+        if self.use_instruction or self._reads_scene:
             self.in_keys.append(keys.instruction)
-        if self._uses_scene:
+        if self._reads_scene:
             self.in_keys.append(keys.scene)
         self.out_keys = [keys.action, keys.nfe]
 
     @property
     def _uses_scene(self) -> bool:
         return bool(self.replanner.uses_scene)
+
+    @property
+    def _reads_scene(self) -> bool:
+        return self._uses_scene or getattr(self, "hold_when_satisfied", False)
 
     @property
     def spec(self) -> Composite:
@@ -675,6 +693,23 @@ class ForgeTreePolicy(KeyedModule):
             state.episode.record(result, time.perf_counter() - start, trace=self.trace)
             nfe[i] = result.nfe
 
+    def _satisfied(self, tensordict: TensorDictBase, n: int) -> list[bool]:
+        """Per env: every goal relation holds in the observed scene, and there is an action to repeat."""
+        keys = self.tensor_keys
+        if keys.scene not in tensordict.keys(include_nested=True):
+            raise KeyError(f"hold_when_satisfied judges the scene graph but the input has no {keys.scene!r} entry.")
+        scenes = tensordict.get(keys.scene).reshape(n)
+        instructions = _instruction_list(tensordict.get(keys.instruction, None), n)
+        out = []
+        for i, state in enumerate(self._envs):
+            if state.last_action is None:
+                out.append(False)
+                continue
+            graph = self.scene_graph_fn(scenes[i], instructions[i])
+            violations = graph.violations()
+            out.append(bool(violations.numel()) and bool((violations <= 0).all()))
+        return out
+
     # --------------------------------------------------------------------------------- forward
     def clip(self, action: torch.Tensor) -> torch.Tensor:
         """Clamps joint targets ``[..., 8]`` into the joint limits and the gripper into ``[-1, 1]``."""
@@ -691,16 +726,27 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError(f"the input entry {keys.observation!r} contains NaN or inf.")
         self._sync_envs(n)
         self._detect_resets(tensordict, n)
-        due = [i for i, s in enumerate(self._envs) if s.window is None or s.window.pointer >= s.n_commit]
+        holding = self._satisfied(tensordict, n) if self.hold_when_satisfied else [False] * n
+        due = [
+            i for i, s in enumerate(self._envs)
+            if not holding[i] and (s.window is None or s.window.pointer >= s.n_commit)
+        ]
         nfe = torch.zeros(n, dtype=torch.int64)
         if due:
             self._replan(due, observation, tensordict, nfe)
         targets = []
-        for state in self._envs:
-            targets.append(self.denormalize(state.window.x[state.window.pointer], state.reference))
-            state.window.pointer += 1
+        for state, hold in zip(self._envs, holding):
+            if hold:
+                state.window = None  # plan afresh once a relation breaks
+                state.episode.held_steps += 1
+                targets.append(state.last_action)
+            else:
+                targets.append(self.denormalize(state.window.x[state.window.pointer], state.reference))
+                state.window.pointer += 1
             state.episode.actions += 1
         action = self.clip(torch.stack(targets))
+        for state, target in zip(self._envs, action):
+            state.last_action = target
         tensordict.set(keys.action, action.reshape(*batch, self.action_dim).to(raw.device))
         tensordict.set(keys.nfe, nfe.reshape(*batch, 1).to(raw.device))
         return tensordict

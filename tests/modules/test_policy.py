@@ -543,3 +543,44 @@ def test_diffusion_policy_eta_makes_the_baseline_stochastic():
     deterministic, stochastic = policy_with(0.0)(td.clone())["action"], policy_with(1.0)(td.clone())["action"]
     assert not torch.equal(deterministic, stochastic)  # same x_T, fresh noise at every DDIM step
     assert torch.equal(stochastic, policy_with(1.0)(td.clone())["action"])  # and seeded
+
+
+def _with_cube_at_goal(td: TensorDict, at_goal: bool) -> TensorDict:
+    td = td.clone()
+    if at_goal:
+        td["scene", "cube", "position"] = td["scene", "goal_position"].clone()
+    return td
+
+
+@pytest.mark.parametrize("variant", ["diffusion_policy", "mctd"])
+def test_hold_when_satisfied_repeats_the_last_action_and_replans_when_a_relation_breaks(variant):
+    policy = make_policy(variant, hold_when_satisfied=True)
+    assert ("scene" in policy.in_keys) and ("instruction" in policy.in_keys)
+    td = observation_td((2,))
+    first = policy(_with_cube_at_goal(td, False))
+    assert first["planner_nfe"].flatten().tolist() == [policy.stats()[0]["replan_nfe"][0]] * 2
+    held = [policy(_with_cube_at_goal(td, True)) for _ in range(3)]
+    for out in held:  # the goal holds: the last joint targets again, no planning
+        assert torch.equal(out["action"], first["action"])
+        assert out["planner_nfe"].sum() == 0
+    assert [s["held_steps"] for s in policy.stats()] == [3, 3]
+    assert all(policy.plan_window(i) is None for i in range(2))
+    resumed = policy(_with_cube_at_goal(td, False))  # the relation broke: a fresh plan, before n_exec ran out
+    assert (resumed["planner_nfe"] > 0).all()
+    assert [len(s["replan_nfe"]) for s in policy.stats()] == [2, 2]
+
+
+def test_hold_when_satisfied_plans_at_an_episode_start_even_at_the_goal():
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
+    out = policy(_with_cube_at_goal(observation_td((1,)), True))  # nothing to repeat yet
+    assert (out["planner_nfe"] > 0).all() and policy.stats()[0]["held_steps"] == 0
+
+
+def test_hold_when_satisfied_without_a_scene_graph_or_scene_is_refused():
+    with pytest.raises(ValueError, match="hold_when_satisfied needs a scene_graph_fn"):
+        make_policy("diffusion_policy", hold_when_satisfied=True, scene_graph_fn=None)
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
+    td = observation_td((1,))
+    del td["scene"]
+    with pytest.raises(KeyError, match="hold_when_satisfied .* no 'scene' entry"):
+        policy(td)

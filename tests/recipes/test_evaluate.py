@@ -167,3 +167,17 @@ def test_no_scene_graph_ablation_keeps_the_grid_without_guidance():
     assert full.replanner.planner.meta_actions.guidance == (0.0, 1.0)
     assert ablation.replanner.planner.meta_actions.guidance == (0.0, 0.0)
     assert grid["guidance"] == [0.0, 1.0]  # the caller's options are not modified
+
+
+def test_hold_when_satisfied_gives_every_variant_the_scene_graph():
+    def scene_fn(scene, text):
+        return None
+
+    for variant in ("diffusion_policy", "mctd_no_scene_graph"):
+        plain = make_policy(variant, CKPT / "dp_full_sequence.pt", env_id="StackCube-v1", observation_dim=48,
+                            scene_graph_fn=scene_fn)
+        held = make_policy(variant, CKPT / "dp_full_sequence.pt", env_id="StackCube-v1", observation_dim=48,
+                           scene_graph_fn=scene_fn, options={"hold_when_satisfied": True})
+        assert plain.scene_graph_fn is None and "scene" not in plain.in_keys
+        assert held.scene_graph_fn is scene_fn and "scene" in held.in_keys
+        assert not held._uses_scene  # the planner itself still plans without the scene graph
