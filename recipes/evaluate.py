@@ -91,6 +91,7 @@ def main(cfg: DictConfig) -> None:
             _make_env_fn(cfg.env_id, max_steps, bool(cfg.video)), policy, num_episodes=int(cfg.episodes),
             seed=int(cfg.seed), max_steps=max_steps, num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
             success_hold_steps=int(cfg.success_hold_steps), on_episode=on_episode, record_frames=bool(cfg.video),
+            policy_seed=int(cfg.policy.seed) if cfg.reseed_policy_each_episode else None,
         )
         bar.close()
         if cfg.video and episodes and "frames" in episodes[0]:

@@ -50,6 +50,7 @@ def run_episodes(
     success_hold_steps: int = 10,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
     record_frames: bool = False,
+    policy_seed: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run ``num_episodes`` episodes and return one record per episode.
 
@@ -59,6 +60,11 @@ def run_episodes(
 
     With one worker, episode ``i`` is reset with seed ``seed + i``; with several, round ``r`` calls
     ``ParallelEnv.set_seed(seed + r * num_workers)`` and TorchRL derives the workers' seeds.
+    With ``policy_seed`` set, a policy with ``manual_seed`` is reseeded at every round with
+    ``round seed + policy_seed``: an episode's outcome then depends on its own seed only, not on
+    how many random draws the episodes before it took, so two runs that differ in one option are
+    paired episode by episode, and a run split over seed ranges equals the unsplit run. ``None``
+    keeps one generator stream over all episodes.
 
     Each record holds ``seed``, ``success_any``, ``success_end``, ``first_success_step``, ``steps``,
     ``actions``, ``nfe``, ``plan_times`` (s per replan), ``collisions`` (steps flagged by
@@ -80,6 +86,7 @@ def run_episodes(
                 env, policy, round_seed=round_seed, n_active=n, max_steps=max_steps,
                 metrics_fn=metrics_fn, success_hold_steps=success_hold_steps,
                 record_frames=record_frames and num_workers == 1, single=num_workers == 1,
+                policy_seed=None if policy_seed is None else round_seed + policy_seed,
             )
             for rec in records[done_episodes:]:
                 if on_episode is not None:
@@ -101,10 +108,13 @@ def _run_round(
     success_hold_steps: int,
     record_frames: bool,
     single: bool,
+    policy_seed: int | None = None,
 ) -> list[dict[str, Any]]:
     env.set_seed(round_seed)
     td = env.reset()
     policy.reset()
+    if policy_seed is not None and hasattr(policy, "manual_seed"):
+        policy.manual_seed(policy_seed)
     n = td.batch_size.numel()
     shape = td.batch_size
     start = time.perf_counter()

@@ -43,6 +43,10 @@ policy:                   # ForgeTreePolicy options shared by all variants
     fresh_noise: false    # true: children re-draw their pure-noise tokens (they differ even at eta 0)
   seed: 0
 success_hold_steps: 10
+reseed_policy_each_episode: true  # the policy's generator restarts at every episode from its seed + policy.seed:
+                          # runs that differ in one option are paired episode by episode, and a run split
+                          # over seed ranges equals the whole run. false: one stream over all episodes
+                          # (sessions 1-5 ran that way; docs/results.md)
 out_dir: results/${env_id}
 video: false              # record the first episode of each run (needs rendering)
 progress: true

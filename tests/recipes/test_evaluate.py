@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from forge_tree.evaluation.factory import CheckpointError, load_head, make_policy
 from forge_tree.evaluation.metrics import summarize_episodes, wilson_interval
@@ -181,3 +182,42 @@ def test_hold_when_satisfied_gives_every_variant_the_scene_graph():
         assert plain.scene_graph_fn is None and "scene" not in plain.in_keys
         assert held.scene_graph_fn is scene_fn and "scene" in held.in_keys
         assert not held._uses_scene  # the planner itself still plans without the scene graph
+
+
+class _NoisyPolicy:
+    """Random joint targets from its own generator; remembers each episode's actions."""
+
+    def __init__(self) -> None:
+        self.generator = torch.Generator().manual_seed(123)
+        self.episodes: list[list[torch.Tensor]] = []
+
+    def reset(self, env_ids=None) -> None:
+        self.episodes.append([])
+
+    def manual_seed(self, seed: int) -> None:
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __call__(self, td):
+        action = 0.01 * torch.randn(td.batch_size.numel(), 8, generator=self.generator)
+        self.episodes[-1].append(action)
+        td.set("action", action.reshape(*td.batch_size, 8))
+        return td
+
+
+@pytest.mark.parametrize("policy_seed", [0, None])
+def test_policy_seed_makes_an_episode_independent_of_the_ones_before(policy_seed):
+    from forge_tree.envs.maniskill import ManiSkillEnv
+    from forge_tree.evaluation.runner import run_episodes
+
+    def make_env():
+        return ManiSkillEnv("PickCube-v1", max_episode_steps=3, terminate_on_success=False)
+
+    def actions(num_episodes: int, seed: int) -> list[torch.Tensor]:
+        policy = _NoisyPolicy()
+        run_episodes(make_env, policy, num_episodes=num_episodes, seed=seed, max_steps=3, policy_seed=policy_seed)
+        return [torch.cat(episode) for episode in policy.episodes]
+
+    whole, split = actions(2, 100000), actions(1, 100001)
+    assert not torch.equal(whole[0], whole[1])
+    # the second episode of a whole run is the first of a run started at its seed, only when reseeded
+    assert torch.equal(whole[1], split[0]) == (policy_seed is not None)
