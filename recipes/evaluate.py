@@ -97,7 +97,8 @@ def main(cfg: DictConfig) -> None:
         if cfg.video and episodes and "frames" in episodes[0]:
             _write_video(out_dir / f"{name}.mp4", episodes[0]["frames"])
         summary = {"task": cfg.env_id, "variant": variant, "budget": budget,
-                   "checkpoint": _checkpoint(cfg, variant).name, **summarize_episodes(episodes)}
+                   "checkpoint": _checkpoint(cfg, variant).name, **summarize_episodes(episodes),
+                   "options": _run_options(cfg, options, max_steps)}
         write_run(out_dir, name, summary, episodes)
         rows.append(summary)
         log.info("%s: success %.0f%% over %d episodes", name, 100 * summary["success"], summary["episodes"])
@@ -107,6 +108,12 @@ def main(cfg: DictConfig) -> None:
     plot_success(rows, out_dir / "success.png")
     print(table)
     print(f"\nwrote {out_dir}/summary.md, summary.json, success.png and one json/csv per run")
+
+
+def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int) -> dict:
+    """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json)."""
+    return {"policy": policy_options, "max_steps": max_steps, "success_hold_steps": int(cfg.success_hold_steps),
+            "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode)}
 
 
 def _write_video(path: Path, frames) -> None:

@@ -3,7 +3,9 @@
 ``recipes/evaluate.py`` writes one ``<run>.json`` per (variant, budget) into its ``out_dir``. Runs of
 the same variant and budget split over several processes (e.g. ``seed=100000 episodes=50`` and
 ``seed=100050 episodes=50``, one per core) are merged here by pooling their episodes; the metrics are
-recomputed from the pooled episodes, never averaged from the summaries. Seeds must not repeat.
+recomputed from the pooled episodes, never averaged from the summaries. Seeds must not repeat, and
+the runs must agree on what decides their episodes (task, variant, budget, checkpoint and the
+recorded ``options``: policy options, step limits, seeding).
 
     .venv/bin/python recipes/merge_results.py results/StackCube-v1/session5/{a,b} --out results/StackCube-v1/session5
 """
@@ -16,7 +18,16 @@ from pathlib import Path
 from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import markdown_table, plot_success, write_run
 
-_RUN_KEYS = ("task", "variant", "budget", "checkpoint")
+_RUN_KEYS = ("task", "variant", "budget", "checkpoint", "options")  # options: absent before session 6
+
+
+def _differences(a: object, b: object, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in sorted(set(a) | set(b), key=str):
+            out += _differences(a.get(key), b.get(key), f"{prefix}{key}.")
+        return out
+    return [] if a == b else [f"{prefix.rstrip('.')}: {a!r} vs {b!r}"]
 
 
 def _runs(directory: Path) -> list[tuple[str, dict]]:
@@ -43,7 +54,8 @@ def merge(directories: list[Path]) -> dict[str, tuple[dict, list[dict]]]:
             identity = {k: data["summary"].get(k) for k in _RUN_KEYS}
             if name in merged:
                 if merged[name][0] != identity:
-                    raise SystemExit(f"{directory / name}.json is {identity}, another directory has {merged[name][0]}")
+                    differ = "; ".join(_differences(identity, merged[name][0]))
+                    raise SystemExit(f"{directory / name}.json is not the same run as another directory's: {differ}")
                 seen = {e["seed"] for e in merged[name][1]}
                 repeated = sorted(seen.intersection(e["seed"] for e in data["episodes"]))
                 if repeated:

@@ -31,6 +31,8 @@ def test_evaluate_smoke_run(tmp_path):
     rows = json.loads((out / "summary.json").read_text())
     assert [(r["variant"], r["budget"]) for r in rows] == [("diffusion_policy", None), ("mctd", 1)]
     assert [r["checkpoint"] for r in rows] == ["dp_full_sequence.pt", "df_stage.pt"]
+    assert [r["options"]["policy"].get("num_simulations") for r in rows] == [None, 1]  # what made each run
+    assert rows[0]["options"]["max_steps"] == 8 and rows[0]["options"]["reseed_policy_each_episode"] is True
     for r in rows:
         assert r["episodes"] == 2
         assert 0.0 <= r["success_ci_low"] <= r["success"] <= r["success_ci_high"] <= 1.0
@@ -119,7 +121,7 @@ def test_plot_accepts_bounds_a_hair_past_the_estimate(tmp_path):
     assert (tmp_path / "s.png").stat().st_size > 0
 
 
-def _write_fake_run(directory: Path, seeds: list[int], successes: list[bool]) -> None:
+def _write_fake_run(directory: Path, seeds: list[int], successes: list[bool], *, eta: float = 0.0) -> None:
     from forge_tree.evaluation.report import write_run
 
     episodes = [
@@ -128,7 +130,7 @@ def _write_fake_run(directory: Path, seeds: list[int], successes: list[bool]) ->
         for s, ok in zip(seeds, successes)
     ]
     summary = {"task": "StackCube-v1", "variant": "mctd", "budget": 16, "checkpoint": "h.pt",
-               **summarize_episodes(episodes)}
+               **summarize_episodes(episodes), "options": {"policy": {"eta": eta, "n_exec": 32}, "max_steps": 200}}
     write_run(directory, "mctd_b16", summary, episodes)
 
 
@@ -221,3 +223,11 @@ def test_policy_seed_makes_an_episode_independent_of_the_ones_before(policy_seed
     assert not torch.equal(whole[0], whole[1])
     # the second episode of a whole run is the first of a run started at its seed, only when reseeded
     assert torch.equal(whole[1], split[0]) == (policy_seed is not None)
+
+
+def test_merge_results_refuses_runs_made_with_other_options(tmp_path):
+    _write_fake_run(tmp_path / "a", [100000], [True], eta=0.0)
+    _write_fake_run(tmp_path / "b", [100001], [True], eta=1.0)
+    result = _merge(str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "m"))
+    assert result.returncode != 0 and "options.policy.eta: 1.0 vs 0.0" in result.stderr
+    assert not (tmp_path / "m").exists()
