@@ -5,7 +5,8 @@ This measures that directly. At the replan steps of Diffusion Policy rollouts (t
 evaluation seeds) it samples ``--candidates`` whole-window plans as MCTD's whole-window children
 are made (``PartialDenoise``, eta 1, from pure noise), scores them with the policy's scene-graph
 return ``R``, and then plays each one out in ManiSkill from the same saved simulator state: the
-plan's first ``n_exec`` tokens, then the Diffusion Policy to the end of the episode. It prints how
+plan's first ``n_exec`` tokens (through its planned release with ``--commit-to-release``, as the
+policy executes it), then the Diffusion Policy (``--dp-eta``) to the end of the episode. It prints how
 often the candidates succeed: on average (a random pick), the one ``R`` ranks first (what MCTD at a
 budget that visits every child executes), the one it ranks last, the best one (an oracle), and the
 share of states where the top-ranked candidate does at least as well as the average. A second table
@@ -14,6 +15,7 @@ candidates the way their outcomes do (0.5: no signal), and with ``--repeats 2`` 
 outcome the candidate decides and what picking by one simulator play-out would reach.
 
     .venv/bin/python benchmarks/bench_return_ranking.py PickCube-v1 --seeds 10 --candidates 8
+    .venv/bin/python benchmarks/bench_return_ranking.py StackCube-v1 --seeds 10 --commit-to-release 4 --dp-eta 1
     .venv/bin/python benchmarks/bench_return_ranking.py PickCube-v1 --load rows.pt  # a saved run
 """
 from __future__ import annotations
@@ -33,7 +35,7 @@ from forge_tree.envs.task_specs import get_task_spec  # noqa: E402
 from forge_tree.evaluation.factory import make_policy  # noqa: E402
 from forge_tree.modules.meta_actions import MetaAction  # noqa: E402
 from forge_tree.modules.plan_objectives import plan_typicality  # noqa: E402
-from forge_tree.modules.plan_window import fresh_window  # noqa: E402
+from forge_tree.modules.plan_window import PlanWindow, fresh_window  # noqa: E402
 
 TUNING_SEED = 50000  # evaluation seeds start at 100000, demo seeds at 0
 
@@ -60,15 +62,24 @@ def _play_out(env, dp, td, first_tokens, steps_left, progress):
 
 
 def rank_states(
-    env_id: str, checkpoint: str, *, seeds: int, candidates: int, n_exec: int, repeats: int = 1
+    env_id: str,
+    checkpoint: str,
+    *,
+    seeds: int,
+    candidates: int,
+    n_exec: int,
+    repeats: int = 1,
+    commit_to_release: int | None = None,
+    dp_eta: float = 0.0,
 ) -> list[dict]:
     spec = get_task_spec(env_id)
     horizon_steps = spec.max_episode_steps
     env = ManiSkillEnv(env_id, max_episode_steps=10 * horizon_steps, terminate_on_success=False)
     obs_dim = env.observation_spec["observation"].shape[-1]
     scene_fn = scene_graph_for(env_id)
-    common = dict(n_exec=n_exec, num_inference_steps=32, stride=4, seed=0)
-    dp = make_policy("diffusion_policy", checkpoint, env_id=env_id, observation_dim=obs_dim, options=common)
+    common = dict(n_exec=n_exec, num_inference_steps=32, stride=4, seed=0, commit_to_release=commit_to_release)
+    dp = make_policy("diffusion_policy", checkpoint, env_id=env_id, observation_dim=obs_dim,
+                     options={**common, "diffusion_policy_eta": dp_eta})
     mctd = make_policy("mctd", checkpoint, env_id=env_id, observation_dim=obs_dim, scene_graph_fn=scene_fn,
                        options={**common, "eta": 1.0})
     denoiser = mctd.replanner.planner.denoiser
@@ -95,8 +106,11 @@ def rank_states(
                 ret = (ret[0] if isinstance(ret, tuple) else ret).double().cpu().numpy()
                 typicality = plan_typicality(denoiser.eps_fn, denoiser.schedule, context, out.x).numpy()
                 outcomes = []  # [candidates][repeats]: the Diffusion Policy's noise differs between repeats
+                executed = []
                 for k in range(candidates):
-                    tokens = mctd.clip(mctd.denormalize(out.x[k, :n_exec], reference))
+                    clean = PlanWindow(out.x[k], torch.zeros(mctd.horizon, dtype=torch.long))
+                    executed.append(mctd._commit_length(clean))  # n_exec, or through the planned release
+                    tokens = mctd.clip(mctd.denormalize(out.x[k, :executed[-1]], reference))
                     repeated = []
                     for _ in range(repeats):
                         env.unwrapped.set_state_dict(snapshot)
@@ -110,6 +124,7 @@ def rank_states(
                 plans = mctd.clip(mctd.denormalize(out.x, reference))
                 rows.append({"seed": TUNING_SEED + s, "step": step, "ret": ret, "typicality": typicality,
                              "success": success, "trials": trials, "error": error, "plans": plans.cpu(),
+                             "executed": np.array(executed),
                              "scene": td["scene"][0].cpu(), "instruction": env.instruction})
             with torch.no_grad():
                 td = _step(env, td, dp(td.clone())["action"])
@@ -184,6 +199,9 @@ def main() -> None:
     parser.add_argument("--candidates", type=int, default=8)
     parser.add_argument("--n-exec", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=1, help="play-outs per candidate (>1: also report agreement)")
+    parser.add_argument("--commit-to-release", type=int, default=None,
+                        help="N: execute a candidate through its planned release + N (ForgeTreePolicy's option)")
+    parser.add_argument("--dp-eta", type=float, default=0.0, help="DDIM eta of the Diffusion Policy play-out")
     parser.add_argument("--save", default=None, help="torch.save the per-state rows (plans, scene, outcomes) here")
     parser.add_argument("--load", default=None, help="summarize rows saved by --save instead of running")
     args = parser.parse_args()
@@ -196,7 +214,8 @@ def main() -> None:
         return
     else:
         rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, candidates=args.candidates,
-                           n_exec=args.n_exec, repeats=args.repeats)
+                           n_exec=args.n_exec, repeats=args.repeats,
+                           commit_to_release=args.commit_to_release, dp_eta=args.dp_eta)
     if args.save:
         torch.save(rows, args.save)
     seeds = sorted({r["seed"] for r in rows})
