@@ -205,10 +205,12 @@ class ForgeTreePolicy(KeyedModule):
             ``n_exec``. Defaults to ``None``.
         hold_when_satisfied (bool, optional): while every goal relation of the env's scene graph
             holds in the observed scene (each ``phi_r`` is 0), repeat the last joint targets instead
-            of executing the plan, and plan afresh once a relation breaks. A head trained on demos
-            that end at the goal keeps moving after it and can undo the success (StackCube: it
-            re-grasps the stacked cube, docs/results.md). Needs ``scene_graph_fn``, for any variant.
-            Defaults to ``False``.
+            of executing the plan, and plan afresh once a relation breaks. Where the goal asks for
+            a ``released`` object the held gripper command is open: a gripper closed on a cube
+            turned between its fingers measures wider than the cube, which ``released`` reads as
+            let go. A head trained on demos that end at the goal keeps moving after it and can undo
+            the success (StackCube: it re-grasps the stacked cube, docs/results.md). Needs
+            ``scene_graph_fn``, for any variant. Defaults to ``False``.
         warm_start_level (int, optional): level of warm-started tokens. Defaults to ``600``.
         num_inference_steps (int, optional): base denoising grid size. Defaults to ``32``.
         stride (int, optional): grid jump of ``"diffusion_policy"``, ``"df"`` and of the greedy
@@ -693,8 +695,9 @@ class ForgeTreePolicy(KeyedModule):
             state.episode.record(result, time.perf_counter() - start, trace=self.trace)
             nfe[i] = result.nfe
 
-    def _satisfied(self, tensordict: TensorDictBase, n: int) -> list[bool]:
-        """Per env: every goal relation holds in the observed scene, and there is an action to repeat."""
+    def _satisfied(self, tensordict: TensorDictBase, n: int) -> list[bool | str]:
+        """Per env: every goal relation holds in the observed scene and there is an action to repeat
+        (``"open"`` where a relation asks for a release, else ``True``), or ``False``."""
         keys = self.tensor_keys
         if keys.scene not in tensordict.keys(include_nested=True):
             raise KeyError(f"hold_when_satisfied judges the scene graph but the input has no {keys.scene!r} entry.")
@@ -707,7 +710,10 @@ class ForgeTreePolicy(KeyedModule):
                 continue
             graph = self.scene_graph_fn(scenes[i], instructions[i])
             violations = graph.violations()
-            out.append(bool(violations.numel()) and bool((violations <= 0).all()))
+            if not (violations.numel() and bool((violations <= 0).all())):
+                out.append(False)
+            else:
+                out.append("open" if any(r.kind == "released" for r in graph.relations) else True)
         return out
 
     # --------------------------------------------------------------------------------- forward
@@ -739,7 +745,10 @@ class ForgeTreePolicy(KeyedModule):
             if hold:
                 state.window = None  # plan afresh once a relation breaks
                 state.episode.held_steps += 1
-                targets.append(state.last_action)
+                target = state.last_action.clone()
+                if hold == "open":
+                    target[-1] = self.action_high[-1]
+                targets.append(target)
             else:
                 targets.append(self.denormalize(state.window.x[state.window.pointer], state.reference))
                 state.window.pointer += 1

@@ -584,3 +584,18 @@ def test_hold_when_satisfied_without_a_scene_graph_or_scene_is_refused():
     del td["scene"]
     with pytest.raises(KeyError, match="hold_when_satisfied .* no 'scene' entry"):
         policy(td)
+
+
+def test_hold_opens_the_gripper_where_the_goal_asks_for_a_release():
+    def place_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
+        return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal"), Relation("released", "cube")])
+
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True, scene_graph_fn=place_graph)
+    td = observation_td((1,))
+    first = policy(_with_cube_at_goal(td, False))["action"]
+    held = policy(_with_cube_at_goal(td, True))["action"]  # the scene's gripper is open: released holds
+    assert torch.equal(held[..., :7], first[..., :7])
+    assert held[..., 7].item() == 1.0  # the env's open command, whatever the last one was
+    no_release = make_policy("diffusion_policy", hold_when_satisfied=True)
+    first = no_release(_with_cube_at_goal(td, False))["action"]
+    assert torch.equal(no_release(_with_cube_at_goal(td, True))["action"], first)  # near only: gripper as it was
