@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import os
-import socket
+from datetime import timedelta
 
 import torch
 import torch.distributed as dist
@@ -43,10 +42,13 @@ def _batch(rank: int) -> TensorDict:
     )
 
 
-def _worker(rank: int, port: int, out: str) -> None:
+def _worker(rank: int, store: str, out: str) -> None:
     torch.set_num_threads(1)
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    dist.init_process_group("gloo", rank=rank, world_size=2)
+    # A file store outlives either rank; with a TCP store hosted by rank 0, rank 1 could be left
+    # waiting in destroy_process_group once rank 0 had exited (seen once in CI). The timeout turns
+    # any such wait into an error instead of a hung suite.
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2,
+                            timeout=timedelta(seconds=120))
     loss = _loss(rank)
     ddp = torch.nn.parallel.DistributedDataParallel(loss, broadcast_buffers=False)
     step = TrainStep(
@@ -60,11 +62,8 @@ def _worker(rank: int, port: int, out: str) -> None:
 
 
 def test_ddp_step_equals_the_averaged_single_process_step(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     out = str(tmp_path / "rank0.pt")
-    mp.spawn(_worker, args=(port, out), nprocs=2, join=True)
+    mp.spawn(_worker, args=(str(tmp_path / "store"), out), nprocs=2, join=True)
 
     reference = _loss(0)
     grads = []
