@@ -87,9 +87,11 @@ def make_policy(
     policy_variant, _ = EVALUATION_VARIANTS[variant]
     head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim)
     norm = ckpt["normalization"]
-    options = _without_guidance(dict(options or {})) if policy_variant == "mctd_no_scene_graph" else options
+    options = dict(options or {})
+    if policy_variant == "mctd_no_scene_graph":
+        options = _without_guidance(options)
     # the hold is an execution rule every variant gets alike; it reads the scene graph, not the planner
-    reads_scene = policy_variant in ("mctd", "df") or bool(dict(options or {}).get("hold_when_satisfied"))
+    reads_scene = policy_variant in ("mctd", "df") or bool(options.get("hold_when_satisfied"))
     return ForgeTreePolicy(
         head,
         StateEncoder(observation_dim),
@@ -99,5 +101,5 @@ def make_policy(
         variant=policy_variant,
         scene_graph_fn=scene_graph_fn if reads_scene else None,
         kinematics=kinematics,
-        **dict(options or {}),
+        **options,
     )

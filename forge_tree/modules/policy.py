@@ -468,7 +468,7 @@ class ForgeTreePolicy(KeyedModule):
 
     @property
     def _reads_scene(self) -> bool:
-        return self._uses_scene or getattr(self, "hold_when_satisfied", False)
+        return self._uses_scene or self.hold_when_satisfied
 
     @property
     def spec(self) -> Composite:
