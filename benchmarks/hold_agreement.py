@@ -6,7 +6,9 @@ in a state that is not a success, possibly to the end of the episode. This runs 
 the hold on (the options of ``recipes/config/evaluate.yaml``, tuning seeds, never the evaluation
 seeds), and at every held step reads ManiSkill's own ``evaluate()`` flags. It prints one row per
 episode that held, then a summary: episodes, successes, episodes that held, episodes that held and
-never succeeded, and the held steps per combination of ManiSkill flags.
+never succeeded, and the held steps per combination of ManiSkill flags. The last column counts the held steps whose
+observed scene also meets every relation at ManiSkill's success tolerances (``success_graph``): the
+hold itself judges with the planner's tolerances.
 
     .venv/bin/python benchmarks/hold_agreement.py StackCube-v1 --seeds 50 --dp-eta 1
 """
@@ -38,8 +40,9 @@ def run(env_id: str, checkpoint: str, *, variant: str, seeds: range, dp_eta: flo
     options.update(hold_when_satisfied=True, diffusion_policy_eta=dp_eta)
     steps = get_task_spec(env_id).max_episode_steps
     env = ManiSkillEnv(env_id, max_episode_steps=steps, terminate_on_success=False)
+    adapter = scene_graph_for(env_id)
     policy = make_policy(variant, checkpoint, env_id=env_id, observation_dim=env.observation_spec["observation"].shape[-1],
-                         scene_graph_fn=scene_graph_for(env_id), options=options)
+                         scene_graph_fn=adapter, options=options)
     rows = []
     for seed in seeds:
         env.set_seed(seed)
@@ -47,18 +50,23 @@ def run(env_id: str, checkpoint: str, *, variant: str, seeds: range, dp_eta: flo
         policy.reset()
         policy.manual_seed(seed + int(options["seed"]))  # as evaluate.py's per-episode reseeding
         held_flags, success, first_hold = collections.Counter(), False, None
+        success_geometry = 0  # held steps whose scene meets every relation at ManiSkill's success tolerances
         for step in range(steps):
             held_before = policy.stats()[0]["held_steps"] if policy.stats() else 0
             with torch.no_grad():
                 td = policy(td)
             held = policy.stats()[0]["held_steps"] > held_before
+            if held:
+                violations = adapter.success_graph(td["scene"][0], env.instruction).violations()
+                success_geometry += int(bool((violations <= 0).all()))
             td = env.step(td)["next"]
             flags = _flags(env)
             success |= flags["success"]
             if held:
                 first_hold = step if first_hold is None else first_hold
                 held_flags[" & ".join(k for k, v in flags.items() if v) or "(none)"] += 1
-        rows.append({"seed": seed, "success": success, "first_hold": first_hold, "held_flags": held_flags})
+        rows.append({"seed": seed, "success": success, "first_hold": first_hold, "held_flags": held_flags,
+                     "success_geometry": success_geometry})
     env.close()
     return rows
 
@@ -77,14 +85,14 @@ def main() -> None:
     rows = run(args.env_id, checkpoint, variant=args.variant, seeds=range(args.first_seed, args.first_seed + args.seeds),
                dp_eta=args.dp_eta)
     print(f"{args.env_id}, {args.variant}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1}, hold on")
-    print("| seed | success | first held step | held steps by ManiSkill flags |")
-    print("|---|---|---|---|")
+    print("| seed | success | first held step | held steps by ManiSkill flags | held steps at success tolerances |")
+    print("|---|---|---|---|---|")
     total = collections.Counter()
     for r in rows:
         total.update(r["held_flags"])
         if r["first_hold"] is not None:
             flags = ", ".join(f"{k}: {v}" for k, v in sorted(r["held_flags"].items()))
-            print(f"| {r['seed']} | {r['success']} | {r['first_hold']} | {flags} |")
+            print(f"| {r['seed']} | {r['success']} | {r['first_hold']} | {flags} | {r['success_geometry']} |")
     held = [r for r in rows if r["first_hold"] is not None]
     print()
     print("| episodes | successes | held | held, never a success | held steps | held steps with success false |")
