@@ -51,6 +51,7 @@ __all__ = ["ForgeTreePolicy", "VARIANTS"]
 logger = logging.getLogger(__name__)
 
 VARIANTS = ("diffusion_policy", "df", "mctd", "mctd_no_scene_graph")
+HOLD_TARGETS = ("observed", "last_action")
 _GRIPPER_RANGE = (-1.0, 1.0)  # the env's pd_joint_pos gripper action: -1 closed, 1 open
 
 SceneGraphFn = Callable[[TensorDictBase, str], "SceneGraph"]
@@ -102,7 +103,8 @@ class _EnvState:
     step_count: int | None = None
     reference: torch.Tensor | None = None  # raw offset of relative tokens, set at each replan
     n_commit: int = 0  # tokens of the current window to execute before the next replan
-    last_action: torch.Tensor | None = None  # the joint targets sent last (what a hold repeats)
+    last_action: torch.Tensor | None = None  # the joint targets sent last
+    hold_action: torch.Tensor | None = None  # what the current hold sends (None: not holding)
 
 
 def _module_device(module: Any, fallback: torch.device) -> torch.device:
@@ -204,13 +206,19 @@ class ForgeTreePolicy(KeyedModule):
             pushes the release back (measured on StackCube, docs/results.md). ``None``: always
             ``n_exec``. Defaults to ``None``.
         hold_when_satisfied (bool, optional): while every goal relation of the env's scene graph
-            holds in the observed scene (each ``phi_r`` is 0), repeat the last joint targets instead
-            of executing the plan, and plan afresh once a relation breaks. Where the goal asks for
+            holds in the observed scene (each ``phi_r`` is 0), hold the arm (``hold_target``)
+            instead of executing the plan, and plan afresh once a relation breaks. Where the goal asks for
             a ``released`` object the held gripper command is open: a gripper closed on a cube
             turned between its fingers measures wider than the cube, which ``released`` reads as
             let go. A head trained on demos that end at the goal keeps moving after it and can undo
             the success (StackCube: it re-grasps the stacked cube, docs/results.md). Needs
             ``scene_graph_fn``, for any variant. Defaults to ``False``.
+        hold_target (str, optional): the arm joint targets a hold sends. ``"observed"``: the arm's
+            joint positions observed at the hold's first step (the first 7 observation entries, as
+            for relative tokens), so the arm stops where it is; ``"last_action"``: the last targets
+            sent, which the arm may not have reached: a hand pressed against the placed cube keeps
+            pressing and the cube jitters, never static (StackCube, docs/results.md).
+            Defaults to ``"observed"``.
         warm_start_level (int, optional): level of warm-started tokens. Defaults to ``600``.
         num_inference_steps (int, optional): base denoising grid size. Defaults to ``32``.
         stride (int, optional): grid jump of ``"diffusion_policy"``, ``"df"`` and of the greedy
@@ -298,6 +306,7 @@ class ForgeTreePolicy(KeyedModule):
         n_exec: int = 8,
         commit_to_release: int | None = None,
         hold_when_satisfied: bool = False,
+        hold_target: str = "observed",
         warm_start_level: int = 600,
         num_inference_steps: int = 32,
         stride: int = 2,
@@ -332,6 +341,8 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError("variant 'df' with guidance != 0 needs a scene_graph_fn for the potential.")
         if hold_when_satisfied and scene_graph_fn is None:
             raise ValueError("hold_when_satisfied needs a scene_graph_fn to judge the goal relations with.")
+        if hold_target not in HOLD_TARGETS:
+            raise ValueError(f"unknown hold_target {hold_target!r}; choose one of {list(HOLD_TARGETS)}.")
         if seed is not None and generator is not None:
             raise ValueError("give either seed or generator, not both.")
         config = getattr(head, "config", None)
@@ -367,6 +378,7 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError(f"commit_to_release must be >= 0 tokens (or None), got {commit_to_release}.")
         self.commit_to_release = None if commit_to_release is None else int(commit_to_release)
         self.hold_when_satisfied = bool(hold_when_satisfied)
+        self.hold_target = hold_target
         self.warm_start_level = int(warm_start_level)
         self.gripper_threshold = float(gripper_threshold)
         if isinstance(objective_weights, Mapping):
@@ -716,6 +728,16 @@ class ForgeTreePolicy(KeyedModule):
                 out.append("open" if any(r.kind == "released" for r in graph.relations) else True)
         return out
 
+    def _hold_action(self, last_action: torch.Tensor, observation: torch.Tensor, *, open_gripper: bool) -> torch.Tensor:
+        """The joint targets of a hold that starts now (see ``hold_target``)."""
+        target = last_action.clone()
+        if self.hold_target == "observed":
+            joints = action_reference(observation.float(), self.action_dim).to(target)
+            target[:-1] = joints[:-1]  # the arm; the gripper command stays
+        if open_gripper:
+            target[-1] = self.action_high[-1]
+        return target
+
     # --------------------------------------------------------------------------------- forward
     def clip(self, action: torch.Tensor) -> torch.Tensor:
         """Clamps joint targets ``[..., 8]`` into the joint limits and the gripper into ``[-1, 1]``."""
@@ -741,15 +763,15 @@ class ForgeTreePolicy(KeyedModule):
         if due:
             self._replan(due, observation, tensordict, nfe)
         targets = []
-        for state, hold in zip(self._envs, holding):
+        for i, (state, hold) in enumerate(zip(self._envs, holding)):
             if hold:
                 state.window = None  # plan afresh once a relation breaks
                 state.episode.held_steps += 1
-                target = state.last_action.clone()
-                if hold == "open":
-                    target[-1] = self.action_high[-1]
-                targets.append(target)
+                if state.hold_action is None:
+                    state.hold_action = self._hold_action(state.last_action, observation[i], open_gripper=hold == "open")
+                targets.append(state.hold_action)
             else:
+                state.hold_action = None
                 targets.append(self.denormalize(state.window.x[state.window.pointer], state.reference))
                 state.window.pointer += 1
             state.episode.actions += 1

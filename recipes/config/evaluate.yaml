@@ -26,6 +26,8 @@ policy:                   # ForgeTreePolicy options shared by all variants
                           # targets (gripper open where the goal asks for a release); every variant alike.
                           # StackCube, DP eta 1, 50 paired episodes: success 13 vs 11 without, at the end
                           # 12 vs 0 (docs/results.md, session 6)
+  hold_target: observed   # a hold sends the arm joints observed at its first step; last_action (session 6)
+                          # kept a hand pressed on the placed cube, which then jittered, never static
   warm_start_level: 1000  # replan from pure noise: on PickCube tuning seeds 50000-50019 a whole-window MCTD
                           # sample succeeded 8/20 from fresh windows, 2/20 warm-started at 600 (docs/results.md)
   num_inference_steps: 32

@@ -554,7 +554,7 @@ def _with_cube_at_goal(td: TensorDict, at_goal: bool) -> TensorDict:
 
 @pytest.mark.parametrize("variant", ["diffusion_policy", "mctd"])
 def test_hold_when_satisfied_repeats_the_last_action_and_replans_when_a_relation_breaks(variant):
-    policy = make_policy(variant, hold_when_satisfied=True)
+    policy = make_policy(variant, hold_when_satisfied=True, hold_target="last_action")
     assert ("scene" in policy.in_keys) and ("instruction" in policy.in_keys)
     td = observation_td((2,))
     first = policy(_with_cube_at_goal(td, False))
@@ -568,6 +568,29 @@ def test_hold_when_satisfied_repeats_the_last_action_and_replans_when_a_relation
     resumed = policy(_with_cube_at_goal(td, False))  # the relation broke: a fresh plan, before n_exec ran out
     assert (resumed["planner_nfe"] > 0).all()
     assert [len(s["replan_nfe"]) for s in policy.stats()] == [2, 2]
+
+
+def test_hold_target_observed_freezes_the_arm_where_it_was_at_the_hold_start():
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
+    assert policy.hold_target == "observed"  # the default
+    td = observation_td((2,))
+    first = policy(_with_cube_at_goal(td, False))["action"]
+    start = _with_cube_at_goal(observation_td((2,), seed=1), True)
+    held = policy(start.clone())["action"]
+    expected = first.clone()
+    expected[..., :7] = start["observation"][..., :7]  # the observed arm joints; the gripper command as sent
+    assert torch.equal(held, policy.clip(expected))
+    later = _with_cube_at_goal(observation_td((2,), seed=2), True)  # the arm moved during the hold
+    assert torch.equal(policy(later)["action"], held)  # the targets of the hold's first step, not a drift
+    policy(_with_cube_at_goal(td, False))  # the relation broke: plan again
+    restart = policy(later.clone())["action"]  # a new hold starts from where the arm is now
+    expected[..., :7] = later["observation"][..., :7]
+    assert torch.equal(restart[..., :7], policy.clip(expected)[..., :7])
+
+
+def test_unknown_hold_target_is_refused():
+    with pytest.raises(ValueError, match="unknown hold_target 'current'"):
+        make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="current")
 
 
 def test_hold_when_satisfied_plans_at_an_episode_start_even_at_the_goal():
@@ -590,12 +613,12 @@ def test_hold_opens_the_gripper_where_the_goal_asks_for_a_release():
     def place_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
         return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal"), Relation("released", "cube")])
 
-    policy = make_policy("diffusion_policy", hold_when_satisfied=True, scene_graph_fn=place_graph)
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="last_action", scene_graph_fn=place_graph)
     td = observation_td((1,))
     first = policy(_with_cube_at_goal(td, False))["action"]
     held = policy(_with_cube_at_goal(td, True))["action"]  # the scene's gripper is open: released holds
     assert torch.equal(held[..., :7], first[..., :7])
     assert held[..., 7].item() == 1.0  # the env's open command, whatever the last one was
-    no_release = make_policy("diffusion_policy", hold_when_satisfied=True)
+    no_release = make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="last_action")
     first = no_release(_with_cube_at_goal(td, False))["action"]
     assert torch.equal(no_release(_with_cube_at_goal(td, True))["action"], first)  # near only: gripper as it was
