@@ -49,10 +49,10 @@ def _checkpoint(cfg: DictConfig, variant: str) -> Path:
     return Path(to_absolute_path(cfg.checkpoint_dir)) / cfg.checkpoints[head]
 
 
-def _make_env_fn(task: str, max_steps: int, video: bool):
+def _make_env_fn(task: str, max_steps: int, video: bool, reconfigure: bool):
     def make_env():
         return ManiSkillEnv(task, max_episode_steps=max_steps, terminate_on_success=False,
-                            render_mode="rgb_array" if video else None)
+                            render_mode="rgb_array" if video else None, reconfigure_on_reset=reconfigure)
 
     return make_env
 
@@ -88,7 +88,7 @@ def main(cfg: DictConfig) -> None:
             bar.set_postfix(success=f"{successes}/{bar.n}")
 
         episodes = run_episodes(
-            _make_env_fn(cfg.env_id, max_steps, bool(cfg.video)), policy, num_episodes=int(cfg.episodes),
+            _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode)), policy, num_episodes=int(cfg.episodes),
             seed=int(cfg.seed), max_steps=max_steps, num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
             success_hold_steps=int(cfg.success_hold_steps), on_episode=on_episode, record_frames=bool(cfg.video),
             policy_seed=int(cfg.policy.seed) if cfg.reseed_policy_each_episode else None,
@@ -113,7 +113,8 @@ def main(cfg: DictConfig) -> None:
 def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int) -> dict:
     """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json)."""
     return {"policy": policy_options, "max_steps": max_steps, "success_hold_steps": int(cfg.success_hold_steps),
-            "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode)}
+            "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode),
+            "reconfigure_each_episode": bool(cfg.reconfigure_each_episode)}
 
 
 def _write_video(path: Path, frames) -> None:

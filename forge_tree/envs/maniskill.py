@@ -80,6 +80,11 @@ class ManiSkillEnv(EnvBase):
             else ``sparse``.
         render_mode: ``None`` (no rendering) or ``"rgb_array"`` for videos.
         terminate_on_success: end an episode as soon as ``success`` is reached.
+        reconfigure_on_reset: rebuild the simulated scene at every full reset (ManiSkill's
+            ``reconfigure`` option, about 0.3 s on the CPU backend). Without it an episode's dynamics
+            can depend on the episodes before it in the same env, not only on its seed: on StackCube
+            the same seed and actions gave different trajectories after a grasp (docs/results.md,
+            session 7). Partial resets (``_reset`` masks) never reconfigure.
         device: device of the output tensors; defaults to the simulator's.
 
     Examples:
@@ -103,6 +108,7 @@ class ManiSkillEnv(EnvBase):
         reward_mode: str | None = None,
         render_mode: str | None = None,
         terminate_on_success: bool = True,
+        reconfigure_on_reset: bool = False,
         device: torch.device | str | None = None,
     ) -> None:
         self.task = get_task_spec(env_id)
@@ -120,6 +126,7 @@ class ManiSkillEnv(EnvBase):
         self.sim_backend = sim_backend
         self.max_episode_steps = max_episode_steps or self.task.max_episode_steps
         self.terminate_on_success = terminate_on_success
+        self.reconfigure_on_reset = bool(reconfigure_on_reset)
         gym = _import_maniskill()
         self._env = gym.make(
             env_id,
@@ -199,6 +206,8 @@ class ManiSkillEnv(EnvBase):
             mask = tensordict.get("_reset").reshape(self.num_envs)
             if not mask.all():
                 options["env_idx"] = mask.nonzero().squeeze(-1).to(self._unwrapped.device)
+        if self.reconfigure_on_reset and "env_idx" not in options:
+            options["reconfigure"] = True
         seed = self._next_seed
         self._next_seed = None
         if seed is not None and self.num_envs > 1:

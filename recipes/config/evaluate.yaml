@@ -51,6 +51,9 @@ reseed_policy_each_episode: true  # the policy's generator restarts at every epi
                           # runs that differ in one option are paired episode by episode, and a run split
                           # over seed ranges equals the whole run. false: one stream over all episodes
                           # (sessions 1-5 ran that way; docs/results.md)
+reconfigure_each_episode: true  # rebuild the ManiSkill scene at every episode reset: without it an episode's
+                          # dynamics depend on the episodes before it in the env (StackCube, docs/results.md,
+                          # session 7), so split and paired runs were not exact. false: sessions 1-6
 out_dir: results/${env_id}
 video: false              # record the first episode of each run (needs rendering)
 progress: true

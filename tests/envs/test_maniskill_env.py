@@ -59,6 +59,30 @@ def test_demo_actions_replayed_through_env_reach_success(env, stackcube_episodes
     assert success
 
 
+def _replay(env: ManiSkillEnv, episode) -> torch.Tensor:
+    env.set_seed(episode.seed)
+    td = env.reset()
+    observations = []
+    for a in episode.actions:
+        td["action"] = torch.as_tensor(a).reshape(1, -1)
+        td = env.step(td)["next"].clone()
+        observations.append(td["observation"])
+    return torch.cat(observations)
+
+
+def test_reconfigure_on_reset_makes_an_episode_independent_of_the_ones_before(stackcube_episodes):
+    first, second = stackcube_episodes[:2]
+    alone = ManiSkillEnv("StackCube-v1", terminate_on_success=False, reconfigure_on_reset=True)
+    after = ManiSkillEnv("StackCube-v1", terminate_on_success=False, reconfigure_on_reset=True)
+    try:
+        expected = _replay(alone, second)
+        _replay(after, first)  # a grasp and a stack: contacts the simulator could carry over
+        assert torch.equal(_replay(after, second), expected)
+    finally:
+        alone.close()
+        after.close()
+
+
 def test_wrong_action_shape_is_refused(env):
     td = env.reset()
     td["action"] = torch.zeros(1, 7)
