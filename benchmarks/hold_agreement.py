@@ -8,9 +8,11 @@ seeds), and at every held step reads ManiSkill's own ``evaluate()`` flags. It pr
 episode that held, then a summary: episodes, successes, episodes that held, episodes that held and
 never succeeded, and the held steps per combination of ManiSkill flags. The last column counts the held steps whose
 observed scene also meets every relation at ManiSkill's success tolerances (``success_graph``): the
-hold itself judges with the planner's tolerances.
+hold itself judges with the planner's tolerances. Every episode starts in a rebuilt scene
+(``reconfigure_on_reset``), so two runs that differ in one option are paired episode by episode.
 
     .venv/bin/python benchmarks/hold_agreement.py StackCube-v1 --seeds 50 --dp-eta 1
+    .venv/bin/python benchmarks/hold_agreement.py StackCube-v1 --seeds 50 --hold-target last_action  # session 6
 """
 from __future__ import annotations
 
@@ -35,11 +37,14 @@ def _flags(env) -> dict[str, bool]:
     return {k: bool(v.reshape(-1)[0]) for k, v in info.items() if k.startswith("is_") or k == "success"}
 
 
-def run(env_id: str, checkpoint: str, *, variant: str, seeds: range, dp_eta: float) -> list[dict]:
+def run(env_id: str, checkpoint: str, *, variant: str, seeds: range, dp_eta: float,
+        hold_target: str | None = None) -> list[dict]:
     options = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
     options.update(hold_when_satisfied=True, diffusion_policy_eta=dp_eta)
+    if hold_target is not None:
+        options["hold_target"] = hold_target
     steps = get_task_spec(env_id).max_episode_steps
-    env = ManiSkillEnv(env_id, max_episode_steps=steps, terminate_on_success=False)
+    env = ManiSkillEnv(env_id, max_episode_steps=steps, terminate_on_success=False, reconfigure_on_reset=True)
     adapter = scene_graph_for(env_id)
     policy = make_policy(variant, checkpoint, env_id=env_id, observation_dim=env.observation_spec["observation"].shape[-1],
                          scene_graph_fn=adapter, options=options)
@@ -79,12 +84,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=TUNING_SEED)
     parser.add_argument("--dp-eta", type=float, default=1.0, help="DDIM eta of the Diffusion Policy")
+    parser.add_argument("--hold-target", default=None, help="ForgeTreePolicy hold_target (default: evaluate.yaml's)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     checkpoint = args.checkpoint or str(ROOT / "checkpoints" / args.env_id / "dp_full_sequence.pt")
     rows = run(args.env_id, checkpoint, variant=args.variant, seeds=range(args.first_seed, args.first_seed + args.seeds),
-               dp_eta=args.dp_eta)
-    print(f"{args.env_id}, {args.variant}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1}, hold on")
+               dp_eta=args.dp_eta, hold_target=args.hold_target)
+    print(f"{args.env_id}, {args.variant}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1}, hold on, "
+          f"hold_target {args.hold_target or 'as evaluate.yaml'}")
     print("| seed | success | first held step | held steps by ManiSkill flags | held steps at success tolerances |")
     print("|---|---|---|---|---|")
     total = collections.Counter()
