@@ -9,6 +9,7 @@ runner keeps one policy generator across its episodes.
   the gripper is closed) and where it leaves the TCP relative to cubeB, token 0 and the last token
   (forward kinematics of the joint targets), and how many tokens run before the next replan.
 - ``--commit-to-release N``: the policy option of that name (``None`` by default here, as before it existed).
+- ``--variant df --checkpoint <a stage head>``: the same for another evaluation variant.
 
     .venv/bin/python benchmarks/trace_stackcube.py 100000 100001 --checkpoint checkpoints/StackCube-v1/dp_full_sequence.pt
     .venv/bin/python benchmarks/trace_stackcube.py 50000 50001 --plans
@@ -20,6 +21,7 @@ import argparse
 import torch
 
 from forge_tree.envs.maniskill import ManiSkillEnv
+from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.evaluation.factory import make_policy
 from forge_tree.modules.kinematics import PandaKinematics
 
@@ -82,12 +84,14 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=40)
     parser.add_argument("--plans", action="store_true", help="one row per replan: where the plan releases")
     parser.add_argument("--commit-to-release", type=int, default=None)
+    parser.add_argument("--variant", default="diffusion_policy", help="an evaluate.py variant, e.g. df with a stage head")
     args = parser.parse_args()
     torch.set_num_threads(1)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False)
     obs_dim = env.observation_spec["observation"].shape[-1]
     options = dict(n_exec=32, num_inference_steps=32, stride=4, seed=0, commit_to_release=args.commit_to_release)
-    policy = make_policy("diffusion_policy", args.checkpoint, env_id=ENV_ID, observation_dim=obs_dim, options=options)
+    policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, observation_dim=obs_dim, options=options,
+                         scene_graph_fn=scene_graph_for(ENV_ID))
     if args.plans:
         print("| seed | replan step | cubeA - cubeB (m) | first release token | plan TCP - cubeB, token 0 | last token | tokens run |")
         print("|---|---|---|---|---|---|---|")
