@@ -87,9 +87,10 @@ def main(cfg: DictConfig) -> None:
             bar.update(1)
             bar.set_postfix(success=f"{successes}/{bar.n}")
 
+        make_env = _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode))
         episodes = run_episodes(
-            _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode)), policy, num_episodes=int(cfg.episodes),
-            seed=int(cfg.seed), max_steps=max_steps, num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
+            make_env, policy, num_episodes=int(cfg.episodes), seed=int(cfg.seed), max_steps=max_steps,
+            num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
             success_hold_steps=int(cfg.success_hold_steps), on_episode=on_episode, record_frames=bool(cfg.video),
             policy_seed=int(cfg.policy.seed) if cfg.reseed_policy_each_episode else None,
         )

@@ -708,7 +708,7 @@ class ForgeTreePolicy(KeyedModule):
             nfe[i] = result.nfe
 
     def _satisfied(self, tensordict: TensorDictBase, n: int) -> list[bool | str]:
-        """Per env: every goal relation holds in the observed scene and there is an action to repeat
+        """Per env: every goal relation holds in the observed scene and an action was sent before
         (``"open"`` where a relation asks for a release, else ``True``), or ``False``."""
         keys = self.tensor_keys
         if keys.scene not in tensordict.keys(include_nested=True):

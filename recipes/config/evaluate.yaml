@@ -22,8 +22,8 @@ policy:                   # ForgeTreePolicy options shared by all variants
   n_exec: 32              # tokens executed per replan; 32 beat 8 and 16 on tuning seeds 50000+ (docs/results.md)
   commit_to_release: 4    # N: holding and the plan releases at token k >= n_exec, execute through k + N
                           # (a head that plans its release beyond n_exec never releases; docs/results.md)
-  hold_when_satisfied: true  # while every goal relation holds in the observed scene, repeat the last joint
-                          # targets (gripper open where the goal asks for a release); every variant alike.
+  hold_when_satisfied: true  # while every goal relation holds in the observed scene, hold the arm (hold_target;
+                          # gripper open where the goal asks for a release); every variant alike.
                           # StackCube, DP eta 1, 50 paired episodes: success 13 vs 11 without, at the end
                           # 12 vs 0 (docs/results.md, session 6)
   hold_target: observed   # a hold sends the arm joints observed at its first step; last_action (session 6)
