@@ -50,8 +50,10 @@ def _checkpoint(cfg: DictConfig, variant: str) -> Path:
 
 
 def _make_env_fn(task: str, max_steps: int, video: bool, reconfigure: bool):
+    # The evaluation reads success, never the reward: a sparse reward spares ManiSkill's dense one,
+    # three quarters of a PegInsertionSide step on the CPU backend (docs/results.md, session 8).
     def make_env():
-        return ManiSkillEnv(task, max_episode_steps=max_steps, terminate_on_success=False,
+        return ManiSkillEnv(task, max_episode_steps=max_steps, terminate_on_success=False, reward_mode="sparse",
                             render_mode="rgb_array" if video else None, reconfigure_on_reset=reconfigure)
 
     return make_env

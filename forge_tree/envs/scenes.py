@@ -25,6 +25,7 @@ from torch import Tensor
 from forge_tree.envs.relation_parser import RelationParser, RuleBasedParser
 from forge_tree.envs.task_scenes import TASK_SCENES, TaskScene
 from forge_tree.envs.task_specs import get_task_spec
+from forge_tree.modules.plan_scoring import collision_penalties
 from forge_tree.modules.scene_graph import KinematicsLike, Relation, SceneGraph
 from forge_tree.modules.scene_options import CollisionOptions, PredicateOptions, ScoreWeights
 
@@ -261,18 +262,18 @@ class SceneAdapter:
             batch_size=batch,
         )
         if joints is not None:
-            out["collision"] = self._collision(graph, joints)
             touching = dataclasses.replace(self.collisions, link_margin=0.0, object_margin=0.0)
-            touching_graph = self.success_graph(scene, instruction, collisions=touching)
-            out["in_collision"] = self._collision(touching_graph, joints) > 0
+            penalty, contact = self._collision(graph, joints, [self.collisions, touching])
+            out["collision"] = penalty
+            out["in_collision"] = contact > 0
         return out
 
-    def _collision(self, graph: SceneGraph, joints: Tensor) -> Tensor:
+    def _collision(self, graph: SceneGraph, joints: Tensor, options: list[CollisionOptions]) -> list[Tensor]:
         joints = joints.to(graph.objects["position"])
         if joints.shape[-1] < 7:
             raise ValueError(f"joints need the 7 arm joint positions, got shape {tuple(joints.shape)}")
         token = joints[..., :8] if joints.shape[-1] >= 8 else torch.nn.functional.pad(joints, (0, 1), value=0.04)
-        return graph.score_terms(token.unsqueeze(-2))["collision"]
+        return collision_penalties(graph, token.unsqueeze(-2), options)
 
     def __repr__(self) -> str:
         return f"SceneAdapter({self.task.env_id!r}, parser={type(self.parser).__name__})"

@@ -278,6 +278,8 @@ def capsule_box_penalty(
         reach = 0.5 * (p1 - p0).norm(dim=-1) + radius + half_size.norm(dim=-1)
         candidate = ((midpoint - center).norm(dim=-1) - reach < margin).expand(shape)
         index = candidate.nonzero(as_tuple=True)
+    if index[0].numel() == 0:  # every pair is far: skip the search's per-call overhead (one pose, per step)
+        return p0.new_zeros(shape)
 
     def pick(x: Tensor, feature_ndim: int) -> Tensor:
         return x.expand(*shape, *x.shape[x.dim() - feature_ndim :])[index]

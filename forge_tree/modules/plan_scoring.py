@@ -42,9 +42,11 @@ from forge_tree.modules.scene_graph import GRIPPER, SceneState
 
 if TYPE_CHECKING:
     from forge_tree.modules.scene_graph import SceneGraph
+    from forge_tree.modules.scene_options import CollisionOptions
 
 __all__ = [
     "PlanRollout",
+    "collision_penalties",
     "plan_return",
     "potential",
     "relation_progress",
@@ -164,8 +166,14 @@ def _link_indices(selected: Sequence[int] | None, default: range) -> list[int]:
     return list(default) if selected is None else list(selected)
 
 
-def _collision(graph: SceneGraph, joints: Tensor, plan: PlanRollout, capsules: _Capsules) -> Tensor:
-    options = graph.collision_options
+def _collision(
+    graph: SceneGraph,
+    joints: Tensor,
+    plan: PlanRollout,
+    capsules: _Capsules,
+    options: CollisionOptions | None = None,
+) -> Tensor:
+    options = options or graph.collision_options
     ndim = joints.dim() - 2
     start, end, radius = capsules
     num_links = start.shape[-2]
@@ -198,6 +206,39 @@ def _collision(graph: SceneGraph, joints: Tensor, plan: PlanRollout, capsules: _
         total = total + collision_penalty(gap, margin).sum((-1, -2))
     tcp_height = plan.tcp_position[..., 2]
     return total + collision_penalty(tcp_height, options.tcp_table_clearance).sum(-1)
+
+
+def collision_penalties(
+    graph: SceneGraph, joints: Tensor, options: Sequence[CollisionOptions]
+) -> list[Tensor]:
+    """The ``collision`` term of plans ``joints [*S, *B, L, 8]`` under each of several collision options.
+
+    One forward-kinematics pass and one attach rollout serve every entry of ``options``, so judging a
+    configuration with and without margins costs little more than one of them (the evaluation does
+    this at every step). Entry ``i`` equals ``score_terms(...)["collision"]`` of ``graph`` built with
+    ``options[i]``.
+
+    Examples:
+        >>> import dataclasses
+        >>> from tensordict import TensorDict
+        >>> from forge_tree.modules.kinematics import PandaKinematics
+        >>> from forge_tree.modules.scene_graph import SceneGraph
+        >>> from forge_tree.modules.scene_options import CollisionOptions
+        >>> cube = TensorDict(position=torch.tensor([0.0, 0.0, 0.02]), orientation=torch.tensor([1.0, 0, 0, 0]),
+        ...     half_size=torch.full((3,), 0.02))
+        >>> scene = TensorDict(cube=cube, tcp_position=torch.tensor([0.0, 0.0, 0.3]),
+        ...     tcp_orientation=torch.tensor([0.0, 1, 0, 0]), gripper_opening=torch.tensor([0.08]))
+        >>> graph = SceneGraph.from_scene(scene, [], kinematics=PandaKinematics())
+        >>> low = torch.tensor([[0.0, 1.2, 0.0, -1.2, 0.0, 2.4, 0.79, 1.0]])  # the hand near the table
+        >>> loose = CollisionOptions()
+        >>> touching = dataclasses.replace(loose, link_margin=0.0, object_margin=0.0)
+        >>> with_margins, without = collision_penalties(graph, low, [loose, touching])
+        >>> bool(with_margins >= without)
+        True
+    """
+    tcp, capsules = _forward_kinematics(graph, joints)
+    plan = rollout(graph, joints, tcp_position=tcp)
+    return [_collision(graph, joints, plan, capsules, o) for o in options]
 
 
 def _roughness(joints: Tensor, boundaries: Tensor | Sequence[int] | None) -> Tensor:

@@ -205,3 +205,15 @@ def test_penalty_with_broad_phase_matches_the_full_computation():
     (grad_full,) = torch.autograd.grad(full.sum(), p0)
     (grad_fast,) = torch.autograd.grad(fast.sum(), p0)
     assert torch.allclose(grad_fast, grad_full)
+
+
+def test_penalty_of_pairs_all_beyond_the_margin_is_zero_in_the_full_shape():
+    p0 = torch.tensor([[5.0, 0.0, 0.0], [0.0, 5.0, 0.0]], dtype=torch.float64).unsqueeze(-2)  # [2, 1, 3]
+    p1 = p0 + 0.1
+    center = torch.zeros(3, 3, dtype=torch.float64)  # three boxes at the origin
+    half = torch.full((3, 3), 0.1, dtype=torch.float64)
+    rotation = torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
+    fast = capsule_box_penalty(p0, p1, 0.05, center, rotation, half, 0.1)
+    full = collision_penalty(capsule_box_distance(p0, p1, 0.05, center, rotation, half), 0.1)
+    assert fast.shape == full.shape == (2, 3)
+    assert torch.equal(fast, full) and not fast.any()

@@ -228,13 +228,19 @@ class TestFastHeuristics:
         assert holding.relation_progress(tcp, above_b).item() == pytest.approx(phi_now)
 
 
+PANDA_RELATIONS = [Relation("grasped", "cube"), Relation("near", "other", "gripper")]
+
+
+def _panda_scene():
+    # The obstacle, which no relation names, sits in the way of the random plans: collisions are active.
+    return _scene(tcp=(0.0, 0.0, 0.17), cube=(0.05, 0.05, 0.02), other=(0.1, -0.1, 0.02), obstacle=(0.0, 0.05, 0.22))
+
+
 @pytest.fixture(scope="module")
 def panda_graph():
-    # The obstacle, which no relation names, sits in the way of the random plans: collisions are active.
-    scene = _scene(tcp=(0.0, 0.0, 0.17), cube=(0.05, 0.05, 0.02), other=(0.1, -0.1, 0.02), obstacle=(0.0, 0.05, 0.22))
     return SceneGraph.from_scene(
-        scene,
-        [Relation("grasped", "cube"), Relation("near", "other", "gripper")],
+        _panda_scene(),
+        PANDA_RELATIONS,
         kinematics=PandaKinematics(dtype=torch.float64),
         collisions=CollisionOptions(iterations=40),
     )
@@ -278,3 +284,23 @@ def test_potential_fn_denormalizes_first(stack_graph):
     scale = torch.tensor([0.5] * 7 + [0.02], dtype=torch.float64)
     potential_fn = stack_graph.potential_fn(lambda z: z * scale)
     assert torch.allclose(potential_fn(plans / scale), stack_graph.potential(plans))
+
+
+def test_collision_penalties_equal_score_terms_under_each_option(panda_graph):
+    import dataclasses
+
+    from forge_tree.modules.plan_scoring import collision_penalties
+
+    g = torch.Generator().manual_seed(3)
+    rest = torch.tensor(REST + (OPEN,), dtype=torch.float64)
+    joints = rest + 0.3 * torch.randn(6, 1, 8, generator=g, dtype=torch.float64)  # one pose per plan
+    loose = panda_graph.collision_options
+    options = [loose, dataclasses.replace(loose, link_margin=0.0, object_margin=0.0)]
+    shared = collision_penalties(panda_graph, joints, options)
+    for option, penalty in zip(options, shared):
+        alone = SceneGraph.from_scene(
+            _panda_scene(), PANDA_RELATIONS, kinematics=panda_graph.kinematics, collisions=option
+        ).score_terms(joints)["collision"]
+        assert penalty.shape == (6,)
+        assert torch.equal(penalty, alone)
+    assert (shared[0] > shared[1]).any() and (shared[0] >= shared[1]).all()
