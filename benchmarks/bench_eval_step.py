@@ -18,6 +18,7 @@ import torch
 
 from forge_tree.envs.maniskill import ManiSkillEnv, default_reward_mode
 from forge_tree.envs.scenes import task_progress
+from forge_tree.modules.plan_scoring import observed_gripper_command
 
 TASKS = ["PickCube-v1", "StackCube-v1", "StackPyramid-v1", "PegInsertionSide-v1"]
 
@@ -45,7 +46,8 @@ def _two_pass_collision(adapter, td) -> tuple[torch.Tensor, torch.Tensor]:
     """Session 7's metrics path: a scene graph and a full ``score_terms`` per collision option."""
     scene = td["scene"]
     graph = adapter.success_graph(scene)
-    token = td["observation"][..., :8].to(graph.objects["position"]).unsqueeze(-2)
+    arm = td["observation"][..., :7].to(graph.objects["position"])
+    token = torch.cat([arm, observed_gripper_command(graph).reshape(1, 1)], dim=-1).unsqueeze(-2)
     penalty = graph.score_terms(token)["collision"]
     touching = dataclasses.replace(adapter.collisions, link_margin=0.0, object_margin=0.0)
     contact = adapter.success_graph(scene, collisions=touching).score_terms(token)["collision"] > 0

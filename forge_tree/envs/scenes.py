@@ -25,7 +25,7 @@ from torch import Tensor
 from forge_tree.envs.relation_parser import RelationParser, RuleBasedParser
 from forge_tree.envs.task_scenes import TASK_SCENES, TaskScene
 from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.modules.plan_scoring import collision_penalties
+from forge_tree.modules.plan_scoring import collision_penalties, observed_gripper_command
 from forge_tree.modules.scene_graph import KinematicsLike, Relation, SceneGraph
 from forge_tree.modules.scene_options import CollisionOptions, PredicateOptions, ScoreWeights
 
@@ -232,8 +232,10 @@ class SceneAdapter:
 
         Keyword Args:
             joints: ``[*S, >=7]`` robot joint positions, e.g. ``observation[..., :9]`` (ManiSkill's state
-                observation starts with the 7 arm and 2 finger positions; entry 7, a finger position,
-                stands for the gripper, open when absent). Adds the collision entries.
+                observation starts with the 7 arm and 2 finger positions). The 7 arm joints are read;
+                the gripper is the scene's, closed where it holds an object or its gap is under 7 cm
+                (:func:`~forge_tree.modules.plan_scoring.observed_gripper_command`), so a held
+                object is not an obstacle. Adds the collision entries.
             tolerance: a relation holds where ``phi_r <= tolerance`` (m or rad). The tolerances of the
                 relations themselves live in ``success_predicates``, so the default is exact.
 
@@ -272,7 +274,8 @@ class SceneAdapter:
         joints = joints.to(graph.objects["position"])
         if joints.shape[-1] < 7:
             raise ValueError(f"joints need the 7 arm joint positions, got shape {tuple(joints.shape)}")
-        token = joints[..., :8] if joints.shape[-1] >= 8 else torch.nn.functional.pad(joints, (0, 1), value=0.04)
+        gripper = observed_gripper_command(graph).reshape(joints.shape[:-1] + (1,))
+        token = torch.cat([joints[..., :7], gripper], dim=-1)
         return collision_penalties(graph, token.unsqueeze(-2), options)
 
     def __repr__(self) -> str:

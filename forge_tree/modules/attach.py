@@ -6,7 +6,8 @@ rule, applied token by token:
 - the gripper is *closed* on tokens whose gripper command is below ``closed_threshold`` (``pd_joint_pos``
   commands the gripper in ManiSkill's normalized range: 1 open, -1 closed);
 - on a closing token (closed now, open on the token before), the object nearest to the TCP is
-  attached if its centre lies within ``grasp_radius``; its offset from the TCP is frozen there;
+  attached if its centre (with ``grasp_axis``: its grasp segment, so a peg held near its end counts)
+  lies within ``grasp_radius``; the offset of its centre from the TCP is frozen there;
 - while closed, an attached object sits at ``tcp + offset`` (positions only: orientations are held);
 - on an opening token it is released and stays where it was let go (no drop to a support: the
   vertical tolerance of ``on_top`` absorbs a low release).
@@ -20,6 +21,8 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+from forge_tree.modules.predicates import grasp_point
 
 __all__ = ["AttachRollout", "attach_rollout", "gripper_closed", "gripper_switches"]
 
@@ -74,6 +77,7 @@ def attach_rollout(
     object_position: Tensor,
     *,
     grasp_radius: float = 0.03,
+    grasp_axis: Tensor | None = None,
     held: Tensor | None = None,
     tcp_start: Tensor | None = None,
     was_closed: Tensor | bool | None = None,
@@ -88,6 +92,9 @@ def attach_rollout(
 
     Keyword Args:
         grasp_radius: an object is caught on a closing token if its centre is this close to the TCP.
+        grasp_axis: ``[..., N, 3]`` half grasp segments (:func:`~forge_tree.modules.predicates.grasp_axis`):
+            the distance is then to the segment's nearest point, so a long object held near its end is
+            caught. Default: the centres.
         held: ``[..., N]`` bool, objects already held before the first token (offsets from
             ``tcp_start``). At most one should be True.
         tcp_start: ``[..., 3]`` TCP position before the first token; required with ``held``.
@@ -132,7 +139,8 @@ def attach_rollout(
         attached = attached & now_closed.unsqueeze(-1)
         closing = now_closed & ~previous_closed
         with torch.no_grad():
-            distance = (position - tcp.unsqueeze(-2)).norm(dim=-1)
+            reach_point = position if grasp_axis is None else grasp_point(position, grasp_axis, tcp.unsqueeze(-2))
+            distance = (reach_point - tcp.unsqueeze(-2)).norm(dim=-1)
             reachable = closing.unsqueeze(-1) & (distance < grasp_radius)
             nearest = torch.where(reachable, distance, torch.full_like(distance, float("inf"))).argmin(-1)
             caught = reachable.any(-1, keepdim=True) & (

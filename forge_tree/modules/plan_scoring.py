@@ -47,6 +47,7 @@ if TYPE_CHECKING:
 __all__ = [
     "PlanRollout",
     "collision_penalties",
+    "observed_gripper_command",
     "plan_return",
     "potential",
     "relation_progress",
@@ -93,6 +94,19 @@ def _forward_kinematics(graph: SceneGraph, joints: Tensor) -> tuple[Tensor, _Cap
     return kinematics.tcp_position(joints), _Capsules(*kinematics.link_capsules(joints))
 
 
+def observed_gripper_command(graph: SceneGraph) -> Tensor:
+    """``[*S]`` the gripper command (-1 closed, +1 open) that leaves the observed gripper as it is.
+
+    Closed where :func:`rollout` counts the gripper closed before a plan's first token: an object is
+    held, or the measured gap is under 7 cm. A token that pairs the observed arm joints with this
+    command judges the configuration as it is, a held object still held (a finger *position* in
+    the command's place would read as open, and drop it).
+    """
+    now = graph.state()
+    closed = graph.held_objects().any(-1) | (now.gripper_opening < _CLOSING_GAP)
+    return torch.where(closed, -1.0, 1.0).to(now.gripper_opening)
+
+
 def rollout(graph: SceneGraph, joints: Tensor, *, tcp_position: Tensor | None = None) -> PlanRollout:
     """Forward kinematics plus the attach model for plans ``joints [*S, *B, L, 8]``.
 
@@ -115,6 +129,7 @@ def rollout(graph: SceneGraph, joints: Tensor, *, tcp_position: Tensor | None = 
         closed,
         graph.align(now.object_position, ndim),
         grasp_radius=graph.predicate_options.grasp_radius,
+        grasp_axis=graph.align(graph.grasp_axis, ndim),
         held=graph.align(held, ndim),
         tcp_start=graph.align(now.tcp_position, ndim),
         was_closed=graph.align(was_closed, ndim),

@@ -18,6 +18,8 @@ from forge_tree.modules.rotations import quaternion_multiply, quaternion_to_matr
 
 __all__ = [
     "aligned_with_violation",
+    "grasp_axis",
+    "grasp_point",
     "grasped_violation",
     "in_violation",
     "left_of_violation",
@@ -164,6 +166,40 @@ def aligned_with_violation(
             cosine = cosine.abs()
         theta = torch.atan2(safe_norm(torch.linalg.cross(u, v, dim=-1)), cosine)
     return torch.relu(theta - tolerance)
+
+
+def grasp_axis(rotation: Tensor, half_size: Tensor) -> Tensor:
+    """Half of each box's grasp segment, ``[..., 3]`` in world coordinates.
+
+    The segment runs along the box's longest axis and ends one thinnest half-extent short of the
+    box's faces: where a parallel gripper can close on the box with its fingers inside it. A cube's
+    segment is its centre (the vector is exactly zero); a peg's runs along its length, so a grasp
+    near its end is a grasp of the peg.
+
+    Examples:
+        >>> grasp_axis(torch.eye(3), torch.tensor([0.1, 0.02, 0.02]))
+        tensor([0.0800, 0.0000, 0.0000])
+        >>> grasp_axis(torch.eye(3), torch.full((3,), 0.02))
+        tensor([0., 0., 0.])
+    """
+    longest = half_size.argmax(-1, keepdim=True)
+    reach = half_size.gather(-1, longest) - half_size.min(-1, keepdim=True).values
+    local = torch.zeros_like(half_size).scatter(-1, longest, reach)
+    return (rotation @ local.unsqueeze(-1)).squeeze(-1)
+
+
+def grasp_point(position: Tensor, axis: Tensor, tcp_position: Tensor) -> Tensor:
+    """The point of each object's grasp segment ``position +- axis`` nearest to the TCP, ``[..., 3]``.
+
+    With a zero ``axis`` (a cube) this is ``position`` itself, bit for bit.
+
+    Examples:
+        >>> peg, axis = torch.tensor([0.0, 0.0, 0.02]), torch.tensor([0.08, 0.0, 0.0])
+        >>> grasp_point(peg, axis, torch.tensor([0.06, 0.01, 0.02]))  # near the peg's end
+        tensor([0.0600, 0.0000, 0.0200])
+    """
+    along = ((tcp_position - position) * axis).sum(-1) / axis.square().sum(-1).clamp_min(1e-12)
+    return position + along.clamp(-1.0, 1.0).unsqueeze(-1) * axis
 
 
 def grasped_violation(

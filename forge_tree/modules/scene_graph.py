@@ -187,6 +187,7 @@ class SceneGraph:
         self.object_rotation = quaternion_to_matrix(objects["orientation"])
         self.object_half_height = P.vertical_half_extent(self.object_rotation, objects["half_size"])
         self.closed_width = 2.0 * objects["half_size"].min(-1).values + self.predicate_options.grasp_slack
+        self.grasp_axis = P.grasp_axis(self.object_rotation, objects["half_size"])
         named = {name for r in self.relations for name in (r.a, r.b)}
         self.related_objects = torch.tensor(
             [name in named for name in self.object_names], dtype=torch.bool, device=objects.device
@@ -344,14 +345,16 @@ class SceneGraph:
         """``[..., N]`` bool: the one object (at most) that ``grasped`` holds in ``state``."""
         state = self.state() if state is None else state
         ndim = state.tcp_position.dim() - 1
+        tcp = state.tcp_position.unsqueeze(-2)
+        reach_point = P.grasp_point(state.object_position, self.align(self.grasp_axis, ndim), tcp)
         phi = P.grasped_violation(
-            state.object_position,
-            state.tcp_position.unsqueeze(-2),
+            reach_point,
+            tcp,
             state.gripper_opening.unsqueeze(-1),
             self.align(self.closed_width, ndim),
             radius=self.predicate_options.grasp_radius,
         )
-        distance = (state.object_position - state.tcp_position.unsqueeze(-2)).norm(dim=-1)
+        distance = (reach_point - tcp).norm(dim=-1)
         candidate = torch.where(phi <= 0, distance, torch.full_like(distance, float("inf")))
         nearest = candidate.argmin(-1, keepdim=True)
         one_hot = torch.arange(len(self.object_names), device=phi.device) == nearest
@@ -390,6 +393,10 @@ class SceneGraph:
             return self.align(self.goal_position, ndim).expand(state.tcp_position.shape)
         return state.object_position[..., self._index[name], :]
 
+    def _grasp_point(self, name: str, state: SceneState, ndim: int) -> Tensor:
+        axis = self._object_static(self.grasp_axis, name, ndim)
+        return P.grasp_point(self._position(name, state, ndim), axis, state.tcp_position)
+
     def _object_static(self, tensor: Tensor, name: str, ndim: int) -> Tensor:
         return self.align(tensor.select(len(self.batch_size), self._index[name]), ndim)
 
@@ -404,7 +411,7 @@ class SceneGraph:
         kind, a, b = relation
         if kind == "grasped":
             return P.grasped_violation(
-                self._position(a, state, ndim),
+                self._grasp_point(a, state, ndim),
                 state.tcp_position,
                 state.gripper_opening,
                 self._object_static(self.closed_width, a, ndim),
@@ -412,7 +419,7 @@ class SceneGraph:
             )
         if kind == "released":
             return P.released_violation(
-                self._position(a, state, ndim),
+                self._grasp_point(a, state, ndim),
                 state.tcp_position,
                 state.gripper_opening,
                 self._object_static(self.closed_width, a, ndim),

@@ -24,8 +24,9 @@ class PredicateOptions:
         aligned_axis: body axis compared by ``aligned_with`` (``None``: whole rotation).
         aligned_symmetric: ``aligned_with`` treats opposite axes as aligned.
         aligned_tolerance: ``aligned_with`` angle tolerance (rad).
-        grasp_radius: ``grasped``: object centre within this of the TCP (m); also the attach radius
-            and the reach of ``released``.
+        grasp_radius: ``grasped``: the object's grasp segment (its centre for a cube, the length of a
+            peg: :func:`~forge_tree.modules.predicates.grasp_axis`) within this of the TCP (m); also
+            the attach radius and the reach of ``released``.
         grasp_slack: ``grasped``: the gap may exceed the object's thinnest width by this (m);
             ``released`` needs the gap wider than that.
         near_radius: ``near`` radius (m).

@@ -210,3 +210,37 @@ class TestAgreementWithManiSkillSuccess:
             stackcube_episodes, "StackCube-v1", instruction="the red cube on the green cube"
         )
         assert on_top_only.false_positives > with_release.false_positives
+
+
+@pytest.fixture(scope="module")
+def peg_episode(tmp_path_factory):
+    from forge_tree.data.trajectories import read_trajectories
+    from forge_tree.envs.demos import DemoConfig, generate_demos
+
+    out = tmp_path_factory.mktemp("peg") / "PegInsertionSide-v1"
+    # seed 2: the first seed the motion planner solves (0 and 1 fail), so one attempt is enough
+    generate_demos(DemoConfig("PegInsertionSide-v1", str(out), num_episodes=1, start_seed=2, episodes_per_shard=1))
+    return read_trajectories(out)[0]
+
+
+def test_a_peg_held_near_its_end_is_held_and_no_obstacle(peg_episode):
+    """The motion planner grasps the peg about 6 cm from its centre, twice the grasp radius.
+
+    Before the grasp segment the scene graph never saw the peg held, and the evaluation counted the
+    gripper holding it as a collision on every frame it was carried.
+    """
+    from forge_tree.envs.agreement import episode_scene
+
+    scene = episode_scene(peg_episode)
+    adapter = scene_graph_for("PegInsertionSide-v1")
+    graph = adapter(scene)
+    peg = graph.index("peg")
+    carried = adapter.lift_height(graph) > 0.02  # off the table: only the gripper can hold it there
+    centre_distance = (graph.objects["position"][:, peg] - graph.gripper["position"]).norm(dim=-1)
+    assert carried.sum() > 20 and (centre_distance[carried] > 0.05).all()
+    assert graph.held_objects()[carried, peg].all()
+    observation = torch.as_tensor(peg_episode.observations)
+    progress = task_progress("PegInsertionSide-v1").tensors(
+        TensorDict(scene=scene, observation=observation, batch_size=[observation.shape[0]])
+    )
+    assert not progress["in_collision"][carried].any()

@@ -76,3 +76,24 @@ def test_gripper_closed_and_switches():
     assert torch.equal(gripper_closed(gripper), torch.tensor([False, False, True, True, False]))
     assert torch.equal(gripper_switches(gripper), torch.tensor([False, False, True, False, True]))
     assert torch.equal(gripper_switches(gripper, was_closed=True), torch.tensor([True, False, True, False, True]))
+
+
+def test_a_peg_closed_on_near_its_end_is_caught_with_its_grasp_axis():
+    peg = _path([0.0, 0.0, 0.02])  # 20 cm long along x: half grasp segment 8 cm
+    axis = _path([0.08, 0.0, 0.0])
+    tcp = _path([0.07, 0.0, 0.10], [0.07, 0.0, 0.02], [0.07, 0.0, 0.02], [0.07, 0.1, 0.2])
+    closed = torch.tensor([False, False, True, True])
+    by_centre = attach_rollout(tcp, closed, peg, grasp_radius=0.03)
+    assert not by_centre.held.any()  # the centre is 7 cm from the TCP
+    by_segment = attach_rollout(tcp, closed, peg, grasp_radius=0.03, grasp_axis=axis)
+    assert torch.equal(by_segment.held[:, 0], torch.tensor([False, False, True, True]))
+    assert torch.allclose(by_segment.object_position[-1, 0], _path([0.0, 0.1, 0.2]))  # the centre's offset kept
+
+
+def test_a_zero_grasp_axis_changes_nothing():
+    tcp = _path([0.0, 0.0, 0.10], [0.01, 0.0, 0.03], [0.01, 0.0, 0.03], [0.1, 0.1, 0.2])
+    closed = torch.tensor([False, False, True, True])
+    plain = attach_rollout(tcp, closed, CUBES)
+    zero = attach_rollout(tcp, closed, CUBES, grasp_axis=torch.zeros_like(CUBES))
+    assert plain.held[:, 0].any()
+    assert torch.equal(plain.held, zero.held) and torch.equal(plain.object_position, zero.object_position)

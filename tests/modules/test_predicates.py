@@ -7,6 +7,8 @@ import torch
 
 from forge_tree.modules.predicates import (
     aligned_with_violation,
+    grasp_axis,
+    grasp_point,
     grasped_violation,
     released_violation,
     in_violation,
@@ -125,6 +127,30 @@ class TestAlignedWith:
         q = _t(1, 0, 0, 0).requires_grad_()
         aligned_with_violation(q, _t(1, 0, 0, 0), tolerance=0.0).backward()
         assert torch.isfinite(q.grad).all()
+
+
+class TestGraspSegment:
+    def test_a_cube_is_grasped_at_its_centre_bit_for_bit(self):
+        rotation = quaternion_to_matrix(torch.nn.functional.normalize(torch.randn(5, 4, dtype=torch.float64), dim=-1))
+        axis = grasp_axis(rotation, torch.full((5, 3), 0.02, dtype=torch.float64))
+        assert torch.equal(axis, torch.zeros_like(axis))
+        centre = torch.randn(5, 3, dtype=torch.float64)
+        assert torch.equal(grasp_point(centre, axis, torch.randn(5, 3, dtype=torch.float64)), centre)
+
+    def test_a_peg_is_grasped_along_its_length_up_to_one_radius_from_its_ends(self):
+        yaw = quaternion_to_matrix(_t(math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)))  # x -> y
+        axis = grasp_axis(yaw, _t(0.1, 0.02, 0.02))
+        assert torch.allclose(axis.abs(), _t(0.0, 0.08, 0.0), atol=1e-12)
+        peg = _t(0.3, 0.0, 0.02)
+        near_end = grasp_point(peg, axis, _t(0.31, 0.07, 0.05))
+        assert torch.allclose(near_end, _t(0.3, 0.07, 0.02))
+        beyond = grasp_point(peg, axis, _t(0.3, -0.5, 0.02))  # clamped to the segment's end
+        assert torch.allclose(beyond, _t(0.3, -0.08, 0.02))
+
+    def test_gradcheck(self):
+        peg, tcp = _t(0.0, 0.01, 0.02).requires_grad_(), _t(0.05, 0.0, 0.1).requires_grad_()
+        axis = _t(0.08, 0.0, 0.0)
+        assert torch.autograd.gradcheck(lambda p, t: grasp_point(p, axis, t), (peg, tcp))
 
 
 class TestGrasped:
