@@ -1,0 +1,79 @@
+"""Where a PegInsertionSide-v1 episode ends up: the peg's head in the hole's frame along the episode.
+
+A diagnostic of why no variant inserts the peg (docs/results.md, session 8). Every ``--every`` steps
+it prints the peg head's position in the hole's frame (ManiSkill's ``has_peg_inserted``: success
+needs x >= -0.015 m and |y|, |z| within the hole's radius), whether ManiSkill sees the peg grasped,
+the TCP's distance to the peg's centre, whether the scene graph counts the peg held, and the steps
+the evaluation counted in collision since the last row. The policy runs with evaluate.yaml's
+execution options (n_exec 32, hold when satisfied, observed hold target) and is seeded with the
+episode's seed, as `recipes/evaluate.py` does.
+
+    .venv/bin/python benchmarks/trace_peg.py 50000 50001
+    .venv/bin/python benchmarks/trace_peg.py 50000 --variant mctd --budget 16
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+
+import torch
+
+from forge_tree.envs.maniskill import ManiSkillEnv
+from forge_tree.envs.scenes import scene_graph_for, task_progress
+from forge_tree.evaluation.factory import make_policy
+
+ENV_ID = "PegInsertionSide-v1"
+
+
+def _fmt(vector) -> str:
+    return " ".join(f"{float(v):+.3f}" for v in vector)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("seeds", type=int, nargs="+")
+    parser.add_argument("--checkpoint", default=f"checkpoints/{ENV_ID}/dp_full_sequence.pt")
+    parser.add_argument("--variant", default="diffusion_policy", help="an evaluate.py variant")
+    parser.add_argument("--budget", type=int, default=16, help="MCTD simulations per decision (mctd variants)")
+    parser.add_argument("--eta", type=float, default=1.0, help="the Diffusion Policy's DDIM stochasticity")
+    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--every", type=int, default=25)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False, reward_mode="sparse")
+    scene_fn = scene_graph_for(ENV_ID)
+    options = dict(n_exec=32, num_inference_steps=32, stride=4, eta=1.0, diffusion_policy_eta=args.eta,
+                   hold_when_satisfied=True, hold_target="observed", num_simulations=args.budget, seed=0)
+    policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
+                         observation_dim=env.observation_spec["observation"].shape[-1])
+    metrics = task_progress(ENV_ID)
+    print("| seed | step | peg head in the hole's frame (m) | hole radius | grasped (ManiSkill) "
+          "| TCP to peg centre (m) | held (scene graph) | collision steps |")
+    print("|---|---|---|---|---|---|---|---|")
+    for seed in args.seeds:
+        env.set_seed(seed)
+        td = env.reset()
+        policy.reset()
+        policy.manual_seed(seed)
+        task = env.unwrapped
+        collisions = 0
+        for step in range(args.steps):
+            with torch.no_grad():
+                td = policy(td)
+            td = env.step(td)["next"]
+            collisions += int(metrics(td)[0]["collision"])
+            if (step + 1) % args.every:
+                continue
+            _, head = task.has_peg_inserted()
+            graph = scene_fn(td["scene"][0])
+            held = bool(graph.held_objects()[graph.index("peg")])
+            print(f"| {seed} | {step + 1} | {_fmt(head[0])} | {float(task.box_hole_radii[0]):.3f} "
+                  f"| {bool(task.agent.is_grasping(task.peg)[0])} "
+                  f"| {float((task.agent.tcp.pose.p - task.peg.pose.p).norm()):.3f} | {held} | {collisions} |")
+            collisions = 0
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
