@@ -5,8 +5,8 @@ it prints the peg head's position in the hole's frame (ManiSkill's ``has_peg_ins
 needs x >= -0.015 m and |y|, |z| within the hole's radius), whether ManiSkill sees the peg grasped,
 the TCP's distance to the peg's centre, whether the scene graph counts the peg held, and the steps
 the evaluation counted in collision since the last row. The policy runs with evaluate.yaml's
-execution options (n_exec 32, hold when satisfied, observed hold target) and is seeded with the
-episode's seed, as `recipes/evaluate.py` does.
+execution options (n_exec 32, commit_to_release 4, hold when satisfied, observed hold target) and
+is seeded with the episode's seed, as `recipes/evaluate.py` does.
 
     .venv/bin/python benchmarks/trace_peg.py 50000 50001
     .venv/bin/python benchmarks/trace_peg.py 50000 --variant mctd --budget 16
@@ -43,8 +43,9 @@ def main() -> None:
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False, reward_mode="sparse")
     scene_fn = scene_graph_for(ENV_ID)
-    options = dict(n_exec=32, num_inference_steps=32, stride=4, eta=1.0, diffusion_policy_eta=args.eta,
-                   hold_when_satisfied=True, hold_target="observed", num_simulations=args.budget, seed=0)
+    options = dict(n_exec=32, commit_to_release=4, num_inference_steps=32, stride=4, eta=1.0,
+                   diffusion_policy_eta=args.eta, hold_when_satisfied=True, hold_target="observed",
+                   num_simulations=args.budget, seed=0)
     policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
                          observation_dim=env.observation_spec["observation"].shape[-1])
     metrics = task_progress(ENV_ID)
