@@ -8,7 +8,12 @@ the evaluation counted in collision since the last row. The policy runs with eva
 execution options (n_exec 32, commit_to_release 4, hold when satisfied, observed hold target) and
 is seeded with the episode's seed, as `recipes/evaluate.py` does.
 
+``--plans``: one row per replan instead, where the TCP is and where the new plan puts it (forward
+kinematics of its joint targets) at token 0, at the last token executed before the next replan
+(``--n-exec``) and at the window's end, all in the hole's frame (x is the insertion axis).
+
     .venv/bin/python benchmarks/trace_peg.py 50000 50001
+    .venv/bin/python benchmarks/trace_peg.py 50000 --plans
     .venv/bin/python benchmarks/trace_peg.py 50000 --variant mctd --budget 16
 """
 from __future__ import annotations
@@ -21,12 +26,30 @@ import torch
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for, task_progress
 from forge_tree.evaluation.factory import make_policy
+from forge_tree.modules.kinematics import PandaKinematics
+from forge_tree.modules.rotations import quaternion_to_matrix
 
 ENV_ID = "PegInsertionSide-v1"
 
 
 def _fmt(vector) -> str:
     return " ".join(f"{float(v):+.3f}" for v in vector)
+
+
+def _plan_row(seed: int, step: int, policy, task, kinematics: PandaKinematics, n_exec: int) -> None:
+    window = policy.plan_window()
+    if window is None or window.pointer != 1:  # not planned in this call
+        return
+    joints = policy.denormalize(window.x, policy._envs[0].reference)
+    tcp = kinematics.tcp_position(joints[:, :7].unsqueeze(0))[0]
+    hole = task.box_hole_pose
+    rotation = quaternion_to_matrix(hole.q[0])
+
+    def local(point: torch.Tensor) -> str:
+        return _fmt((point - hole.p[0]) @ rotation)
+
+    print(f"| {seed} | {step} | {local(task.agent.tcp.pose.p[0])} | {local(tcp[0])} | {local(tcp[n_exec - 1])} "
+          f"| {local(tcp[-1])} |")
 
 
 def main() -> None:
@@ -38,20 +61,27 @@ def main() -> None:
     parser.add_argument("--eta", type=float, default=1.0, help="the Diffusion Policy's DDIM stochasticity")
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--every", type=int, default=25)
+    parser.add_argument("--n-exec", type=int, default=32, help="tokens executed per replan")
+    parser.add_argument("--plans", action="store_true", help="one row per replan: where the plan puts the TCP")
     args = parser.parse_args()
     torch.set_num_threads(1)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False, reward_mode="sparse")
     scene_fn = scene_graph_for(ENV_ID)
-    options = dict(n_exec=32, commit_to_release=4, num_inference_steps=32, stride=4, eta=1.0,
+    options = dict(n_exec=args.n_exec, commit_to_release=4, num_inference_steps=32, stride=4, eta=1.0,
                    diffusion_policy_eta=args.eta, hold_when_satisfied=True, hold_target="observed",
                    num_simulations=args.budget, seed=0)
     policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
                          observation_dim=env.observation_spec["observation"].shape[-1])
     metrics = task_progress(ENV_ID)
-    print("| seed | step | peg head in the hole's frame (m) | hole radius | grasped (ManiSkill) "
-          "| TCP to peg centre (m) | held (scene graph) | collision steps |")
-    print("|---|---|---|---|---|---|---|---|")
+    kinematics = PandaKinematics()
+    if args.plans:
+        print(f"| seed | replan step | TCP now, hole frame (m) | plan token 0 | token {args.n_exec - 1} | last token |")
+        print("|---|---|---|---|---|---|")
+    else:
+        print("| seed | step | peg head in the hole's frame (m) | hole radius | grasped (ManiSkill) "
+              "| TCP to peg centre (m) | held (scene graph) | collision steps |")
+        print("|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:
         env.set_seed(seed)
         td = env.reset()
@@ -62,7 +92,11 @@ def main() -> None:
         for step in range(args.steps):
             with torch.no_grad():
                 td = policy(td)
+            if args.plans:
+                _plan_row(seed, step, policy, task, kinematics, args.n_exec)
             td = env.step(td)["next"]
+            if args.plans:
+                continue
             collisions += int(metrics(td)[0]["collision"])
             if (step + 1) % args.every:
                 continue
