@@ -9,8 +9,9 @@ execution options (n_exec 32, commit_to_release 4, hold when satisfied, observed
 is seeded with the episode's seed, as `recipes/evaluate.py` does.
 
 ``--plans``: one row per replan instead, where the TCP is and where the new plan puts it (forward
-kinematics of its joint targets) at token 0, at the last token executed before the next replan
-(``--n-exec``) and at the window's end, all in the hole's frame (x is the insertion axis).
+kinematics of its joint targets) at token 0, at token ``--n-exec`` - 1 and at the window's end,
+all in the hole's frame (x is the insertion axis), and how many tokens the policy executes before
+it replans (more than ``--n-exec`` where ``--commit-to-goal`` or the release rule extends it).
 
     .venv/bin/python benchmarks/trace_peg.py 50000 50001
     .venv/bin/python benchmarks/trace_peg.py 50000 --plans
@@ -49,7 +50,7 @@ def _plan_row(seed: int, step: int, policy, task, kinematics: PandaKinematics, n
         return _fmt((point - hole.p[0]) @ rotation)
 
     print(f"| {seed} | {step} | {local(task.agent.tcp.pose.p[0])} | {local(tcp[0])} | {local(tcp[n_exec - 1])} "
-          f"| {local(tcp[-1])} |")
+          f"| {local(tcp[-1])} | {policy._envs[0].n_commit} |")
 
 
 def main() -> None:
@@ -62,6 +63,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--every", type=int, default=25)
     parser.add_argument("--n-exec", type=int, default=32, help="tokens executed per replan")
+    parser.add_argument("--commit-to-goal", type=int, default=None,
+                        help="ForgeTreePolicy's commit_to_goal (default off, as evaluate.yaml)")
     parser.add_argument("--plans", action="store_true", help="one row per replan: where the plan puts the TCP")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -70,14 +73,15 @@ def main() -> None:
     scene_fn = scene_graph_for(ENV_ID)
     options = dict(n_exec=args.n_exec, commit_to_release=4, num_inference_steps=32, stride=4, eta=1.0,
                    diffusion_policy_eta=args.eta, hold_when_satisfied=True, hold_target="observed",
-                   num_simulations=args.budget, seed=0)
+                   num_simulations=args.budget, commit_to_goal=args.commit_to_goal, seed=0)
     policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
                          observation_dim=env.observation_spec["observation"].shape[-1])
     metrics = task_progress(ENV_ID)
     kinematics = PandaKinematics()
     if args.plans:
-        print(f"| seed | replan step | TCP now, hole frame (m) | plan token 0 | token {args.n_exec - 1} | last token |")
-        print("|---|---|---|---|---|---|")
+        print(f"| seed | replan step | TCP now, hole frame (m) | plan token 0 | token {args.n_exec - 1} | last token "
+              "| tokens executed |")
+        print("|---|---|---|---|---|---|---|")
     else:
         print("| seed | step | peg head in the hole's frame (m) | hole radius | grasped (ManiSkill) "
               "| TCP to peg centre (m) | held (scene graph) | collision steps |")

@@ -79,7 +79,8 @@ def make_policy(
 
     For ``"mctd_no_scene_graph"`` the guidance weights of a ``meta_actions`` grid are set to 0 (as
     many children as ``"mctd"`` gets from the same options, none guided). With the option
-    ``hold_when_satisfied`` every variant gets ``scene_graph_fn`` (it judges the goal relations only).
+    ``hold_when_satisfied`` or ``commit_to_goal`` every variant gets ``scene_graph_fn`` (they judge
+    the goal relations only).
     """
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
@@ -91,7 +92,11 @@ def make_policy(
     if policy_variant == "mctd_no_scene_graph":
         options = _without_guidance(options)
     # the hold is an execution rule every variant gets alike; it reads the scene graph, not the planner
-    reads_scene = policy_variant in ("mctd", "df") or bool(options.get("hold_when_satisfied"))
+    reads_scene = (
+        policy_variant in ("mctd", "df")
+        or bool(options.get("hold_when_satisfied"))
+        or options.get("commit_to_goal") is not None
+    )
     return ForgeTreePolicy(
         head,
         StateEncoder(observation_dim),

@@ -54,6 +54,7 @@ __all__ = [
     "rollout",
     "score_terms",
     "straight_line_collision",
+    "token_violations",
 ]
 
 _OPEN_GAP = 0.08  # finger gap (m) of the open Panda gripper, which the command +1 asks for
@@ -137,6 +138,17 @@ def rollout(graph: SceneGraph, joints: Tensor, *, tcp_position: Tensor | None = 
     opening = _OPEN_GAP * (gripper.clamp(-1.0, 1.0) + 1.0) / 2.0
     final = SceneState(attached.object_position[..., -1, :, :], tcp[..., -1, :], opening[..., -1])
     return PlanRollout(tcp, closed, attached.object_position, attached.held, final)
+
+
+def token_violations(graph: SceneGraph, joints: Tensor) -> Tensor:
+    """``phi_r [*S, *B, L, R]`` of every goal relation at every token of plans ``joints [*S, *B, L, 8]``.
+
+    Each token's state is the plan's TCP there, its gripper command as a finger gap and the objects
+    where the attach model (:func:`rollout`) has them: where along a plan the goal is nearest.
+    """
+    plan = rollout(graph, joints)
+    opening = _OPEN_GAP * (joints[..., 7].clamp(-1.0, 1.0) + 1.0) / 2.0
+    return graph.violations(SceneState(plan.object_position, plan.tcp_position, opening))
 
 
 def _subject_indices(graph: SceneGraph) -> list[int | None]:

@@ -27,6 +27,7 @@ from forge_tree.modules.plan_objectives import (
     smoothness_objectives,
     with_typicality,
 )
+from forge_tree.modules.plan_scoring import token_violations
 from forge_tree.modules.plan_window import (
     PlanWindow,
     fresh_window,
@@ -205,6 +206,16 @@ class ForgeTreePolicy(KeyedModule):
             always places its release more than ``n_exec`` tokens ahead never releases: every replan
             pushes the release back (measured on StackCube, docs/results.md). ``None``: always
             ``n_exec``. Defaults to ``None``.
+        commit_to_goal (int, optional): at a replan, judge the goal relations of the env's scene
+            graph at every token of the new plan (:func:`~forge_tree.modules.plan_scoring.token_violations`,
+            summed over relations); when they are least at token ``k >= n_exec``, by at least
+            ``goal_progress`` below their value at token ``n_exec - 1``, execute through token
+            ``k + commit_to_goal`` (capped as ``commit_to_release``). A head that plans the
+            decisive motion in the second half of its window (PegInsertionSide: the push into the
+            hole, docs/results.md) otherwise replans before it every time. Needs
+            ``scene_graph_fn``. ``None``: off. Defaults to ``None``.
+        goal_progress (float, optional): the least drop of the summed violation (metres for
+            positional relations) that ``commit_to_goal`` acts on. Defaults to ``0.01``.
         hold_when_satisfied (bool, optional): while every goal relation of the env's scene graph
             holds in the observed scene (each ``phi_r`` is 0), hold the arm (``hold_target``)
             instead of executing the plan, and plan afresh once a relation breaks. Where the goal asks for
@@ -305,6 +316,8 @@ class ForgeTreePolicy(KeyedModule):
         horizon: int | None = None,
         n_exec: int = 8,
         commit_to_release: int | None = None,
+        commit_to_goal: int | None = None,
+        goal_progress: float = 0.01,
         hold_when_satisfied: bool = False,
         hold_target: str = "observed",
         warm_start_level: int = 600,
@@ -339,6 +352,8 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError("variant 'mctd' needs a scene_graph_fn; use 'mctd_no_scene_graph' without a scene.")
         if variant == "df" and guidance != 0 and scene_graph_fn is None:
             raise ValueError("variant 'df' with guidance != 0 needs a scene_graph_fn for the potential.")
+        if commit_to_goal is not None and scene_graph_fn is None:
+            raise ValueError("commit_to_goal needs a scene_graph_fn to judge the plan's goal relations with.")
         if hold_when_satisfied and scene_graph_fn is None:
             raise ValueError("hold_when_satisfied needs a scene_graph_fn to judge the goal relations with.")
         if hold_target not in HOLD_TARGETS:
@@ -377,6 +392,12 @@ class ForgeTreePolicy(KeyedModule):
         if commit_to_release is not None and commit_to_release < 0:
             raise ValueError(f"commit_to_release must be >= 0 tokens (or None), got {commit_to_release}.")
         self.commit_to_release = None if commit_to_release is None else int(commit_to_release)
+        if commit_to_goal is not None and commit_to_goal < 0:
+            raise ValueError(f"commit_to_goal must be >= 0 tokens (or None), got {commit_to_goal}.")
+        if goal_progress < 0:
+            raise ValueError(f"goal_progress must be >= 0, got {goal_progress}.")
+        self.commit_to_goal = None if commit_to_goal is None else int(commit_to_goal)
+        self.goal_progress = float(goal_progress)
         self.hold_when_satisfied = bool(hold_when_satisfied)
         self.hold_target = hold_target
         self.warm_start_level = int(warm_start_level)
@@ -480,7 +501,7 @@ class ForgeTreePolicy(KeyedModule):
 
     @property
     def _reads_scene(self) -> bool:
-        return self._uses_scene or self.hold_when_satisfied
+        return self._uses_scene or self.hold_when_satisfied or self.commit_to_goal is not None
 
     @property
     def spec(self) -> Composite:
@@ -651,32 +672,56 @@ class ForgeTreePolicy(KeyedModule):
             window = offset_window(window, offset, self.schedule)
         return shift_window(window, state.n_commit, self.schedule, level=self.warm_start_level, generator=generator)
 
-    def _commit_length(self, window: PlanWindow) -> int:
-        """How many tokens of a new plan to execute: ``n_exec``, or through a planned release."""
+    def _commit_length(
+        self, window: PlanWindow, graph: SceneGraph | None = None, reference: torch.Tensor | None = None
+    ) -> int:
+        """How many tokens of a new plan to execute: ``n_exec``, or through a planned release or
+        the plan's nearest approach to the goal, whichever is later."""
+        noisy = (window.t > 0).nonzero().flatten()
+        limit = min(self.horizon, int(noisy[0]) if noisy.numel() else self.horizon)
+        through = [self._release_token(window)]
+        if self.commit_to_goal is not None and graph is not None:
+            through.append(self._goal_token(window, graph, reference, limit))
+        extra = [(k, n) for k, n in zip(through, (self.commit_to_release, self.commit_to_goal)) if k is not None]
+        return max([self.n_exec] + [min(k + n + 1, limit) for k, n in extra])
+
+    def _release_token(self, window: PlanWindow) -> int | None:
+        """Token ``k >= n_exec`` at which a plan that holds at token 0 opens the gripper, else ``None``."""
         if self.commit_to_release is None:
-            return self.n_exec
+            return None
         gripper = self.action_normalizer.denormalize(window.x)[:, self.action_dim - 1]  # never relative
         switches = predicted_boundaries(gripper, threshold=self.gripper_threshold)
         if not bool(gripper[0] < self.gripper_threshold) or not switches:
-            return self.n_exec  # open at the replan (a grasp ahead, not a release), or no switch
+            return None  # open at the replan (a grasp ahead, not a release), or no switch
         release = switches[0] + 1  # closed at token 0: the first switch opens the gripper
-        if release < self.n_exec:
-            return self.n_exec
-        noisy = (window.t > 0).nonzero().flatten()
-        clean_prefix = int(noisy[0]) if noisy.numel() else self.horizon
-        return max(self.n_exec, min(release + self.commit_to_release + 1, self.horizon, clean_prefix))
+        return release if release >= self.n_exec else None
+
+    def _goal_token(
+        self, window: PlanWindow, graph: SceneGraph, reference: torch.Tensor | None, limit: int
+    ) -> int | None:
+        """Token ``k >= n_exec`` (before ``limit``) where the plan's summed goal violation is least,
+        if that is ``goal_progress`` below its value at ``n_exec - 1``, else ``None``."""
+        joints = self.denormalize(window.x[:limit], reference)
+        violation = token_violations(graph, joints).sum(-1)
+        if violation.numel() <= self.n_exec:
+            return None
+        best = int(violation.argmin())
+        if best < self.n_exec or float(violation[self.n_exec - 1] - violation[best]) < self.goal_progress:
+            return None
+        return best
 
     def _replan(
         self, due: list[int], observation: torch.Tensor, tensordict: TensorDictBase, nfe: torch.Tensor
     ) -> None:
         keys = self.tensor_keys
         n = observation.shape[0]
-        needs_text = self.use_instruction or self._uses_scene
+        judges_goal = self.commit_to_goal is not None
+        needs_text = self.use_instruction or self._uses_scene or judges_goal
         instructions = _instruction_list(tensordict.get(keys.instruction, None), n) if needs_text else [""] * n
         if self.use_instruction and keys.instruction not in tensordict.keys(include_nested=True):
             raise KeyError(f"this policy encodes instructions but the input has no {keys.instruction!r} entry.")
         scenes = None
-        if self._uses_scene:
+        if self._uses_scene or judges_goal:
             if keys.scene not in tensordict.keys(include_nested=True):
                 raise KeyError(
                     f"variant {self.variant!r} builds a scene graph but the input has no {keys.scene!r} entry."
@@ -703,7 +748,8 @@ class ForgeTreePolicy(KeyedModule):
             state.window = result.window
             state.window.pointer = 0
             state.reference = reference
-            state.n_commit = self._commit_length(state.window)
+            graph = self.scene_graph_fn(scenes[i], instructions[i]) if judges_goal else None
+            state.n_commit = self._commit_length(state.window, graph, reference)
             state.episode.record(result, time.perf_counter() - start, trace=self.trace)
             nfe[i] = result.nfe
 

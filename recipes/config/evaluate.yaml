@@ -22,6 +22,9 @@ policy:                   # ForgeTreePolicy options shared by all variants
   n_exec: 32              # tokens executed per replan; 32 beat 8 and 16 on tuning seeds 50000+ (docs/results.md)
   commit_to_release: 4    # N: holding and the plan releases at token k >= n_exec, execute through k + N
                           # (a head that plans its release beyond n_exec never releases; docs/results.md)
+  commit_to_goal: null    # N: the plan's goal relations are least at token k >= n_exec: execute through k + N
+                          # (PegInsertionSide: plans push into the hole after token 32; docs/results.md, session 9)
+  goal_progress: 0.01     # the least drop of the summed violation below token n_exec - 1's that commit_to_goal acts on
   hold_when_satisfied: true  # while every goal relation holds in the observed scene, hold the arm (hold_target;
                           # gripper open where the goal asks for a release); every variant alike.
                           # StackCube, DP eta 1, 50 paired episodes: success 13 vs 11 without, at the end

@@ -114,6 +114,28 @@ class TestAttachInPlans:
         assert graph.violations(rollout.final).item() == 0.0
 
 
+class TestTokenViolations:
+    def test_the_last_token_is_the_final_state_and_on_top_holds_only_once_placed(self, stack_graph):
+        from forge_tree.modules.plan_scoring import token_violations
+
+        plans = _good_and_bad()
+        per_token = token_violations(stack_graph, plans)
+        assert per_token.shape == (2, plans.shape[1], 1)
+        torch.testing.assert_close(per_token[:, -1], stack_graph.violations(stack_graph.rollout(plans).final))
+        good = per_token[0, :, 0]
+        placed = 8 + 4 + 8 + 8 + 8  # tokens of PICK_AND_PLACE until cubeA sits 4 cm above cubeB's centre
+        assert good[placed - 1] == 0.0 and bool((good[:20] > 0.1).all())
+        assert bool((per_token[1, :, 0] == per_token[1, 0, 0]).all())  # never grasped: cubeA never moves
+
+    def test_near_the_tcp_reads_the_gripper_token_by_token(self):
+        from forge_tree.modules.plan_scoring import token_violations
+
+        graph = SceneGraph.from_scene(_scene(cubeA=A), [Relation("near", "gripper", "cubeA")], kinematics=PointKinematics())
+        plan = _plan((0.1, 0.0, 0.15), ((0.1, 0.0, 0.02), OPEN, 10))
+        expected = torch.relu((plan[:, :3] - torch.tensor(A, dtype=torch.float64)).norm(dim=-1) - 0.025)
+        torch.testing.assert_close(token_violations(graph, plan)[:, 0], expected)
+
+
 class TestTerms:
     def test_reach_pulls_the_nearest_token_toward_the_object(self, stack_graph):
         plan = _plan((0.1, 0.0, 0.15), ((0.2, 0.0, 0.15), OPEN, 10)).requires_grad_()

@@ -532,6 +532,94 @@ def test_negative_commit_to_release_is_refused():
         make_policy("diffusion_policy", commit_to_release=-1)
 
 
+_REACH_JOINTS = torch.tensor([0.4, 0.6, -0.2, -1.6, 0.1, 2.4, 0.6])  # a pose the TCP reaches ~20 cm from HOME's
+
+
+def _reach_plan(*, at: int | None) -> torch.Tensor:
+    """Arm at HOME on every token but ``at``, where it takes ``_REACH_JOINTS``; gripper open."""
+    plan = torch.zeros(L, 8)
+    plan[:, -1] = 1.0
+    if at is not None:
+        plan[at, :7] = (_REACH_JOINTS - torch.tensor(HOME[:7])) / 0.2  # normalizer(): std 0.2
+    return plan
+
+
+def _tcp_goal_graph_fn(goal: torch.Tensor):
+    def graph_fn(scene_td: TensorDict, instruction: str) -> SceneGraph:
+        scene_td = scene_td.clone()
+        scene_td["goal_position"] = goal.to(scene_td["goal_position"])
+        return SceneGraph.from_scene(scene_td, [Relation("near", "gripper", "goal")])
+
+    return graph_fn
+
+
+def _reach_goal() -> torch.Tensor:
+    from forge_tree.modules.kinematics import PandaKinematics
+
+    return PandaKinematics().tcp_position(_REACH_JOINTS.unsqueeze(0))[0]
+
+
+def _goal_policy(plan: torch.Tensor, *, goal: torch.Tensor | None = None, **options) -> ForgeTreePolicy:
+    schedule = CosineSchedule()
+    return make_policy(
+        "diffusion_policy", head=FixedPlanHead(plan, schedule), schedule=schedule, horizon=L,
+        scene_graph_fn=_tcp_goal_graph_fn(_reach_goal() if goal is None else goal), **options,
+    )
+
+
+def _goal_calls_until_replan(policy: ForgeTreePolicy, limit: int = 3 * L) -> int:
+    td = observation_td((1,))
+    assert policy(td.clone())["planner_nfe"].item() > 0
+    for call in range(1, limit):
+        if policy(td.clone())["planner_nfe"].item() > 0:
+            return call
+    raise AssertionError("the policy never replanned")
+
+
+@pytest.mark.parametrize(
+    ("commit", "at", "expected"),
+    [
+        (None, 20, N_EXEC),  # off
+        (2, 20, 23),  # the TCP reaches the goal at token 20: execute tokens 0..22
+        (0, 20, 21),
+        (2, 2, N_EXEC),  # reached within the first n_exec tokens anyway
+        (2, None, N_EXEC),  # never nearer than at token n_exec - 1
+        (40, 20, L),  # capped at the horizon
+    ],
+)
+def test_commit_to_goal_executes_through_the_plans_nearest_approach(commit, at, expected):
+    policy = _goal_policy(_reach_plan(at=at), commit_to_goal=commit)
+    assert _goal_calls_until_replan(policy) == expected
+
+
+def test_commit_to_goal_ignores_progress_below_goal_progress():
+    goal = _reach_goal()
+    plan = _reach_plan(at=20)
+    # the drop from token n_exec - 1 (HOME) to token 20 is |tcp_home - goal| - radius, about 0.2 m
+    assert _goal_calls_until_replan(_goal_policy(plan, goal=goal, commit_to_goal=2, goal_progress=0.05)) == 23
+    assert _goal_calls_until_replan(_goal_policy(plan, goal=goal, commit_to_goal=2, goal_progress=5.0)) == N_EXEC
+
+
+def test_commit_to_goal_and_to_release_take_the_later_token():
+    plan = _reach_plan(at=10)
+    plan[:20, -1] = -1.0  # holding, released at token 20
+    policy = _goal_policy(plan, commit_to_goal=1, commit_to_release=2)
+    assert _goal_calls_until_replan(policy) == 23
+    plan = _reach_plan(at=25)
+    plan[:20, -1] = -1.0
+    assert _goal_calls_until_replan(_goal_policy(plan, commit_to_goal=1, commit_to_release=2)) == 27
+
+
+def test_commit_to_goal_is_validated():
+    with pytest.raises(ValueError, match="commit_to_goal needs a scene_graph_fn"):
+        make_policy("diffusion_policy", scene_graph_fn=None, commit_to_goal=2)
+    with pytest.raises(ValueError, match="commit_to_goal must be >= 0"):
+        make_policy("diffusion_policy", commit_to_goal=-1)
+    with pytest.raises(ValueError, match="goal_progress"):
+        make_policy("diffusion_policy", commit_to_goal=2, goal_progress=-0.1)
+    assert "scene" in make_policy("diffusion_policy", commit_to_goal=2).in_keys
+
+
 def test_diffusion_policy_eta_makes_the_baseline_stochastic():
     def policy_with(eta: float) -> ForgeTreePolicy:
         return make_policy("diffusion_policy", diffusion_policy_eta=eta, seed=0)
