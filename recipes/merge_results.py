@@ -5,7 +5,8 @@ the same variant and budget split over several processes (e.g. ``seed=100000 epi
 ``seed=100050 episodes=50``, one per core) are merged here by pooling their episodes; the metrics are
 recomputed from the pooled episodes, never averaged from the summaries. Seeds must not repeat, and
 the runs must agree on what decides their episodes (task, variant, budget, checkpoint and the
-recorded ``options``: policy options, step limits, seeding).
+recorded ``options``: policy options, step limits, seeding), except for policy options their
+variant does not read (``diffusion_policy_eta`` for any variant but the Diffusion Policy).
 
     .venv/bin/python recipes/merge_results.py results/StackCube-v1/session5/{a,b} --out results/StackCube-v1/session5
 """
@@ -19,6 +20,19 @@ from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import markdown_table, plot_success, write_run
 
 _RUN_KEYS = ("task", "variant", "budget", "checkpoint", "options")  # options: absent before session 6
+# policy options that only some variants read: runs of another variant may differ in them
+_VARIANT_ONLY_OPTIONS = {"diffusion_policy_eta": {"diffusion_policy"}}
+
+
+def _identity(summary: dict) -> dict:
+    identity = {k: summary.get(k) for k in _RUN_KEYS}
+    policy = (identity.get("options") or {}).get("policy")
+    if isinstance(policy, dict):
+        unread = [k for k, variants in _VARIANT_ONLY_OPTIONS.items() if summary.get("variant") not in variants]
+        options = dict(identity["options"])
+        options["policy"] = {k: v for k, v in policy.items() if k not in unread}
+        identity["options"] = options
+    return identity
 
 
 def _differences(a: object, b: object, prefix: str = "") -> list[str]:
@@ -51,7 +65,7 @@ def merge(directories: list[Path]) -> dict[str, tuple[dict, list[dict]]]:
     merged: dict[str, tuple[dict, list[dict]]] = {}
     for directory in directories:
         for name, data in _runs(directory):
-            identity = {k: data["summary"].get(k) for k in _RUN_KEYS}
+            identity = _identity(data["summary"])
             if name in merged:
                 if merged[name][0] != identity:
                     differ = "; ".join(_differences(identity, merged[name][0]))

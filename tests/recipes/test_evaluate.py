@@ -121,7 +121,9 @@ def test_plot_accepts_bounds_a_hair_past_the_estimate(tmp_path):
     assert (tmp_path / "s.png").stat().st_size > 0
 
 
-def _write_fake_run(directory: Path, seeds: list[int], successes: list[bool], *, eta: float = 0.0) -> None:
+def _write_fake_run(
+    directory: Path, seeds: list[int], successes: list[bool], *, eta: float = 0.0, variant: str = "mctd", **policy
+) -> None:
     from forge_tree.evaluation.report import write_run
 
     episodes = [
@@ -129,9 +131,10 @@ def _write_fake_run(directory: Path, seeds: list[int], successes: list[bool], *,
          "plan_times": [0.1, 0.3], "collisions": 0, "terminal_error": 0.01 if ok else 0.1, "relation_sat": 1.0}
         for s, ok in zip(seeds, successes)
     ]
-    summary = {"task": "StackCube-v1", "variant": "mctd", "budget": 16, "checkpoint": "h.pt",
-               **summarize_episodes(episodes), "options": {"policy": {"eta": eta, "n_exec": 32}, "max_steps": 200}}
-    write_run(directory, "mctd_b16", summary, episodes)
+    summary = {"task": "StackCube-v1", "variant": variant, "budget": 16 if variant == "mctd" else None,
+               "checkpoint": "h.pt", **summarize_episodes(episodes),
+               "options": {"policy": {"eta": eta, "n_exec": 32, **policy}, "max_steps": 200}}
+    write_run(directory, "mctd_b16" if variant == "mctd" else variant, summary, episodes)
 
 
 def _merge(*args: str) -> subprocess.CompletedProcess:
@@ -150,6 +153,17 @@ def test_merge_results_pools_episodes_of_split_runs(tmp_path):
     assert (row["success_ci_low"], row["success_ci_high"]) == pytest.approx((low, high))
     pooled = json.loads((tmp_path / "m" / "mctd_b16.json").read_text())["episodes"]
     assert [e["seed"] for e in pooled] == [100000, 100001, 100002, 100003, 100004]
+
+
+def test_merge_results_ignores_options_the_variant_does_not_read(tmp_path):
+    _write_fake_run(tmp_path / "a", [100000], [True], diffusion_policy_eta=1.0)
+    _write_fake_run(tmp_path / "b", [100001], [False], diffusion_policy_eta=0.0)  # MCTD never reads it
+    assert _merge(str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "m")).returncode == 0
+    for name in ("c", "d"):  # the baseline does read it
+        _write_fake_run(tmp_path / name, [100002 + (name == "d")], [True], variant="diffusion_policy",
+                        diffusion_policy_eta=1.0 if name == "c" else 0.0)
+    result = _merge(str(tmp_path / "c"), str(tmp_path / "d"), "--out", str(tmp_path / "n"))
+    assert result.returncode != 0 and "diffusion_policy_eta: 0.0 vs 1.0" in result.stderr
 
 
 def test_merge_results_refuses_repeated_seeds(tmp_path):
