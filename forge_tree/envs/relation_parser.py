@@ -12,9 +12,10 @@ What a clause means, as relations on the *final* state:
   count a cube as placed only once the gripper has released it);
 - ``move X to Y`` / ``pick up X and move it to Y`` give ``near(X, Y)`` only: the object may still be
   held there (PickCube's success holds the cube at the goal);
-- ``insert`` / ``plug`` give ``near(X, goal), aligned_with(X, Y)`` where the scene has a goal node
-  (ManiSkill's insertion tasks define the goal as X's pose once inserted; ``in`` judges X's centre,
-  which an inserted peg leaves outside the hole), else ``in(X, Y), aligned_with(X, Y)``;
+- ``insert`` / ``plug`` give ``near(X, goal), aligned_with(X, Y), inserted(X, Y)`` where the scene
+  has a goal node (ManiSkill's insertion tasks define the goal as X's pose once inserted; ``in``
+  judges X's centre, which an inserted peg leaves outside the hole; ``inserted`` judges X's end and
+  axis at the hole's clearance), else ``in(X, Y), aligned_with(X, Y)``;
 - ``pick up X`` alone gives ``grasped(X)``; it is dropped when a later clause says where X goes.
 """
 from __future__ import annotations
@@ -38,7 +39,7 @@ PHRASINGS: tuple[str, ...] = (
     "X on (top of) Y -> on_top(X, Y)",
     "(put/place) X (to the) left/right of Y -> left_of(X, Y) / left_of(Y, X) [+ released(X) with a verb]",
     "(put/place) X next to / beside Y -> near(X, Y) [+ released(X) with a verb]",
-    "insert/plug X into Y -> near(X, goal), aligned_with(X, Y) (a scene without a goal: in(X, Y), aligned_with(X, Y))",
+    "insert/plug X into Y -> near(X, goal), aligned_with(X, Y), inserted(X, Y) (without a goal: in(X, Y), aligned_with(X, Y))",
     "put/place/drop X in(to) Y -> in(X, Y), released(X)",
     "pick up X and move it to the goal / move X to Y -> near(X, Y)",
     "pick up / grasp / lift X -> grasped(X)",
@@ -186,7 +187,7 @@ def _insert(m: re.Match, r: _Resolver) -> list[Relation]:
     x = r.subject(m["x"])
     (y,) = r.references(m["y"], x)
     if GOAL in r.names:
-        return [Relation("near", x, GOAL), Relation("aligned_with", x, y)]
+        return [Relation("near", x, GOAL), Relation("aligned_with", x, y), Relation("inserted", x, y)]
     return [Relation("in", x, y), Relation("aligned_with", x, y)]
 
 

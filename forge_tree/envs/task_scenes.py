@@ -136,14 +136,19 @@ TASK_SCENES: dict[str, TaskScene] = {
             predicates=PredicateOptions(near_radius=0.01, aligned_axis=0, aligned_tolerance=0.05),
             success_predicates=PredicateOptions(near_radius=0.015, aligned_axis=0, aligned_tolerance=0.1),
         ),
-        # charger within 5 mm of the goal pose and within 0.2 rad of its orientation
+        # charger within 5 mm of the goal pose and within 0.2 rad of its orientation; plugged in, the
+        # charger's centre sits at the receptacle's and its body's end 2 cm short of it (its pins go in)
         TaskScene(
             "PlugCharger-v1",
             subject="charger",
             target=_to_goal,
             aliases={"plug": "charger", "socket": "receptacle", "outlet": "receptacle"},
-            predicates=PredicateOptions(near_radius=0.003, aligned_axis=0, aligned_tolerance=0.1),
-            success_predicates=PredicateOptions(near_radius=0.005, aligned_axis=0, aligned_tolerance=0.2),
+            predicates=PredicateOptions(
+                near_radius=0.003, aligned_axis=0, aligned_tolerance=0.1, inserted_depth=0.025
+            ),
+            success_predicates=PredicateOptions(
+                near_radius=0.005, aligned_axis=0, aligned_tolerance=0.2, inserted_depth=0.025
+            ),
         ),
     )
 }

@@ -22,6 +22,7 @@ __all__ = [
     "grasp_point",
     "grasped_violation",
     "in_violation",
+    "inserted_violation",
     "left_of_violation",
     "near_violation",
     "on_top_violation",
@@ -116,6 +117,58 @@ def in_violation(
     """
     local = ((position_a - position_b).unsqueeze(-2) @ rotation_b).squeeze(-2)
     return safe_norm(torch.relu(local.abs() - (half_size_b - margin).clamp_min(0.0)))
+
+
+def inserted_violation(
+    position_a: Tensor,
+    rotation_a: Tensor,
+    half_size_a: Tensor,
+    position_b: Tensor,
+    rotation_b: Tensor,
+    half_size_b: Tensor,
+    *,
+    depth: float = 0.015,
+    slack: float = 0.0,
+) -> Tensor:
+    """``phi_inserted(A, B)``: bar A has gone into hole B along B's axis, coaxially.
+
+    B is a hole whose local ``x`` axis points into it, with half-opening ``h_B^y``, ``h_B^z``; A is a
+    bar along its longest axis, of half-width ``w_A`` (its smallest half size). With ``e`` the end
+    of A's long axis nearer B's centre and ``c`` A's centre, both in B's frame, and the clearance
+    ``k = [h_B^{yz} - w_A]_+ + slack``:
+
+    .. math:: \\phi = \\lVert \\big( [\\,|e_{yz}| - k\\,]_+,\\ [\\,|c_{yz}| - k\\,]_+ \\big) \\rVert + [-d - e_x]_+
+
+    zero once the end is within ``depth`` of B's centre and end and centre lie within the clearance
+    of B's axis: a bar that fits the hole only when coaxial to a few millimetres (PegInsertionSide:
+    3 mm) is judged at that precision, which a ``near`` radius of centimetres is not. The axial
+    and the depth parts add (rather than forming one norm) so that a gradient keeps a unit pull
+    towards the axis while the end is still centimetres short: a bar off the axis cannot go in.
+
+    Examples:
+        >>> hole = (torch.zeros(3), torch.eye(3), torch.tensor([0.01, 0.023, 0.023]))
+        >>> peg = (torch.eye(3), torch.tensor([0.1, 0.02, 0.02]))
+        >>> inserted_violation(torch.tensor([-0.1, 0.0, 0.0]), *peg, *hole)  # end at the centre
+        tensor(0.)
+        >>> inserted_violation(torch.tensor([-0.2, 0.01, 0.0]), *peg, *hole)  # 10 cm short, 7 mm off axis
+        tensor(0.0949)
+    """
+    longest = half_size_a.argmax(-1, keepdim=True)
+    local_axis = torch.zeros_like(half_size_a).scatter(-1, longest, half_size_a.gather(-1, longest))
+    axis = (rotation_a @ local_axis.unsqueeze(-1)).squeeze(-1)
+    ahead, behind = position_a + axis, position_a - axis
+    nearer = (ahead - position_b).square().sum(-1, keepdim=True) <= (behind - position_b).square().sum(-1, keepdim=True)
+    end = torch.where(nearer, ahead, behind)
+
+    def local(point: Tensor) -> Tensor:
+        return ((point - position_b).unsqueeze(-2) @ rotation_b).squeeze(-2)
+
+    clearance = (half_size_b[..., 1:] - half_size_a.min(-1, keepdim=True).values).clamp_min(0.0) + slack
+    end_local, centre_local = local(end), local(position_a)
+    off_axis = torch.cat(
+        [torch.relu(end_local[..., 1:].abs() - clearance), torch.relu(centre_local[..., 1:].abs() - clearance)], dim=-1
+    )
+    return safe_norm(off_axis) + torch.relu(-depth - end_local[..., 0])
 
 
 def left_of_violation(position_a: Tensor, position_b: Tensor, *, margin: float = 0.0) -> Tensor:

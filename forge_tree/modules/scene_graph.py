@@ -39,13 +39,14 @@ __all__ = [
 GRIPPER = "gripper"
 GOAL = "goal"
 TABLE = "table"
-RELATION_KINDS = ("on_top", "in", "left_of", "aligned_with", "grasped", "released", "near")
+RELATION_KINDS = ("on_top", "in", "inserted", "left_of", "aligned_with", "grasped", "released", "near")
 
 _OBJECT = "object"
 # Which node types each relation accepts as its subject ``a`` and its reference ``b``.
 _SUBJECTS = {
     "on_top": {_OBJECT},
     "in": {_OBJECT},
+    "inserted": {_OBJECT},
     "left_of": {_OBJECT, GRIPPER},
     "aligned_with": {_OBJECT, GRIPPER},
     "grasped": {_OBJECT},
@@ -55,6 +56,7 @@ _SUBJECTS = {
 _REFERENCES = {
     "on_top": {_OBJECT, TABLE},
     "in": {_OBJECT},
+    "inserted": {_OBJECT},
     "left_of": {_OBJECT, GRIPPER, GOAL},
     "aligned_with": {_OBJECT, GRIPPER},
     "grasped": {GRIPPER},
@@ -459,6 +461,17 @@ class SceneGraph:
                 self._object_static(self.object_rotation, b, ndim),
                 self._object_static(self.objects["half_size"], b, ndim),
                 margin=options.in_margin,
+            )
+        if kind == "inserted":
+            return P.inserted_violation(
+                position_a,
+                self._object_static(self.object_rotation, a, ndim),
+                self._object_static(self.objects["half_size"], a, ndim),
+                position_b,
+                self._object_static(self.object_rotation, b, ndim),
+                self._object_static(self.objects["half_size"], b, ndim),
+                depth=options.inserted_depth,
+                slack=options.inserted_slack,
             )
         if kind == "left_of":
             return P.left_of_violation(position_a, position_b, margin=options.left_of_margin)

@@ -30,6 +30,11 @@ class PredicateOptions:
         grasp_slack: ``grasped``: the gap may exceed the object's thinnest width by this (m);
             ``released`` needs the gap wider than that.
         near_radius: ``near`` radius (m).
+        inserted_depth: ``inserted``: how far short of the hole's centre, along its axis, the
+            inserted end may stop (m; ManiSkill's ``has_peg_inserted`` allows 1.5 cm).
+        inserted_slack: ``inserted``: off-axis distance allowed beyond the clearance (m); a peg
+            tilted inside its hole's 3 mm clearance has its centre a fraction of a millimetre
+            further off (PegInsertionSide demos, tests/envs/test_scenes.py).
 
     Examples:
         >>> PredicateOptions(on_top_horizontal_tolerance=0.01).gamma
@@ -48,6 +53,8 @@ class PredicateOptions:
     grasp_radius: float = 0.03
     grasp_slack: float = 0.01
     near_radius: float = 0.025
+    inserted_depth: float = 0.015
+    inserted_slack: float = 0.001
 
 
 @dataclass(frozen=True)

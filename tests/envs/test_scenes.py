@@ -24,8 +24,10 @@ TASK_RELATIONS = {
         R("near", "cubeA", "cubeB"), R("released", "cubeA"),
         R("on_top", "cubeC", "cubeA"), R("on_top", "cubeC", "cubeB"), R("released", "cubeC"),
     ],
-    "PegInsertionSide-v1": [R("near", "peg", "goal"), R("aligned_with", "peg", "hole")],
-    "PlugCharger-v1": [R("near", "charger", "goal"), R("aligned_with", "charger", "receptacle")],
+    "PegInsertionSide-v1": [R("near", "peg", "goal"), R("aligned_with", "peg", "hole"), R("inserted", "peg", "hole")],
+    "PlugCharger-v1": [
+        R("near", "charger", "goal"), R("aligned_with", "charger", "receptacle"), R("inserted", "charger", "receptacle"),
+    ],
 }
 
 
@@ -244,3 +246,33 @@ def test_a_peg_held_near_its_end_is_held_and_no_obstacle(peg_episode):
         TensorDict(scene=scene, observation=observation, batch_size=[observation.shape[0]])
     )
     assert not progress["in_collision"][carried].any()
+
+
+def test_inserted_holds_on_exactly_the_demo_frames_maniskill_counts_inserted(peg_episode):
+    """``inserted`` judges the peg at the hole's 3 mm clearance: no frame before the insertion
+    passes, every frame ManiSkill counts inserted does (a ``near`` radius of 1 cm cannot tell a
+    peg pressed against the box 1 cm off the hole from one going in)."""
+    graph = scene_graph_for("PegInsertionSide-v1")(episode_scene(peg_episode))
+    inserted = graph.violations()[:, list(graph.relations).index(R("inserted", "peg", "hole"))]
+    success = state_success(peg_episode)
+    assert success.sum() >= 5 and not success[0]
+    assert (inserted[success] == 0).all() and (inserted[~success] > 0).all()
+
+
+@pytest.mark.parametrize(("env_id", "subject"), [("PegInsertionSide-v1", "peg"), ("PlugCharger-v1", "charger")])
+def test_every_insertion_relation_holds_at_the_goal_pose(env_id, subject):
+    from forge_tree.envs.maniskill import ManiSkillEnv
+
+    env = ManiSkillEnv(env_id)
+    try:
+        env.set_seed(0)
+        td = env.reset()
+        adapter = scene_graph_for(env_id)
+        assert (adapter(td["scene"][0]).violations() > 0).any()
+        task = env.unwrapped
+        getattr(task, subject).set_pose(task.goal_pose)  # where ManiSkill's success puts it
+        assert bool(task.evaluate()["success"].all())
+        graph = adapter(env._scene_td()[0])
+    finally:
+        env.close()
+    assert (graph.violations() == 0).all(), dict(zip(graph.relations, graph.violations().tolist()))

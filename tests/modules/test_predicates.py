@@ -12,6 +12,7 @@ from forge_tree.modules.predicates import (
     grasped_violation,
     released_violation,
     in_violation,
+    inserted_violation,
     left_of_violation,
     near_violation,
     on_top_violation,
@@ -82,6 +83,60 @@ class TestIn:
         half = _t(0.1, 0.1, 0.1).requires_grad_()
         rotation = quaternion_to_matrix(_about((1, 2, 3), 0.4))
         assert torch.autograd.gradcheck(lambda a, b, h: in_violation(a, b, rotation, h), (a, b, half))
+
+
+class TestInserted:
+    PEG = _t(0.1, 0.02, 0.02)  # PegInsertionSide: half length, half width, half width
+    HOLE = _t(0.01, 0.023, 0.023)  # the hole: 3 mm of clearance around the peg
+
+    def _phi(self, position, *, peg_rotation=None, hole_rotation=None, hole=(0.0, 0.0, 0.0), **options):
+        eye = torch.eye(3, dtype=torch.float64)
+        return inserted_violation(
+            _t(*position), eye if peg_rotation is None else peg_rotation, self.PEG,
+            _t(*hole), eye if hole_rotation is None else hole_rotation, self.HOLE, **options,
+        ).item()
+
+    @pytest.mark.parametrize(
+        "position, expected",
+        [
+            ((-0.1, 0.0, 0.0), 0.0),  # the end at the hole's centre, coaxial
+            ((-0.112, 0.002, -0.002), 0.0),  # 1.2 cm short and 2 mm off axis: within depth and clearance
+            ((-0.2, 0.0, 0.0), 0.085),  # 10 cm short: only the depth, 0.1 - 0.015
+            ((-0.1, 0.01, 0.0), math.sqrt(2) * 0.007),  # inserted but 1 cm off axis: end and centre 7 mm out
+            ((-0.2, 0.01, 0.0), math.sqrt(2) * 0.007 + 0.085),  # the two parts add
+        ],
+    )
+    def test_hand_computed(self, position, expected):
+        assert self._phi(position) == pytest.approx(expected, abs=1e-12)
+
+    def test_the_end_nearer_the_hole_leads(self):
+        flipped = quaternion_to_matrix(_about((0, 0, 1), math.pi))  # the peg's +x now points away
+        assert self._phi((-0.1, 0.0, 0.0), peg_rotation=flipped) == 0.0
+        assert self._phi((0.1, 0.0, 0.0)) == 0.0  # from the other side, the other end
+
+    def test_a_tilted_peg_is_off_axis_at_its_centre(self):
+        tilted = quaternion_to_matrix(_about((0, 0, 1), 0.1))  # end at the hole, centre 1 cm aside
+        end_at_centre = (-0.1 * math.cos(0.1), -0.1 * math.sin(0.1), 0.0)
+        assert self._phi(end_at_centre, peg_rotation=tilted) == pytest.approx(0.1 * math.sin(0.1) - 0.003)
+
+    def test_slack_widens_the_clearance(self):
+        assert self._phi((-0.1, 0.0035, 0.0)) > 0.0
+        assert self._phi((-0.1, 0.0035, 0.0), slack=0.001) == 0.0
+
+    def test_the_hole_axis_follows_its_orientation(self):
+        turned = quaternion_to_matrix(_about((0, 0, 1), math.pi / 2))  # the hole's x axis along world +y
+        peg = quaternion_to_matrix(_about((0, 0, 1), math.pi / 2))
+        assert self._phi((0.0, -0.1, 0.0), peg_rotation=peg, hole_rotation=turned) == 0.0
+        assert self._phi((0.0, -0.2, 0.0), peg_rotation=peg, hole_rotation=turned) == pytest.approx(0.085)
+
+    def test_gradcheck(self):
+        a = _t(-0.18, 0.01, -0.006).requires_grad_()
+        b = _t(0.0, 0.002, 0.001).requires_grad_()
+        rotation_a = quaternion_to_matrix(_about((1, 2, 3), 0.05))
+        rotation_b = quaternion_to_matrix(_about((0, 0, 1), 0.3))
+        assert torch.autograd.gradcheck(
+            lambda a, b: inserted_violation(a, rotation_a, self.PEG, b, rotation_b, self.HOLE), (a, b)
+        )
 
 
 class TestLeftOf:
