@@ -4,9 +4,9 @@ A diagnostic of why no variant inserts the peg (docs/results.md, session 8). Eve
 it prints the peg head's position in the hole's frame (ManiSkill's ``has_peg_inserted``: success
 needs x >= -0.015 m and |y|, |z| within the hole's radius), whether ManiSkill sees the peg grasped,
 the TCP's distance to the peg's centre, whether the scene graph counts the peg held, and the steps
-the evaluation counted in collision since the last row. The policy runs with evaluate.yaml's
-execution options (n_exec 32, commit_to_release 4, hold when satisfied, observed hold target) and
-is seeded with the episode's seed, as `recipes/evaluate.py` does.
+the evaluation counted in collision since the last row. The policy runs with the options of
+``recipes/config/evaluate.yaml``'s ``policy`` section (the MCTD grid included), overridden by the
+flags below, and is seeded with the episode's seed, as `recipes/evaluate.py` does.
 
 ``--plans``: one row per replan instead, where the TCP is and where the new plan puts it (forward
 kinematics of its joint targets) at token 0, at token ``--n-exec`` - 1 and at the window's end,
@@ -16,13 +16,16 @@ it replans (more than ``--n-exec`` where ``--commit-to-goal`` or the release rul
     .venv/bin/python benchmarks/trace_peg.py 50000 50001
     .venv/bin/python benchmarks/trace_peg.py 50000 --plans
     .venv/bin/python benchmarks/trace_peg.py 50000 --variant mctd --budget 16
+    .venv/bin/python benchmarks/trace_peg.py 50001 --variant mctd --commit-to-goal 4 --guidance 0 4
 """
 from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for, task_progress
@@ -31,6 +34,7 @@ from forge_tree.modules.kinematics import PandaKinematics
 from forge_tree.modules.rotations import quaternion_to_matrix
 
 ENV_ID = "PegInsertionSide-v1"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _fmt(vector) -> str:
@@ -65,15 +69,19 @@ def main() -> None:
     parser.add_argument("--n-exec", type=int, default=32, help="tokens executed per replan")
     parser.add_argument("--commit-to-goal", type=int, default=None,
                         help="ForgeTreePolicy's commit_to_goal (default off, as evaluate.yaml)")
+    parser.add_argument("--guidance", type=float, nargs="+", default=None,
+                        help="the MCTD grid's guidance weights (default: evaluate.yaml's)")
     parser.add_argument("--plans", action="store_true", help="one row per replan: where the plan puts the TCP")
     args = parser.parse_args()
     torch.set_num_threads(1)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False, reward_mode="sparse")
     scene_fn = scene_graph_for(ENV_ID)
-    options = dict(n_exec=args.n_exec, commit_to_release=4, num_inference_steps=32, stride=4, eta=1.0,
-                   diffusion_policy_eta=args.eta, hold_when_satisfied=True, hold_target="observed",
-                   num_simulations=args.budget, commit_to_goal=args.commit_to_goal, seed=0)
+    options = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
+    options.update(n_exec=args.n_exec, diffusion_policy_eta=args.eta, num_simulations=args.budget,
+                   commit_to_goal=args.commit_to_goal)
+    if args.guidance is not None:
+        options["meta_actions"]["guidance"] = args.guidance
     policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
                          observation_dim=env.observation_spec["observation"].shape[-1])
     metrics = task_progress(ENV_ID)

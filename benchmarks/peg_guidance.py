@@ -1,0 +1,96 @@
+"""Does guidance move a PegInsertionSide plan's peg onto the hole's axis? One state, guided samples.
+
+The Diffusion Policy (evaluate.yaml's options, ``commit_to_goal`` 4) plays episode ``seed`` for
+``--at`` steps. From that state, for every guidance weight, ``--samples`` whole-window plans are
+drawn the way one MCTD child is (``lengths [64]``, stride 4, temperature 1, that weight only, fresh
+noise per sample), and the scene graph's attach model says where each plan leaves the peg at its
+last token, in the hole's frame: how far its head and its centre are off the hole's axis (the hole
+clears the peg by 3 mm), how deep its head is (x; ManiSkill counts x >= -0.015 m inserted) and the
+``inserted`` violation. Predictions, not simulation: what the guidance asks of the plan.
+
+    .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 0 1 2 4 6 8 16
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import statistics
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from forge_tree.envs.maniskill import ManiSkillEnv
+from forge_tree.envs.scenes import scene_graph_for
+from forge_tree.evaluation.factory import make_policy
+from forge_tree.modules.scene_graph import Relation
+
+ENV_ID = "PegInsertionSide-v1"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("seed", type=int, help="a tuning seed (50000+), never an evaluation seed")
+    parser.add_argument("--at", type=int, default=96, help="steps the Diffusion Policy plays first")
+    parser.add_argument("--weights", type=float, nargs="+", default=[0.0, 1.0, 4.0, 16.0])
+    parser.add_argument("--samples", type=int, default=6)
+    parser.add_argument("--checkpoint", default=f"checkpoints/{ENV_ID}/dp_full_sequence.pt")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)
+    env = ManiSkillEnv(ENV_ID, max_episode_steps=args.at + 1, terminate_on_success=False, reward_mode="sparse")
+    scene_fn = scene_graph_for(ENV_ID)
+    observation_dim = env.observation_spec["observation"].shape[-1]
+    base = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
+    base.update(commit_to_goal=4, diffusion_policy_eta=1.0)
+    policy = make_policy("diffusion_policy", args.checkpoint, env_id=ENV_ID, options=base, scene_graph_fn=scene_fn,
+                         observation_dim=observation_dim)
+    env.set_seed(args.seed)
+    td = env.reset()
+    policy.reset()
+    policy.manual_seed(args.seed)
+    for _ in range(args.at):
+        with torch.no_grad():
+            td = policy(td)
+        td = env.step(td)["next"]
+    env.close()
+
+    graph = scene_fn(td["scene"][0])
+    peg, hole = graph.index("peg"), graph.index("hole")
+    inserted = list(graph.relations).index(Relation("inserted", "peg", "hole"))
+    rotation, origin = graph.object_rotation[hole], graph.objects["position"][hole]
+    head_offset = graph.object_rotation[peg][:, 0] * graph.objects["half_size"][peg][0]  # ManiSkill's head: +x
+
+    def local(point: torch.Tensor) -> torch.Tensor:
+        return (point - origin) @ rotation
+
+    now = local(graph.objects["position"][peg] + head_offset)
+    print(f"seed {args.seed}, step {args.at}: peg held {bool(graph.held_objects()[peg])}, head now "
+          f"x {float(now[0]):+.3f} m, {1000 * float(now[1:].norm()):.1f} mm off axis")
+    print("| guidance | head off axis (mm) | centre off axis (mm) | head x (m) | inserted violation | held at end |")
+    print("|---|---|---|---|---|---|")
+    for weight in args.weights:
+        rows = []
+        for sample in range(args.samples):
+            options = dict(base, num_simulations=1, seed=sample,
+                           meta_actions=dict(lengths=[64], start_window=0, strides=[4], guidance=[weight],
+                                             temperatures=[1.0]))
+            child = make_policy("mctd", args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
+                                observation_dim=observation_dim)
+            child.manual_seed(1000 + sample)
+            with torch.no_grad():
+                child(td.clone())
+            window = child.plan_window()
+            plan = graph.rollout(child.denormalize(window.x, child._envs[0].reference))
+            head = local(plan.object_position[-1, peg] + head_offset)
+            centre = local(plan.object_position[-1, peg])
+            rows.append((1000 * float(head[1:].norm()), 1000 * float(centre[1:].norm()), float(head[0]),
+                         float(graph.violations(plan.final)[inserted]), bool(plan.held[-1, peg])))
+        mean = [statistics.mean(r[k] for r in rows) for k in range(4)]
+        print(f"| {weight:g} | {mean[0]:.1f} | {mean[1]:.1f} | {mean[2]:+.3f} | {mean[3]:.4f} "
+              f"| {sum(r[4] for r in rows)}/{len(rows)} |")
+
+
+if __name__ == "__main__":
+    main()
