@@ -200,6 +200,16 @@ def test_hold_when_satisfied_gives_every_variant_the_scene_graph():
         assert not held._uses_scene  # the planner itself still plans without the scene graph
 
 
+def test_commit_to_goal_gives_the_baseline_the_scene_graph():
+    def scene_fn(scene, text):
+        return None
+
+    policy = make_policy("diffusion_policy", CKPT / "dp_full_sequence.pt", env_id="StackCube-v1", observation_dim=48,
+                         scene_graph_fn=scene_fn, options={"commit_to_goal": 4})
+    assert policy.scene_graph_fn is scene_fn and "scene" in policy.in_keys and policy.commit_to_goal == 4
+    assert not policy._uses_scene
+
+
 class _NoisyPolicy:
     """Random joint targets from its own generator; remembers each episode's actions."""
 
