@@ -3,8 +3,9 @@
 A diagnostic of why no variant inserts the peg (docs/results.md, session 8). Every ``--every`` steps
 it prints the peg head's position in the hole's frame (ManiSkill's ``has_peg_inserted``: success
 needs x >= -0.015 m and |y|, |z| within the hole's radius), whether ManiSkill sees the peg grasped,
-the TCP's distance to the peg's centre, whether the scene graph counts the peg held, and the steps
-the evaluation counted in collision since the last row. The policy runs with the options of
+the TCP's distance to the peg's centre, whether the scene graph counts the peg held, how far the
+peg's axis is turned from the hole's beyond ``aligned_with``'s tolerance, and the steps the
+evaluation counted in collision since the last row. The policy runs with the options of
 ``recipes/config/evaluate.yaml``'s ``policy`` section (the MCTD grid included), overridden by the
 flags below, and is seeded with the episode's seed, as `recipes/evaluate.py` does.
 
@@ -32,6 +33,7 @@ from forge_tree.envs.scenes import scene_graph_for, task_progress
 from forge_tree.evaluation.factory import make_policy
 from forge_tree.modules.kinematics import PandaKinematics
 from forge_tree.modules.rotations import quaternion_to_matrix
+from forge_tree.modules.scene_graph import Relation
 
 ENV_ID = "PegInsertionSide-v1"
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,8 +94,8 @@ def main() -> None:
         print("|---|---|---|---|---|---|---|")
     else:
         print("| seed | step | peg head in the hole's frame (m) | hole radius | grasped (ManiSkill) "
-              "| TCP to peg centre (m) | held (scene graph) | collision steps |")
-        print("|---|---|---|---|---|---|---|---|")
+              "| TCP to peg centre (m) | held (scene graph) | aligned_with violation (rad) | collision steps |")
+        print("|---|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:
         env.set_seed(seed)
         td = env.reset()
@@ -115,9 +117,11 @@ def main() -> None:
             _, head = task.has_peg_inserted()
             graph = scene_fn(td["scene"][0])
             held = bool(graph.held_objects()[graph.index("peg")])
+            angle = float(graph.violations()[list(graph.relations).index(Relation("aligned_with", "peg", "hole"))])
             print(f"| {seed} | {step + 1} | {_fmt(head[0])} | {float(task.box_hole_radii[0]):.3f} "
                   f"| {bool(task.agent.is_grasping(task.peg)[0])} "
-                  f"| {float((task.agent.tcp.pose.p - task.peg.pose.p).norm()):.3f} | {held} | {collisions} |")
+                  f"| {float((task.agent.tcp.pose.p - task.peg.pose.p).norm()):.3f} | {held} | {angle:.3f} "
+                  f"| {collisions} |")
             collisions = 0
     env.close()
 
