@@ -489,8 +489,8 @@ def _release_plan(*, closed_until: int, closed_from: int = 0) -> torch.Tensor:
     return plan
 
 
-def _calls_until_replan(policy: ForgeTreePolicy, limit: int = 3 * L) -> int:
-    td = TensorDict(observation=torch.zeros(1, D_OBS), batch_size=[1])
+def _calls_until_replan(policy: ForgeTreePolicy, td: TensorDict | None = None, limit: int = 3 * L) -> int:
+    td = TensorDict(observation=torch.zeros(1, D_OBS), batch_size=[1]) if td is None else td
     assert policy(td.clone())["planner_nfe"].item() > 0
     for call in range(1, limit):
         if policy(td.clone())["planner_nfe"].item() > 0:
@@ -567,13 +567,8 @@ def _goal_policy(plan: torch.Tensor, *, goal: torch.Tensor | None = None, **opti
     )
 
 
-def _goal_calls_until_replan(policy: ForgeTreePolicy, limit: int = 3 * L) -> int:
-    td = observation_td((1,))
-    assert policy(td.clone())["planner_nfe"].item() > 0
-    for call in range(1, limit):
-        if policy(td.clone())["planner_nfe"].item() > 0:
-            return call
-    raise AssertionError("the policy never replanned")
+def _goal_calls_until_replan(policy: ForgeTreePolicy) -> int:
+    return _calls_until_replan(policy, observation_td((1,)))  # with a scene for the goal relations
 
 
 @pytest.mark.parametrize(
