@@ -97,7 +97,7 @@ def rank_states(
                 # the pieces of one MCTD expansion (private helpers: this is a diagnostic)
                 context = mctd._encode(observation.to(mctd.device), None)[0]
                 reference = mctd._reference(observation[0])
-                objectives = mctd._objectives(td["scene"][0], env.instruction, reference)
+                objectives = mctd._objectives(mctd.scene_graph_fn(td["scene"][0], env.instruction), reference)
                 window = fresh_window(mctd.horizon, mctd.action_dim, mctd.schedule.num_timesteps, generator=generator)
                 actions = [MetaAction(0, mctd.horizon, 4)] * candidates
                 with torch.no_grad():

@@ -135,7 +135,7 @@ def rollout(graph: SceneGraph, joints: Tensor, *, tcp_position: Tensor | None = 
         tcp_start=graph.align(now.tcp_position, ndim),
         was_closed=graph.align(was_closed, ndim),
     )
-    opening = _OPEN_GAP * (gripper.clamp(-1.0, 1.0) + 1.0) / 2.0
+    opening = _finger_gap(gripper)
     final = SceneState(attached.object_position[..., -1, :, :], tcp[..., -1, :], opening[..., -1])
     return PlanRollout(tcp, closed, attached.object_position, attached.held, final)
 
@@ -147,8 +147,12 @@ def token_violations(graph: SceneGraph, joints: Tensor) -> Tensor:
     where the attach model (:func:`rollout`) has them: where along a plan the goal is nearest.
     """
     plan = rollout(graph, joints)
-    opening = _OPEN_GAP * (joints[..., 7].clamp(-1.0, 1.0) + 1.0) / 2.0
-    return graph.violations(SceneState(plan.object_position, plan.tcp_position, opening))
+    return graph.violations(SceneState(plan.object_position, plan.tcp_position, _finger_gap(joints[..., 7])))
+
+
+def _finger_gap(gripper: Tensor) -> Tensor:
+    """The finger gap (m) a gripper command in ``[-1, 1]`` asks for."""
+    return _OPEN_GAP * (gripper.clamp(-1.0, 1.0) + 1.0) / 2.0
 
 
 def _subject_indices(graph: SceneGraph) -> list[int | None]:

@@ -635,8 +635,7 @@ class ForgeTreePolicy(KeyedModule):
 
     def _objectives(
         self,
-        scene: TensorDictBase | None,
-        instruction: str,
+        graph: SceneGraph | None,
         reference: torch.Tensor | None,
         context: torch.Tensor | None = None,
     ) -> PlanObjectives | None:
@@ -648,7 +647,6 @@ class ForgeTreePolicy(KeyedModule):
         elif not self._uses_scene:
             return None
         else:
-            graph = self.scene_graph_fn(scene, instruction)
             objectives = scene_graph_objectives(
                 graph, denormalize, self.boundaries, weights=self.objective_weights, breakdown=self.trace
             )
@@ -679,11 +677,15 @@ class ForgeTreePolicy(KeyedModule):
         the plan's nearest approach to the goal, whichever is later."""
         noisy = (window.t > 0).nonzero().flatten()
         limit = min(self.horizon, int(noisy[0]) if noisy.numel() else self.horizon)
-        through = [self._release_token(window)]
+        ends = [self.n_exec]
+        release = self._release_token(window)
+        if release is not None:
+            ends.append(min(release + self.commit_to_release + 1, limit))
         if self.commit_to_goal is not None and graph is not None:
-            through.append(self._goal_token(window, graph, reference, limit))
-        extra = [(k, n) for k, n in zip(through, (self.commit_to_release, self.commit_to_goal)) if k is not None]
-        return max([self.n_exec] + [min(k + n + 1, limit) for k, n in extra])
+            goal = self._goal_token(window, graph, reference, limit)
+            if goal is not None:
+                ends.append(min(goal + self.commit_to_goal + 1, limit))
+        return max(ends)
 
     def _release_token(self, window: PlanWindow) -> int | None:
         """Token ``k >= n_exec`` at which a plan that holds at token 0 opens the gripper, else ``None``."""
@@ -736,9 +738,9 @@ class ForgeTreePolicy(KeyedModule):
             start = time.perf_counter()
             reference = self._reference(observation[i])
             window = self._next_window(state, reference, generator)
-            objectives = self._objectives(
-                None if scenes is None else scenes[i], instructions[i], reference, context[row]
-            )
+            # one graph per replan serves the planner's objectives and the goal commit
+            graph = None if scenes is None else self.scene_graph_fn(scenes[i], instructions[i])
+            objectives = self._objectives(graph, reference, context[row])
             result = self.replanner.replan(
                 window, context[row], objectives, self.boundaries,
                 n_exec=self.n_exec, generator=generator, trace=self.trace,
@@ -748,7 +750,6 @@ class ForgeTreePolicy(KeyedModule):
             state.window = result.window
             state.window.pointer = 0
             state.reference = reference
-            graph = self.scene_graph_fn(scenes[i], instructions[i]) if judges_goal else None
             state.n_commit = self._commit_length(state.window, graph, reference)
             state.episode.record(result, time.perf_counter() - start, trace=self.trace)
             nfe[i] = result.nfe

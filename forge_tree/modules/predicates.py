@@ -153,9 +153,7 @@ def inserted_violation(
         >>> inserted_violation(torch.tensor([-0.2, 0.01, 0.0]), *peg, *hole)  # 10 cm short, 7 mm off axis
         tensor(0.0949)
     """
-    longest = half_size_a.argmax(-1, keepdim=True)
-    local_axis = torch.zeros_like(half_size_a).scatter(-1, longest, half_size_a.gather(-1, longest))
-    axis = (rotation_a @ local_axis.unsqueeze(-1)).squeeze(-1)
+    axis = _along_longest(rotation_a, half_size_a, half_size_a.max(-1, keepdim=True).values)
     ahead, behind = position_a + axis, position_a - axis
     nearer = (ahead - position_b).square().sum(-1, keepdim=True) <= (behind - position_b).square().sum(-1, keepdim=True)
     end = torch.where(nearer, ahead, behind)
@@ -236,8 +234,12 @@ def grasp_axis(rotation: Tensor, half_size: Tensor) -> Tensor:
         tensor([0., 0., 0.])
     """
     longest = half_size.argmax(-1, keepdim=True)
-    reach = half_size.gather(-1, longest) - half_size.min(-1, keepdim=True).values
-    local = torch.zeros_like(half_size).scatter(-1, longest, reach)
+    return _along_longest(rotation, half_size, half_size.gather(-1, longest) - half_size.min(-1, keepdim=True).values)
+
+
+def _along_longest(rotation: Tensor, half_size: Tensor, length: Tensor) -> Tensor:
+    """``length [..., 1]`` along each box's longest axis, ``[..., 3]`` in world coordinates."""
+    local = torch.zeros_like(half_size).scatter(-1, half_size.argmax(-1, keepdim=True), length)
     return (rotation @ local.unsqueeze(-1)).squeeze(-1)
 
 
