@@ -166,6 +166,16 @@ def test_merge_results_ignores_options_the_variant_does_not_read(tmp_path):
     assert result.returncode != 0 and "diffusion_policy_eta: 0.0 vs 1.0" in result.stderr
 
 
+def test_compare_runs_counts_discordant_seeds_and_the_sign_test(tmp_path):
+    _write_fake_run(tmp_path / "a", [1, 2, 3, 4], [True, True, True, False])
+    _write_fake_run(tmp_path / "b", [1, 2, 3, 4], [False, False, False, True], variant="diffusion_policy")
+    result = subprocess.run([sys.executable, str(ROOT / "recipes" / "compare_runs.py"), str(tmp_path / "a"),
+                             str(tmp_path / "b")], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "| 4 | 3 | 1 | 0.625 |" in result.stdout  # 4 common seeds, 3 vs 1: p = 2 * (1 + 4) / 16
+    assert "| 4 | 3 | 3 | - | - | 1 2 3 |" in result.stdout  # the fake episodes carry no best_terminal_error
+
+
 def test_merge_results_refuses_repeated_seeds(tmp_path):
     _write_fake_run(tmp_path / "a", [100000, 100001], [True, False])
     _write_fake_run(tmp_path / "b", [100001], [True])
