@@ -8,6 +8,7 @@ the first episode runs.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from pathlib import Path
@@ -24,6 +25,7 @@ from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import markdown_table, plot_success, write_run
 from forge_tree.evaluation.runner import run_episodes
 from forge_tree.envs.task_specs import get_task_spec
+from forge_tree.modules.scene_options import PredicateOptions
 
 log = logging.getLogger(__name__)
 
@@ -67,10 +69,11 @@ def main(cfg: DictConfig) -> None:
     probe = ManiSkillEnv(cfg.env_id)
     observation_dim = probe.observation_spec["observation"].shape[-1]
     probe.close()
+    _scene_adapter(cfg)  # fail before any episode: unknown predicate options
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints
         load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
     out_dir = Path(to_absolute_path(cfg.out_dir))
-    scene_fn = scene_graph_for(cfg.env_id)
+    scene_fn = _scene_adapter(cfg)
     metrics_fn = task_progress(cfg.env_id)
     rows = []
     for variant, budget in runs:
@@ -113,9 +116,25 @@ def main(cfg: DictConfig) -> None:
     print(f"\nwrote {out_dir}/summary.md, summary.json, success.png and one json/csv per run")
 
 
+def _predicate_overrides(cfg: DictConfig) -> dict:
+    overrides = dict(OmegaConf.to_container(cfg.predicates, resolve=True)) if cfg.get("predicates") else {}
+    known = {field.name for field in dataclasses.fields(PredicateOptions)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"predicates: unknown option(s) {unknown}; PredicateOptions has {sorted(known)}")
+    return overrides
+
+
+def _scene_adapter(cfg: DictConfig):
+    """The task's scene adapter, its planner tolerances overridden by ``cfg.predicates``."""
+    task_predicates = scene_graph_for(cfg.env_id).predicates
+    return scene_graph_for(cfg.env_id, predicates=dataclasses.replace(task_predicates, **_predicate_overrides(cfg)))
+
+
 def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int) -> dict:
     """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json)."""
-    return {"policy": policy_options, "max_steps": max_steps, "success_hold_steps": int(cfg.success_hold_steps),
+    return {"policy": policy_options, "predicates": _predicate_overrides(cfg), "max_steps": max_steps,
+            "success_hold_steps": int(cfg.success_hold_steps),
             "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode),
             "reconfigure_each_episode": bool(cfg.reconfigure_each_episode)}
 

@@ -93,6 +93,9 @@ class _SharedPanda:
     def tcp_position(self, joints: Tensor) -> Tensor:
         return self.model(joints).tcp_position(joints)
 
+    def tcp_pose(self, joints: Tensor) -> Tensor:
+        return self.model(joints).tcp_pose(joints)
+
     def link_capsules(self, joints: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         return self.model(joints).link_capsules(joints)
 

@@ -8,12 +8,15 @@ rule, applied token by token:
 - on a closing token (closed now, open on the token before), the object nearest to the TCP is
   attached if its centre (with ``grasp_axis``: its grasp segment, so a peg held near its end counts)
   lies within ``grasp_radius``; the offset of its centre from the TCP is frozen there;
-- while closed, an attached object sits at ``tcp + offset`` (positions only: orientations are held);
+- while closed, an attached object moves rigidly with the TCP: with the TCP's orientations (from
+  forward kinematics) its offset and relative rotation are frozen in the TCP frame, so turning the
+  wrist turns the object and swings a long one held near its end; without them it sits at
+  ``tcp + offset`` and keeps its orientation;
 - on an opening token it is released and stays where it was let go (no drop to a support: the
   vertical tolerance of ``on_top`` absorbs a low release).
 
-Positions of attached objects are differentiable functions of the TCP positions (through the offset
-and the current TCP); the attach decisions themselves are discrete.
+Poses of attached objects are differentiable functions of the TCP poses (through the offset and the
+current TCP); the attach decisions themselves are discrete.
 """
 from __future__ import annotations
 
@@ -33,10 +36,13 @@ class AttachRollout(NamedTuple):
     Attributes:
         object_position: ``[..., L, N, 3]`` object centres after each token.
         held: ``[..., L, N]`` bool, True while an object is attached.
+        object_rotation: ``[..., L, N, 3, 3]`` object orientations after each token; ``None`` when
+            the rollout was given no TCP orientations (objects keep theirs).
     """
 
     object_position: Tensor
     held: Tensor
+    object_rotation: Tensor | None = None
 
 
 def gripper_closed(gripper: Tensor, *, threshold: float = 0.0) -> Tensor:
@@ -81,6 +87,9 @@ def attach_rollout(
     held: Tensor | None = None,
     tcp_start: Tensor | None = None,
     was_closed: Tensor | bool | None = None,
+    tcp_rotation: Tensor | None = None,
+    object_rotation: Tensor | None = None,
+    tcp_rotation_start: Tensor | None = None,
 ) -> AttachRollout:
     """Roll the attach model along a plan.
 
@@ -99,6 +108,11 @@ def attach_rollout(
             ``tcp_start``). At most one should be True.
         tcp_start: ``[..., 3]`` TCP position before the first token; required with ``held``.
         was_closed: gripper state before the first token; defaults to ``held.any(-1)``.
+        tcp_rotation: ``[..., L, 3, 3]`` TCP-to-world rotations of the plan's tokens: attached
+            objects then move rigidly with the TCP (needs ``object_rotation``).
+        object_rotation: ``[..., N, 3, 3]`` object orientations before the first token.
+        tcp_rotation_start: ``[..., 3, 3]`` TCP orientation before the first token; required with
+            ``tcp_rotation`` and ``held``.
 
     Returns:
         An :class:`AttachRollout`.
@@ -110,6 +124,13 @@ def attach_rollout(
         >>> rollout = attach_rollout(tcp, closed, cube)
         >>> rollout.object_position[-1, 0]  # carried along to the last TCP position
         tensor([0.1000, 0.0000, 0.2000])
+        >>> quarter = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 deg about z
+        >>> turn = torch.stack([torch.eye(3), torch.eye(3), torch.eye(3), quarter])
+        >>> bar = torch.tensor([[0.05, 0.0, 0.02]])  # caught 5 cm along x from the TCP
+        >>> turned = attach_rollout(tcp, closed, bar, grasp_radius=0.06, tcp_rotation=turn,
+        ...     object_rotation=torch.eye(3).expand(1, 3, 3))
+        >>> turned.object_position[-1, 0]  # swung round to +y of the last TCP position
+        tensor([0.1000, 0.0500, 0.2000])
     """
     batch = torch.broadcast_shapes(tcp_position.shape[:-2], closed.shape[:-1], object_position.shape[:-2])
     length = tcp_position.shape[-2]
@@ -131,21 +152,86 @@ def attach_rollout(
         previous_closed = attached.any(-1)
     else:
         previous_closed = torch.as_tensor(was_closed, device=closed.device).expand(batch)
+    if tcp_rotation is None:
+        return _translate_rollout(
+            tcp_position, closed, position, attached, offset, previous_closed, grasp_radius, grasp_axis
+        )
+    if object_rotation is None:
+        raise ValueError("attach_rollout: `tcp_rotation` needs `object_rotation`, the objects' orientations")
+    if held is not None and tcp_rotation_start is None:
+        raise ValueError("attach_rollout: `held` with `tcp_rotation` needs `tcp_rotation_start`")
+    tcp_rotation = tcp_rotation.expand(*batch, length, 3, 3)
+    rotation = object_rotation.expand(*batch, num_objects, 3, 3)
+    if held is None:
+        local, relative = offset, rotation
+    else:
+        start = tcp_rotation_start.expand(*batch, 3, 3).unsqueeze(-3)
+        local = _to_frame(start, offset)
+        relative = torch.where(attached[..., None, None], start.transpose(-1, -2) @ rotation, rotation)
 
-    positions, helds = [], []
+    positions, rotations, helds = [], [], []
     for t in range(length):
+        tcp = tcp_position[..., t, :]
+        frame = tcp_rotation[..., t, :, :].unsqueeze(-3)  # [..., 1, 3, 3] against N objects
+        now_closed = closed[..., t]
+        attached = attached & now_closed.unsqueeze(-1)
+        caught = _catch(position, tcp, now_closed & ~previous_closed, grasp_radius, grasp_axis)
+        local = torch.where(caught.unsqueeze(-1), _to_frame(frame, position - tcp.unsqueeze(-2)), local)
+        relative = torch.where(caught[..., None, None], frame.transpose(-1, -2) @ rotation, relative)
+        attached = attached | caught
+        position = torch.where(attached.unsqueeze(-1), tcp.unsqueeze(-2) + _from_frame(frame, local), position)
+        rotation = torch.where(attached[..., None, None], frame @ relative, rotation)
+        positions.append(position)
+        rotations.append(rotation)
+        helds.append(attached)
+        previous_closed = now_closed
+    return AttachRollout(
+        torch.stack(positions, dim=-3), torch.stack(helds, dim=-2), torch.stack(rotations, dim=-4)
+    )
+
+
+def _to_frame(frame: Tensor, vector: Tensor) -> Tensor:
+    """World vectors ``[..., N, 3]`` in the frame ``[..., 1, 3, 3]`` (``R^T v``)."""
+    return (vector.unsqueeze(-2) @ frame).squeeze(-2)
+
+
+def _from_frame(frame: Tensor, vector: Tensor) -> Tensor:
+    """Frame vectors ``[..., N, 3]`` in the world (``R v``)."""
+    return (frame @ vector.unsqueeze(-1)).squeeze(-1)
+
+
+def _catch(
+    position: Tensor, tcp: Tensor, closing: Tensor, grasp_radius: float, grasp_axis: Tensor | None
+) -> Tensor:
+    """``[..., N]`` one-hot: the nearest object within reach on a closing token."""
+    num_objects = position.shape[-2]
+    with torch.no_grad():
+        reach_point = position if grasp_axis is None else grasp_point(position, grasp_axis, tcp.unsqueeze(-2))
+        distance = (reach_point - tcp.unsqueeze(-2)).norm(dim=-1)
+        reachable = closing.unsqueeze(-1) & (distance < grasp_radius)
+        nearest = torch.where(reachable, distance, torch.full_like(distance, float("inf"))).argmin(-1)
+        return reachable.any(-1, keepdim=True) & (
+            torch.arange(num_objects, device=position.device) == nearest.unsqueeze(-1)
+        )
+
+
+def _translate_rollout(
+    tcp_position: Tensor,
+    closed: Tensor,
+    position: Tensor,
+    attached: Tensor,
+    offset: Tensor,
+    previous_closed: Tensor,
+    grasp_radius: float,
+    grasp_axis: Tensor | None,
+) -> AttachRollout:
+    """The rollout without TCP orientations: held objects translate with the TCP."""
+    positions, helds = [], []
+    for t in range(tcp_position.shape[-2]):
         tcp = tcp_position[..., t, :]
         now_closed = closed[..., t]
         attached = attached & now_closed.unsqueeze(-1)
-        closing = now_closed & ~previous_closed
-        with torch.no_grad():
-            reach_point = position if grasp_axis is None else grasp_point(position, grasp_axis, tcp.unsqueeze(-2))
-            distance = (reach_point - tcp.unsqueeze(-2)).norm(dim=-1)
-            reachable = closing.unsqueeze(-1) & (distance < grasp_radius)
-            nearest = torch.where(reachable, distance, torch.full_like(distance, float("inf"))).argmin(-1)
-            caught = reachable.any(-1, keepdim=True) & (
-                torch.arange(num_objects, device=position.device) == nearest.unsqueeze(-1)
-            )
+        caught = _catch(position, tcp, now_closed & ~previous_closed, grasp_radius, grasp_axis)
         offset = torch.where(caught.unsqueeze(-1), position - tcp.unsqueeze(-2), offset)
         attached = attached | caught
         position = torch.where(attached.unsqueeze(-1), tcp.unsqueeze(-2) + offset, position)

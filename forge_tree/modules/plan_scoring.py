@@ -70,6 +70,8 @@ class PlanRollout(NamedTuple):
         object_position: ``[..., L, N, 3]``.
         held: ``[..., L, N]`` bool.
         final: the :class:`~forge_tree.modules.scene_graph.SceneState` after the last token.
+        tcp_rotation: ``[..., L, 3, 3]``, where the attach model turns held objects.
+        object_rotation: ``[..., L, N, 3, 3]``, likewise.
     """
 
     tcp_position: Tensor
@@ -77,6 +79,14 @@ class PlanRollout(NamedTuple):
     object_position: Tensor
     held: Tensor
     final: SceneState
+    tcp_rotation: Tensor | None = None
+    object_rotation: Tensor | None = None
+
+    def states(self, gripper_opening: Tensor) -> SceneState:
+        """The :class:`SceneState` after every token, ``[..., L]``, with the given finger gaps."""
+        return SceneState(
+            self.object_position, self.tcp_position, gripper_opening, self.object_rotation, self.tcp_rotation
+        )
 
 
 class _Capsules(NamedTuple):
@@ -85,14 +95,24 @@ class _Capsules(NamedTuple):
     radius: Tensor
 
 
-def _forward_kinematics(graph: SceneGraph, joints: Tensor) -> tuple[Tensor, _Capsules]:
-    """TCP path and link capsules, from one FK pass where the robot model offers ``arm_geometry``."""
+def _forward_kinematics(graph: SceneGraph, joints: Tensor) -> tuple[Tensor, Tensor | None, _Capsules]:
+    """TCP path, its rotations and link capsules, in one FK pass where the model has ``arm_geometry``."""
     kinematics = graph.kinematics
     if hasattr(kinematics, "arm_geometry"):
         geometry = kinematics.arm_geometry(joints)
         capsules = _Capsules(geometry.capsule_start, geometry.capsule_end, geometry.capsule_radius)
-        return geometry.tcp_position, capsules
-    return kinematics.tcp_position(joints), _Capsules(*kinematics.link_capsules(joints))
+        return geometry.tcp_position, geometry.tcp_rotation, capsules
+    tcp, rotation = _tcp_path(graph, joints)
+    return tcp, rotation, _Capsules(*kinematics.link_capsules(joints))
+
+
+def _tcp_path(graph: SceneGraph, joints: Tensor) -> tuple[Tensor, Tensor | None]:
+    """TCP positions and (where the robot model has ``tcp_pose``) rotations of plan tokens."""
+    kinematics = graph.kinematics
+    if hasattr(kinematics, "tcp_pose"):
+        pose = kinematics.tcp_pose(joints)
+        return pose[..., :3, 3], pose[..., :3, :3]
+    return kinematics.tcp_position(joints), None
 
 
 def observed_gripper_command(graph: SceneGraph) -> Tensor:
@@ -108,18 +128,32 @@ def observed_gripper_command(graph: SceneGraph) -> Tensor:
     return torch.where(closed, -1.0, 1.0).to(now.gripper_opening)
 
 
-def rollout(graph: SceneGraph, joints: Tensor, *, tcp_position: Tensor | None = None) -> PlanRollout:
+def rollout(
+    graph: SceneGraph,
+    joints: Tensor,
+    *,
+    tcp_position: Tensor | None = None,
+    tcp_rotation: Tensor | None = None,
+) -> PlanRollout:
     """Forward kinematics plus the attach model for plans ``joints [*S, *B, L, 8]``.
+
+    With ``graph.predicate_options.attach_rotation`` (and a robot model that gives the TCP's
+    orientation) held objects turn with the plan's wrist.
 
     Keyword Args:
         tcp_position: ``[*S, *B, L, 3]`` TCP path of ``joints`` when the caller has it already.
+        tcp_rotation: ``[*S, *B, L, 3, 3]`` its rotations, likewise (with ``tcp_position``).
     """
     if joints.shape[-1] < 8:
         raise ValueError(
             f"plans need 8 entries per token (7 joints + gripper), got shape {tuple(joints.shape)}"
         )
     ndim = joints.dim() - 2
-    tcp = graph.kinematics.tcp_position(joints) if tcp_position is None else tcp_position
+    if tcp_position is None:
+        tcp_position, tcp_rotation = _tcp_path(graph, joints)
+    tcp = tcp_position
+    if not graph.predicate_options.attach_rotation:
+        tcp_rotation = None
     gripper = joints[..., 7]
     closed = gripper_closed(gripper, threshold=graph.closed_threshold)
     now = graph.state()
@@ -134,10 +168,21 @@ def rollout(graph: SceneGraph, joints: Tensor, *, tcp_position: Tensor | None = 
         held=graph.align(held, ndim),
         tcp_start=graph.align(now.tcp_position, ndim),
         was_closed=graph.align(was_closed, ndim),
+        tcp_rotation=tcp_rotation,
+        object_rotation=None if tcp_rotation is None else graph.align(graph.object_rotation, ndim),
+        tcp_rotation_start=None if tcp_rotation is None else graph.align(graph.tcp_rotation, ndim),
     )
     opening = _finger_gap(gripper)
-    final = SceneState(attached.object_position[..., -1, :, :], tcp[..., -1, :], opening[..., -1])
-    return PlanRollout(tcp, closed, attached.object_position, attached.held, final)
+    final = SceneState(
+        attached.object_position[..., -1, :, :],
+        tcp[..., -1, :],
+        opening[..., -1],
+        None if attached.object_rotation is None else attached.object_rotation[..., -1, :, :, :],
+        None if tcp_rotation is None else tcp_rotation[..., -1, :, :],
+    )
+    return PlanRollout(
+        tcp, closed, attached.object_position, attached.held, final, tcp_rotation, attached.object_rotation
+    )
 
 
 def token_violations(graph: SceneGraph, joints: Tensor) -> Tensor:
@@ -147,7 +192,7 @@ def token_violations(graph: SceneGraph, joints: Tensor) -> Tensor:
     where the attach model (:func:`rollout`) has them: where along a plan the goal is nearest.
     """
     plan = rollout(graph, joints)
-    return graph.violations(SceneState(plan.object_position, plan.tcp_position, _finger_gap(joints[..., 7])))
+    return graph.violations(plan.states(_finger_gap(joints[..., 7])))
 
 
 def _finger_gap(gripper: Tensor) -> Tensor:
@@ -213,7 +258,10 @@ def _collision(
 
     links = _link_indices(options.object_capsules, range(1, num_links))
     if links and graph.object_names:
-        rotation = graph.align(graph.object_rotation, ndim)[..., None, None, :, :, :]
+        if plan.object_rotation is None:
+            rotation = graph.align(graph.object_rotation, ndim)[..., None, None, :, :, :]
+        else:  # objects the plan has turned and let go keep the turn
+            rotation = plan.object_rotation.unsqueeze(-4)
         half_size = graph.align(graph.objects["half_size"], ndim)[..., None, None, :, :]
         penalty = capsule_box_penalty(
             start[..., links, :].unsqueeze(-2),
@@ -267,8 +315,8 @@ def collision_penalties(
         >>> bool(with_margins >= without)
         True
     """
-    tcp, capsules = _forward_kinematics(graph, joints)
-    plan = rollout(graph, joints, tcp_position=tcp)
+    tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
+    plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
     return [_collision(graph, joints, plan, capsules, o) for o in options]
 
 
@@ -307,8 +355,8 @@ def score_terms(
         A TensorDict of batch ``[*S, *B]`` with ``terminal``, ``stage``, ``reach``, ``relation``,
         ``satisfaction``, ``collision`` and ``roughness``.
     """
-    tcp, capsules = _forward_kinematics(graph, joints)
-    plan = rollout(graph, joints, tcp_position=tcp)
+    tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
+    plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
     violation = graph.violations(plan.final)
     batch = plan.tcp_position.shape[:-2]
     if violation.shape[-1]:

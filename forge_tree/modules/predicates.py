@@ -17,6 +17,7 @@ from forge_tree.modules.collision import safe_norm
 from forge_tree.modules.rotations import quaternion_multiply, quaternion_to_matrix
 
 __all__ = [
+    "aligned_rotation_violation",
     "aligned_with_violation",
     "grasp_axis",
     "grasp_point",
@@ -209,9 +210,45 @@ def aligned_with_violation(
         conjugate_a = torch.cat([a[..., :1], -a[..., 1:]], dim=-1)
         relative = quaternion_multiply(conjugate_a, b)
         theta = 2.0 * torch.atan2(safe_norm(relative[..., 1:]), relative[..., 0].abs())
+        return torch.relu(theta - tolerance)
+    return aligned_rotation_violation(
+        quaternion_to_matrix(orientation_a),
+        quaternion_to_matrix(orientation_b),
+        axis=axis,
+        symmetric=symmetric,
+        tolerance=tolerance,
+    )
+
+
+def aligned_rotation_violation(
+    rotation_a: Tensor,
+    rotation_b: Tensor,
+    *,
+    axis: int | None = 2,
+    symmetric: bool = True,
+    tolerance: float = 0.05,
+) -> Tensor:
+    """:func:`aligned_with_violation` of orientations given as rotation matrices ``[..., 3, 3]``.
+
+    With ``axis = None``, ``theta`` is the angle of ``R_A^T R_B``: ``atan2(|vee(M - M^T)| / 2,
+    (tr M - 1) / 2)``, the same angle as the quaternion form.
+
+    Examples:
+        >>> quarter = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # 90 deg about x
+        >>> aligned_rotation_violation(torch.eye(3), quarter, axis=None, tolerance=0.0)
+        tensor(1.5708)
+        >>> aligned_rotation_violation(torch.eye(3), quarter, axis=0, tolerance=0.0)  # x is kept
+        tensor(0.)
+    """
+    if axis is None:
+        relative = rotation_a.transpose(-1, -2) @ rotation_b
+        skew = relative - relative.transpose(-1, -2)
+        sine = safe_norm(torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1)) / 2.0
+        cosine = (relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
+        theta = torch.atan2(sine, cosine)
     else:
-        u = quaternion_to_matrix(orientation_a)[..., :, axis]
-        v = quaternion_to_matrix(orientation_b)[..., :, axis]
+        u = rotation_a[..., :, axis]
+        v = rotation_b[..., :, axis]
         cosine = (u * v).sum(-1)
         if symmetric:
             cosine = cosine.abs()

@@ -94,17 +94,21 @@ class KinematicsLike(Protocol):
 
 
 class SceneState(NamedTuple):
-    """The moving part of a scene: what a plan changes. Orientations and sizes stay in the graph.
+    """The moving part of a scene: what a plan changes. Sizes stay in the graph.
 
     Attributes:
         object_position: ``[..., N, 3]``.
         tcp_position: ``[..., 3]``.
         gripper_opening: ``[...]`` finger gap (m).
+        object_rotation: ``[..., N, 3, 3]`` object orientations; ``None``: the graph's own.
+        tcp_rotation: ``[..., 3, 3]`` TCP-to-world rotation; ``None``: the graph's gripper's.
     """
 
     object_position: Tensor
     tcp_position: Tensor
     gripper_opening: Tensor
+    object_rotation: Tensor | None = None
+    tcp_rotation: Tensor | None = None
 
 
 def _check_finite(name: str, key: str, value: Tensor) -> None:
@@ -187,6 +191,7 @@ class SceneGraph:
         for relation in self.relations:
             self._validate(relation)
         self.object_rotation = quaternion_to_matrix(objects["orientation"])
+        self.tcp_rotation = quaternion_to_matrix(gripper["orientation"])
         self.object_half_height = P.vertical_half_extent(self.object_rotation, objects["half_size"])
         self.closed_width = 2.0 * objects["half_size"].min(-1).values + self.predicate_options.grasp_slack
         self.grasp_axis = P.grasp_axis(self.object_rotation, objects["half_size"])
@@ -402,10 +407,20 @@ class SceneGraph:
     def _object_static(self, tensor: Tensor, name: str, ndim: int) -> Tensor:
         return self.align(tensor.select(len(self.batch_size), self._index[name]), ndim)
 
-    def _orientation(self, name: str, ndim: int) -> Tensor:
+    def _rotation(self, name: str, state: SceneState, ndim: int) -> Tensor:
         if name == GRIPPER:
-            return self.align(self.gripper["orientation"], ndim)
-        return self._object_static(self.objects["orientation"], name, ndim)
+            if state.tcp_rotation is not None:
+                return state.tcp_rotation
+            return self.align(self.tcp_rotation, ndim)
+        if state.object_rotation is not None:
+            return state.object_rotation[..., self._index[name], :, :]
+        return self._object_static(self.object_rotation, name, ndim)
+
+    def _half_height(self, name: str, state: SceneState, ndim: int) -> Tensor:
+        if state.object_rotation is None:
+            return self._object_static(self.object_half_height, name, ndim)
+        half_size = self._object_static(self.objects["half_size"], name, ndim)
+        return P.vertical_half_extent(self._rotation(name, state, ndim), half_size)
 
     def _violation(self, relation: Relation, state: SceneState) -> Tensor:
         options = self.predicate_options
@@ -428,23 +443,23 @@ class SceneGraph:
                 radius=options.grasp_radius,
             )
         if kind == "aligned_with":
-            return P.aligned_with_violation(
-                self._orientation(a, ndim),
-                self._orientation(b, ndim),
+            return P.aligned_rotation_violation(
+                self._rotation(a, state, ndim),
+                self._rotation(b, state, ndim),
                 axis=options.aligned_axis,
                 symmetric=options.aligned_symmetric,
                 tolerance=options.aligned_tolerance,
             ).expand(state.tcp_position.shape[:-1])
         position_a = self._position(a, state, ndim)
         if kind == "on_top":
-            half_a = self._object_static(self.object_half_height, a, ndim)
+            half_a = self._half_height(a, state, ndim)
             if b == TABLE:
                 # The table is unbounded in x and y: only the height above z = 0 counts.
                 position_b = torch.cat([position_a[..., :2], torch.zeros_like(position_a[..., 2:])], dim=-1)
                 half_b = torch.zeros_like(half_a)
             else:
                 position_b = self._position(b, state, ndim)
-                half_b = self._object_static(self.object_half_height, b, ndim)
+                half_b = self._half_height(b, state, ndim)
             return P.on_top_violation(
                 position_a,
                 half_a,
@@ -458,17 +473,17 @@ class SceneGraph:
             return P.in_violation(
                 position_a,
                 position_b,
-                self._object_static(self.object_rotation, b, ndim),
+                self._rotation(b, state, ndim),
                 self._object_static(self.objects["half_size"], b, ndim),
                 margin=options.in_margin,
             )
         if kind == "inserted":
             return P.inserted_violation(
                 position_a,
-                self._object_static(self.object_rotation, a, ndim),
+                self._rotation(a, state, ndim),
                 self._object_static(self.objects["half_size"], a, ndim),
                 position_b,
-                self._object_static(self.object_rotation, b, ndim),
+                self._rotation(b, state, ndim),
                 self._object_static(self.objects["half_size"], b, ndim),
                 depth=options.inserted_depth,
                 slack=options.inserted_slack,

@@ -35,6 +35,9 @@ class PredicateOptions:
         inserted_slack: ``inserted``: off-axis distance allowed beyond the clearance (m); a peg
             tilted inside its hole's 3 mm clearance has its centre a fraction of a millimetre
             further off (PegInsertionSide demos, tests/envs/test_scenes.py).
+        attach_rotation: the attach model moves a held object rigidly with the plan's TCP pose, so
+            turning the wrist turns it (and swings a peg held near its end); ``False``: held
+            objects only translate with the TCP and keep their orientation (sessions 1-9).
 
     Examples:
         >>> PredicateOptions(on_top_horizontal_tolerance=0.01).gamma
@@ -55,6 +58,7 @@ class PredicateOptions:
     near_radius: float = 0.025
     inserted_depth: float = 0.015
     inserted_slack: float = 0.001
+    attach_rotation: bool = True
 
 
 @dataclass(frozen=True)

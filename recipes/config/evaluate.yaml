@@ -49,6 +49,8 @@ policy:                   # ForgeTreePolicy options shared by all variants
                           # above the child count adds candidates instead of re-scoring the same 8
     fresh_noise: false    # true: children re-draw their pure-noise tokens (they differ even at eta 0)
   seed: 0
+predicates:               # overrides of the task's planner tolerances (PredicateOptions; add others: +predicates.<name>=...)
+  attach_rotation: true   # held objects turn with the plan's wrist (false: they only translate, as in sessions 1-9)
 success_hold_steps: 10
 reseed_policy_each_episode: true  # the policy's generator restarts at every episode from its seed + policy.seed:
                           # runs that differ in one option are paired episode by episode, and a run split

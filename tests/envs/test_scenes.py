@@ -259,6 +259,41 @@ def test_inserted_holds_on_exactly_the_demo_frames_maniskill_counts_inserted(peg
     assert (inserted[success] == 0).all() and (inserted[~success] > 0).all()
 
 
+@pytest.mark.parametrize("attach_rotation", [True, False])
+def test_the_attach_model_follows_the_simulated_peg_until_it_enters_the_hole(peg_episode, attach_rotation):
+    """From the first held frame, roll the demo's own joint positions (gripper closed) through the
+    attach model and compare with ManiSkill's peg. Turning the held peg with the wrist predicts it
+    to a fraction of a millimetre and a few milliradians until the hole pushes it in the grasp
+    (first inserted frame); translating it only misses by centimetres and tenths of a radian, since
+    the motion planner turns the peg to the box's yaw."""
+    import dataclasses
+
+    from forge_tree.modules.predicates import aligned_rotation_violation
+    from forge_tree.modules.rotations import quaternion_to_matrix
+
+    scene = episode_scene(peg_episode)
+    adapter = scene_graph_for("PegInsertionSide-v1")
+    peg = adapter(scene).index("peg")
+    held = adapter(scene).held_objects()[:, peg]
+    first = int(held.nonzero()[0])
+    inserted = int(torch.as_tensor(state_success(peg_episode)).nonzero()[0])
+    graph = adapter(scene[first])
+    graph.predicate_options = dataclasses.replace(graph.predicate_options, attach_rotation=attach_rotation)
+    frames = slice(first + 1, inserted)
+    joints = torch.as_tensor(peg_episode.observations[frames, :7]).to(graph.objects["position"])
+    plan = graph.rollout(torch.cat([joints, -torch.ones_like(joints[:, :1])], dim=-1))
+    assert inserted - first > 50 and plan.held[:, peg].all()
+    truth = scene[frames]["peg"]
+    position_error = (plan.object_position[:, peg] - truth["position"]).norm(dim=-1)
+    rotation = plan.object_rotation[:, peg] if attach_rotation else graph.object_rotation[peg].expand(len(truth), 3, 3)
+    truth_rotation = quaternion_to_matrix(truth["orientation"])
+    angle_error = aligned_rotation_violation(rotation, truth_rotation, axis=None, tolerance=0.0)
+    if attach_rotation:
+        assert position_error.max() < 2e-3 and angle_error.max() < 0.02, (position_error.max(), angle_error.max())
+    else:
+        assert position_error.mean() > 0.01 and angle_error.mean() > 0.2, (position_error.mean(), angle_error.mean())
+
+
 @pytest.mark.parametrize(("env_id", "subject"), [("PegInsertionSide-v1", "peg"), ("PlugCharger-v1", "charger")])
 def test_every_insertion_relation_holds_at_the_goal_pose(env_id, subject):
     from forge_tree.envs.maniskill import ManiSkillEnv

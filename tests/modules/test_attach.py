@@ -1,5 +1,8 @@
 from __future__ import annotations
 
+import math
+
+import pytest
 import torch
 
 from forge_tree.modules.attach import attach_rollout, gripper_closed, gripper_switches
@@ -97,3 +100,93 @@ def test_a_zero_grasp_axis_changes_nothing():
     zero = attach_rollout(tcp, closed, CUBES, grasp_axis=torch.zeros_like(CUBES))
     assert plain.held[:, 0].any()
     assert torch.equal(plain.held, zero.held) and torch.equal(plain.object_position, zero.object_position)
+
+
+def _about_z(angle):
+    c, s = torch.cos(torch.tensor(angle, dtype=torch.float64)), torch.sin(torch.tensor(angle, dtype=torch.float64))
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+class TestRigidAttach:
+    """With the TCP's orientations a held object moves rigidly with the TCP frame."""
+
+    tcp = _path([0.0, 0.0, 0.1], [0.0, 0.0, 0.02], [0.0, 0.0, 0.02], [0.1, 0.0, 0.2], [0.1, 0.0, 0.2])
+    closed = torch.tensor([False, False, True, True, True])
+    bar = _path([0.05, 0.0, 0.02])  # caught 5 cm along +x of the TCP
+    eye = torch.eye(3, dtype=torch.float64)
+
+    def _turning(self, *angles):
+        return torch.stack([_about_z(a) for a in angles])
+
+    def test_a_constant_tcp_orientation_gives_the_translation_rollout(self):
+        frame = _about_z(0.7)
+        plain = attach_rollout(self.tcp, self.closed, CUBES)
+        rigid = attach_rollout(
+            self.tcp, self.closed, CUBES, tcp_rotation=frame.expand(5, 3, 3), object_rotation=self.eye.expand(2, 3, 3)
+        )
+        assert torch.equal(plain.held, rigid.held)
+        torch.testing.assert_close(plain.object_position, rigid.object_position)
+        torch.testing.assert_close(rigid.object_rotation, self.eye.expand(5, 2, 3, 3))
+        assert plain.object_rotation is None
+
+    def test_a_wrist_turn_swings_and_turns_the_object_hand_computed(self):
+        rotation = self._turning(0.0, 0.0, 0.0, math.pi / 2, math.pi)
+        out = attach_rollout(
+            self.tcp, self.closed, self.bar, grasp_radius=0.06, tcp_rotation=rotation,
+            object_rotation=self.eye.expand(1, 3, 3),
+        )
+        assert out.held[2:, 0].all()
+        # +x of the TCP frame turned to +y, then to -x: the bar's centre follows, 5 cm from the TCP
+        torch.testing.assert_close(out.object_position[3, 0], _path(0.1, 0.05, 0.2))
+        torch.testing.assert_close(out.object_position[4, 0], _path(0.05, 0.0, 0.2))
+        torch.testing.assert_close(out.object_rotation[3, 0], _about_z(math.pi / 2))
+        torch.testing.assert_close(out.object_rotation[4, 0], _about_z(math.pi))
+
+    def test_the_turn_is_relative_to_the_grasp_and_kept_after_release(self):
+        # caught with the TCP already turned: only the turn after the grasp turns the object
+        rotation = self._turning(0.3, 0.3, 0.3, 0.3 + math.pi / 2, 0.3 + math.pi / 2)
+        closed = torch.tensor([False, False, True, True, False])
+        out = attach_rollout(
+            self.tcp, closed, CUBES[:1], tcp_rotation=rotation, object_rotation=_about_z(-0.2).expand(1, 3, 3)
+        )
+        torch.testing.assert_close(out.object_rotation[3, 0], _about_z(-0.2 + math.pi / 2))
+        assert not out.held[4, 0]
+        torch.testing.assert_close(out.object_rotation[4, 0], out.object_rotation[3, 0])
+        torch.testing.assert_close(out.object_position[4, 0], out.object_position[3, 0])
+
+    def test_an_object_held_before_the_plan_keeps_its_pose_in_the_starting_tcp_frame(self):
+        start = _about_z(0.4)
+        tcp = _path([0.0, 0.0, 0.03], [0.1, 0.0, 0.2])
+        rotation = torch.stack([start, _about_z(0.4 + math.pi / 2)])
+        out = attach_rollout(
+            tcp, torch.tensor([True, True]), self.bar, held=torch.tensor([True]), tcp_start=_path(0.0, 0.0, 0.02),
+            tcp_rotation=rotation, object_rotation=self.eye.expand(1, 3, 3), tcp_rotation_start=start,
+        )
+        torch.testing.assert_close(out.object_position[0, 0], _path(0.05, 0.0, 0.03))
+        torch.testing.assert_close(out.object_position[1, 0], _path(0.1, 0.05, 0.2))
+        torch.testing.assert_close(out.object_rotation[1, 0], _about_z(math.pi / 2))
+
+    def test_missing_orientations_are_named(self):
+        with pytest.raises(ValueError, match="object_rotation"):
+            attach_rollout(self.tcp, self.closed, CUBES, tcp_rotation=self.eye.expand(5, 3, 3))
+        with pytest.raises(ValueError, match="tcp_rotation_start"):
+            attach_rollout(
+                self.tcp, self.closed, CUBES, held=torch.tensor([True, False]), tcp_start=self.tcp[0],
+                tcp_rotation=self.eye.expand(5, 3, 3), object_rotation=self.eye.expand(2, 3, 3),
+            )
+
+    def test_pose_is_differentiable_in_the_tcp_pose(self):
+        def held_pose(tcp, angle):
+            c, s = torch.cos(angle), torch.sin(angle)
+            zero, one = torch.zeros_like(angle), torch.ones_like(angle)
+            turn = torch.stack([c, -s, zero, s, c, zero, zero, zero, one], -1).reshape(-1, 3, 3)
+            rotation = torch.cat([self.eye.expand(3, 3, 3), turn])
+            out = attach_rollout(
+                tcp, self.closed, self.bar, grasp_radius=0.06, tcp_rotation=rotation,
+                object_rotation=self.eye.expand(1, 3, 3),
+            )
+            return out.object_position[-1, 0], out.object_rotation[-1, 0]
+
+        tcp = self.tcp.clone().requires_grad_()
+        angle = torch.tensor([0.4, 0.9], dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(held_pose, (tcp, angle))

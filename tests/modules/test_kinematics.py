@@ -2,6 +2,8 @@ import numpy as np
 import torch
 
 from forge_tree.modules.kinematics import PandaKinematics
+from forge_tree.modules.predicates import aligned_rotation_violation
+from forge_tree.modules.rotations import quaternion_to_matrix
 
 
 def test_fk_matches_simulator_tcp_over_a_demo(stackcube_episodes):
@@ -12,6 +14,18 @@ def test_fk_matches_simulator_tcp_over_a_demo(stackcube_episodes):
         fk = kin.tcp_position(qpos).numpy()
     err = np.linalg.norm(fk - ep.tcp_pose[:, :3], axis=-1)
     assert err.max() < 1e-3, err.max()
+
+
+def test_fk_orientation_matches_simulator_tcp_over_a_demo(stackcube_episodes):
+    """The attach model turns held objects with this rotation, so it must be ManiSkill's TCP frame."""
+    kin = PandaKinematics(dtype=torch.float64)
+    ep = stackcube_episodes[0]
+    qpos = torch.as_tensor(ep.observations[:, :7], dtype=torch.float64)
+    with torch.no_grad():
+        fk = kin.tcp_pose(qpos)[..., :3, :3]
+    sim = quaternion_to_matrix(torch.as_tensor(ep.tcp_pose[:, 3:], dtype=torch.float64))
+    angle = aligned_rotation_violation(fk, sim, axis=None, tolerance=0.0)
+    assert angle.max() < 1e-3, angle.max()
 
 
 def test_batched_shapes_and_gradients():

@@ -326,3 +326,79 @@ def test_collision_penalties_equal_score_terms_under_each_option(panda_graph):
         assert penalty.shape == (6,)
         assert torch.equal(penalty, alone)
     assert (shared[0] > shared[1]).any() and (shared[0] >= shared[1]).all()
+
+
+class TestHeldObjectsTurnWithTheWrist:
+    """A peg held in a top-down grasp and a hole turned 0.3 rad about z from it: turning the last
+    joint turns the peg (``attach_rotation``), so ``aligned_with`` depends on the plan and its
+    gradient can align the peg; without it the peg keeps its orientation whatever the plan does."""
+
+    @staticmethod
+    def _graph(attach_rotation):
+        import dataclasses
+
+        from pytorch_kinematics.transforms import matrix_to_quaternion
+
+        from forge_tree.modules.scene_options import PredicateOptions
+
+        def yaw(angle):
+            angle = torch.as_tensor(angle, dtype=torch.float64)
+            return torch.stack([torch.cos(angle / 2), 0 * angle, 0 * angle, torch.sin(angle / 2)])
+
+        kinematics = PandaKinematics(dtype=torch.float64)
+        joints = torch.tensor(REST, dtype=torch.float64)
+        pose = kinematics.tcp_pose(joints)
+        tcp, frame = pose[:3, 3], pose[:3, :3]
+        peg_yaw = torch.atan2(frame[1, 1], frame[0, 1])  # the peg lies across the fingers (TCP y)
+        scene = TensorDict(
+            peg=TensorDict(
+                position=tcp.clone(), orientation=yaw(peg_yaw), half_size=torch.tensor([0.1, 0.01, 0.01]).double()
+            ),
+            hole=TensorDict(
+                position=tcp + torch.tensor([0.3, 0.0, 0.0]).double(),
+                orientation=yaw(peg_yaw + 0.3),
+                half_size=torch.tensor([0.01, 0.02, 0.02]).double(),
+            ),
+            tcp_position=tcp,
+            tcp_orientation=matrix_to_quaternion(frame),
+            gripper_opening=torch.tensor([0.02]).double(),
+        )
+        options = PredicateOptions(aligned_axis=0, aligned_tolerance=0.0)
+        graph = SceneGraph.from_scene(
+            scene,
+            [Relation("aligned_with", "peg", "hole")],
+            kinematics=kinematics,
+            predicates=dataclasses.replace(options, attach_rotation=attach_rotation),
+        )
+        assert graph.held_objects()[graph.index("peg")]
+        return graph, joints
+
+    @staticmethod
+    def _turned(joints, delta):
+        """One-token plans: the observed joints, the last one turned by ``delta``, gripper closed."""
+        token = torch.cat([joints, torch.tensor([CLOSED], dtype=torch.float64)]).expand(*delta.shape, 8)
+        turn = torch.zeros(8, dtype=torch.float64)
+        turn[6] = 1.0
+        return (token + delta.unsqueeze(-1) * turn).unsqueeze(-2)
+
+    def test_turning_the_wrist_aligns_the_held_peg(self):
+        graph, joints = self._graph(True)
+        delta = torch.linspace(-0.6, 0.6, 121, dtype=torch.float64)
+        violation = graph.score_terms(self._turned(joints, delta))["relation"]
+        assert violation[60].item() == pytest.approx(0.3, abs=1e-6)  # no turn: 0.3 rad off
+        assert violation.min() < 1e-3 and delta[violation.argmin()].abs().item() == pytest.approx(0.3, abs=0.011)
+
+    def test_the_gradient_turns_the_wrist_towards_alignment(self):
+        graph, joints = self._graph(True)
+        delta = torch.zeros((), dtype=torch.float64, requires_grad=True)
+        violation = graph.score_terms(self._turned(joints, delta))["relation"]
+        (gradient,) = torch.autograd.grad(violation, delta)
+        after = graph.score_terms(self._turned(joints, -0.05 * gradient.sign()))["relation"]
+        assert gradient.abs() > 0.5 and after < violation.detach() - 0.04
+
+    def test_without_attach_rotation_the_peg_keeps_its_orientation(self):
+        graph, joints = self._graph(False)
+        delta = torch.linspace(-0.6, 0.6, 13, dtype=torch.float64).requires_grad_()
+        violation = graph.score_terms(self._turned(joints, delta))["relation"]
+        torch.testing.assert_close(violation, torch.full_like(violation, 0.3))
+        assert not violation.requires_grad

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from forge_tree.modules.predicates import (
+    aligned_rotation_violation,
     aligned_with_violation,
     grasp_axis,
     grasp_point,
@@ -182,6 +183,24 @@ class TestAlignedWith:
         q = _t(1, 0, 0, 0).requires_grad_()
         aligned_with_violation(q, _t(1, 0, 0, 0), tolerance=0.0).backward()
         assert torch.isfinite(q.grad).all()
+
+    @pytest.mark.parametrize("axis", [0, 2, None])
+    def test_rotation_matrices_give_the_quaternion_angle(self, axis):
+        pairs = [(_about((1, 2, 3), 0.3), _about((3, -1, 2), 1.1)), (_t(1, 0, 0, 0), _about((0, 1, 0), 3.0))]
+        for q, r in pairs:
+            expected = aligned_with_violation(q, r, axis=axis, tolerance=0.0)
+            got = aligned_rotation_violation(quaternion_to_matrix(q), quaternion_to_matrix(r), axis=axis, tolerance=0.0)
+            assert got.item() == pytest.approx(expected.item(), abs=1e-6)
+
+    def test_rotation_form_gradcheck(self):
+        q = _about((1, 2, 3), 0.3).requires_grad_()
+        r = _about((3, -1, 2), 1.1).requires_grad_()
+
+        def whole(q, r):
+            q, r = quaternion_to_matrix(q), quaternion_to_matrix(r)
+            return aligned_rotation_violation(q, r, axis=None, tolerance=0.01)
+
+        assert torch.autograd.gradcheck(whole, (q, r))
 
 
 class TestGraspSegment:
