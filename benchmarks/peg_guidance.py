@@ -9,6 +9,10 @@ clears the peg by 3 mm), how deep its head is (x; ManiSkill counts x >= -0.015 m
 ``inserted`` violation. Predictions, not simulation: what the guidance asks of the plan.
 
     .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 0 1 2 4 6 8 16
+    .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 1 4 --refine-steps 8 --refine-rates 0.1 1
+
+``--refine-steps`` adds the smoothed gradient steps after denoising (``policy.refine_steps``); the
+entry column is the head's off-axis error at the first token whose head reaches ``--entry``.
 """
 from __future__ import annotations
 
@@ -35,6 +39,10 @@ def main() -> None:
     parser.add_argument("--at", type=int, default=96, help="steps the Diffusion Policy plays first")
     parser.add_argument("--weights", type=float, nargs="+", default=[0.0, 1.0, 4.0, 16.0])
     parser.add_argument("--samples", type=int, default=6)
+    parser.add_argument("--refine-steps", type=int, default=0, help="policy.refine_steps of the guided children")
+    parser.add_argument("--refine-rates", type=float, nargs="+", default=[0.1], help="policy.refine_rate values")
+    parser.add_argument("--entry", type=float, default=-0.03,
+                        help="hole-frame x (m) where the entry column reads the head's off-axis error")
     parser.add_argument("--checkpoint", default=f"checkpoints/{ENV_ID}/dp_full_sequence.pt")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -60,7 +68,8 @@ def main() -> None:
     peg, hole = graph.index("peg"), graph.index("hole")
     inserted = list(graph.relations).index(Relation("inserted", "peg", "hole"))
     rotation, origin = graph.object_rotation[hole], graph.objects["position"][hole]
-    head_offset = graph.object_rotation[peg][:, 0] * graph.objects["half_size"][peg][0]  # ManiSkill's head: +x
+    half_length = graph.objects["half_size"][peg][0]  # ManiSkill's peg head is its +x end
+    head_offset = graph.object_rotation[peg][:, 0] * half_length
 
     def local(point: torch.Tensor) -> torch.Tensor:
         return (point - origin) @ rotation
@@ -68,12 +77,14 @@ def main() -> None:
     now = local(graph.objects["position"][peg] + head_offset)
     print(f"seed {args.seed}, step {args.at}: peg held {bool(graph.held_objects()[peg])}, head now "
           f"x {float(now[0]):+.3f} m, {1000 * float(now[1:].norm()):.1f} mm off axis")
-    print("| guidance | head off axis (mm) | centre off axis (mm) | head x (m) | inserted violation | held at end |")
-    print("|---|---|---|---|---|---|")
-    for weight in args.weights:
+    print("| guidance | refine rate | head off axis (mm) | at entry (mm) | centre off axis (mm) | head x (m) "
+          "| inserted violation | held at end |")
+    print("|---|---|---|---|---|---|---|---|")
+    refine = [(0, 0.0)] if not args.refine_steps else [(args.refine_steps, rate) for rate in args.refine_rates]
+    for weight, (steps, rate) in ((w, r) for w in args.weights for r in refine):
         rows = []
         for sample in range(args.samples):
-            options = dict(base, num_simulations=1, seed=sample,
+            options = dict(base, num_simulations=1, seed=sample, refine_steps=steps, refine_rate=rate,
                            meta_actions=dict(lengths=[64], start_window=0, strides=[4], guidance=[weight],
                                              temperatures=[1.0]))
             child = make_policy("mctd", args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
@@ -83,13 +94,17 @@ def main() -> None:
                 child(td.clone())
             window = child.plan_window()
             plan = graph.rollout(child.denormalize(window.x, child._envs[0].reference))
-            head = local(plan.object_position[-1, peg] + head_offset)
-            centre = local(plan.object_position[-1, peg])
-            rows.append((1000 * float(head[1:].norm()), 1000 * float(centre[1:].norm()), float(head[0]),
+            axis = (plan.object_rotation[:, peg, :, 0] if plan.object_rotation is not None
+                    else graph.object_rotation[peg][:, 0].expand(plan.tcp_position.shape))
+            heads = local(plan.object_position[:, peg] + axis * half_length)  # [L, 3]
+            head, centre = heads[-1], local(plan.object_position[-1, peg])
+            entering = (heads[:, 0] >= args.entry).nonzero()
+            entry = 1000 * float(heads[int(entering[0]), 1:].norm()) if len(entering) else float("nan")
+            rows.append((1000 * float(head[1:].norm()), entry, 1000 * float(centre[1:].norm()), float(head[0]),
                          float(graph.violations(plan.final)[inserted]), bool(plan.held[-1, peg])))
-        mean = [statistics.mean(r[k] for r in rows) for k in range(4)]
-        print(f"| {weight:g} | {mean[0]:.1f} | {mean[1]:.1f} | {mean[2]:+.3f} | {mean[3]:.4f} "
-              f"| {sum(r[4] for r in rows)}/{len(rows)} |")
+        mean = [statistics.mean(r[k] for r in rows) for k in range(5)]
+        print(f"| {weight:g} | {rate:g} | {mean[0]:.1f} | {mean[1]:.1f} | {mean[2]:.1f} | {mean[3]:+.3f} "
+              f"| {mean[4]:.4f} | {sum(r[5] for r in rows)}/{len(rows)} |")
 
 
 if __name__ == "__main__":

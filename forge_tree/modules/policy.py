@@ -238,6 +238,9 @@ class ForgeTreePolicy(KeyedModule):
         diffusion_policy_eta (float, optional): DDIM stochasticity of ``"diffusion_policy"``.
             Defaults to ``0.0`` (deterministic DDIM).
         guidance (float, optional): guidance weight of ``"df"``. Defaults to ``0.0``.
+        refine_steps (int, optional): smoothed gradient steps on each guided plan segment after
+            its last denoising step (``"df"`` and MCTD; :class:`PartialDenoise`). Defaults to ``0``.
+        refine_rate (float, optional): their step size, times the guidance weight. Defaults to ``0.1``.
         temperature (float, optional): noise temperature of ``"df"``. Defaults to ``1.0``.
         segment_lengths (tuple of int, optional): ``(min, max)`` ``"df"`` segment. Defaults to ``(8, 16)``.
         num_simulations (int, optional): MCTD budget per decision, ``>= 1``. Defaults to ``16``.
@@ -326,6 +329,8 @@ class ForgeTreePolicy(KeyedModule):
         eta: float = 1.0,
         diffusion_policy_eta: float = 0.0,
         guidance: float = 0.0,
+        refine_steps: int = 0,
+        refine_rate: float = 0.1,
         temperature: float = 1.0,
         segment_lengths: tuple[int, int] = (8, 16),
         num_simulations: int = 16,
@@ -424,7 +429,7 @@ class ForgeTreePolicy(KeyedModule):
         self.replanner = self._make_replanner(
             num_inference_steps=num_inference_steps, stride=stride, eta=eta,
             diffusion_policy_eta=diffusion_policy_eta, guidance=guidance, temperature=temperature,
-            segment_lengths=segment_lengths, num_simulations=num_simulations,
+            refine_steps=refine_steps, refine_rate=refine_rate, segment_lengths=segment_lengths, num_simulations=num_simulations,
             meta_actions=meta_actions, max_children=max_children, c_puct=c_puct, max_time_s=max_time_s,
             max_decisions=max_decisions, planner_options=dict(planner_options or {}),
         )
@@ -442,6 +447,8 @@ class ForgeTreePolicy(KeyedModule):
         diffusion_policy_eta: float,
         guidance: float,
         temperature: float,
+        refine_steps: int,
+        refine_rate: float,
         segment_lengths: tuple[int, int],
         num_simulations: int,
         meta_actions: MetaActionSpace | Mapping[str, Any] | Sequence[MetaAction] | None,
@@ -451,15 +458,15 @@ class ForgeTreePolicy(KeyedModule):
         max_decisions: int | None,
         planner_options: dict[str, Any],
     ) -> FullSequenceReplanner | StageReplanner | SearchReplanner:
-        def denoiser(eta_value: float) -> PartialDenoise:
+        def denoiser(eta_value: float, **refine: Any) -> PartialDenoise:
             return PartialDenoise(
                 self.head, self.schedule, num_inference_steps=num_inference_steps, eta=eta_value,
-                context_dim=self.context_dim,
+                context_dim=self.context_dim, **refine,
             )
 
         if self.variant == "diffusion_policy":
             return FullSequenceReplanner(denoiser(diffusion_policy_eta), stride=stride)
-        sampler = denoiser(eta)
+        sampler = denoiser(eta, refine_steps=refine_steps, refine_rate=refine_rate)
         if self.variant == "df":
             return StageReplanner(
                 sampler, stride=stride, guidance=guidance, temperature=temperature, segment_lengths=segment_lengths

@@ -119,6 +119,20 @@ class PartialDenoise(nn.Module):
             Defaults to ``3.0``.
         context_dim (int, optional): expected context width; read from ``eps_fn.config`` or
             ``eps_fn.context_dim`` when not given. ``None`` skips the check.
+        refine_steps (int, optional): gradient steps on the clean segment of every guided
+            candidate after its last denoising step (see below). Defaults to ``0``.
+        refine_rate (float, optional): step size ``eta_r`` of those steps. Defaults to ``0.1``.
+        refine_dims (int, optional): only the first ``refine_dims`` entries of a token are refined
+            (the arm joints; the gripper keeps its sampled command). ``None``: all. Defaults to ``7``.
+
+    Guidance scales with ``(1 - abar) / abar``, so it vanishes over the last denoising steps, and
+    a weight large enough to move a plan by centimetres early on overshoots. Refinement takes
+    ``refine_steps`` steps ``x <- x - eta_r w P grad_x U(x)`` on the clean segment (``w`` the
+    candidate's guidance weight), with the smoothing preconditioner ``P_ij = min(i, j) / n`` over
+    the segment's ``n`` tokens counted from 1 (the inverse of first differences with the token
+    before the segment held): a pull on the last token moves the segment along a linear ramp
+    from the token it starts after, not the last token alone (CHOMP's covariant step). Tokens
+    off the segment stay bit-identical.
 
     Examples:
         >>> import torch
@@ -146,12 +160,22 @@ class PartialDenoise(nn.Module):
         update: str = "ddim",
         clip_x0: float | None = 3.0,
         context_dim: int | None = None,
+        refine_steps: int = 0,
+        refine_rate: float = 0.1,
+        refine_dims: int | None = 7,
     ) -> None:
         super().__init__()
         if update not in ("ddim", "renoise"):
             raise ValueError(f"update must be 'ddim' or 'renoise', got {update!r}.")
         if eta < 0:
             raise ValueError(f"eta must be >= 0, got {eta}.")
+        if refine_steps < 0 or refine_rate < 0:
+            raise ValueError(f"refine_steps and refine_rate must be >= 0, got {refine_steps} and {refine_rate}.")
+        if refine_dims is not None and refine_dims < 1:
+            raise ValueError(f"refine_dims must be >= 1 or None, got {refine_dims}.")
+        self.refine_steps = int(refine_steps)
+        self.refine_rate = float(refine_rate)
+        self.refine_dims = refine_dims
         self.eps_fn = eps_fn
         self.schedule = schedule if schedule is not None else CosineSchedule()
         self.num_inference_steps = int(num_inference_steps)
@@ -167,9 +191,10 @@ class PartialDenoise(nn.Module):
         )
 
     def extra_repr(self) -> str:
+        refine = f", refine_steps={self.refine_steps}, refine_rate={self.refine_rate}" if self.refine_steps else ""
         return (
             f"num_inference_steps={self.num_inference_steps}, eta={self.eta}, update={self.update!r}, "
-            f"clip_x0={self.clip_x0}, context_dim={self.context_dim}"
+            f"clip_x0={self.clip_x0}, context_dim={self.context_dim}{refine}"
         )
 
     @property
@@ -262,6 +287,35 @@ class PartialDenoise(nn.Module):
         abar = self.schedule.abar(t, x)
         return weight.view(-1, 1, 1).to(x.dtype) * ((1 - abar) / abar).sqrt() * grad
 
+    def refine(
+        self, x: torch.Tensor, segment: torch.Tensor, weight: torch.Tensor, potential_fn: PotentialFn
+    ) -> torch.Tensor:
+        """``refine_steps`` preconditioned steps ``x <- x - eta_r w P grad U`` on ``segment [B, L]``.
+
+        Candidates with ``weight [B] == 0`` and tokens off ``segment`` are returned as they are.
+        """
+        guided = (weight != 0).nonzero().squeeze(-1)
+        if not guided.numel():
+            return x
+        mask = segment[guided].unsqueeze(-1).to(x.dtype)
+        if self.refine_dims is not None:
+            mask = mask * (torch.arange(x.shape[-1], device=x.device) < self.refine_dims).to(x.dtype)
+        count = segment[guided].sum(-1).clamp_min(1).view(-1, 1, 1).to(x.dtype)
+        scale = self.refine_rate * weight[guided].view(-1, 1, 1).to(x.dtype) / count
+        plans = x[guided]
+        for _ in range(self.refine_steps):
+            with torch.enable_grad():
+                leaf = plans.detach().requires_grad_(True)
+                (grad,) = torch.autograd.grad(potential_fn(leaf).sum(), leaf)
+            grad = grad.to(x.dtype) * mask
+            # P grad with P_ij = min(i, j): sum over k <= i of the gradient from token k on
+            tail = grad.flip(-2).cumsum(-2).flip(-2) * segment[guided].unsqueeze(-1)
+            step = tail.cumsum(-2) * mask
+            plans = plans - scale * step
+            if self.clip_x0 is not None:
+                plans = torch.where(mask.bool(), plans.clamp(-self.clip_x0, self.clip_x0), plans)
+        return x.index_copy(0, guided, plans)
+
     def _step(
         self,
         x: torch.Tensor,
@@ -350,6 +404,8 @@ class PartialDenoise(nn.Module):
             x = torch.where(moving.unsqueeze(-1), x_new, x)
             t = t_to
             steps += active.to(steps.dtype)
+        if guided and self.refine_steps:
+            x = self.refine(x, segment & (t == 0), actions.guidance, potential_fn)
         x0_hat = torch.where((t == 0).unsqueeze(-1), x, x0_hat)
         return PartialDenoiseOutput(x=x, t=t, x0_hat=x0_hat, nfe=nfe, steps=steps)
 

@@ -37,6 +37,8 @@ policy:                   # ForgeTreePolicy options shared by all variants
   stride: 4
   eta: 1.0
   diffusion_policy_eta: 0.0  # the baseline's DDIM stochasticity (1.0: as stochastic as DF / MCTD's sampler)
+  refine_steps: 0         # smoothed gradient steps on each guided plan after denoising (df, mctd; PartialDenoise)
+  refine_rate: 0.1        # their step size, times the child's guidance weight
   max_children: 8
   meta_actions:           # MCTD grid (MetaActionSpace options; null: the library's segment grid)
     lengths: [64]         # whole-window edits from the frontier: the full-sequence head never saw a

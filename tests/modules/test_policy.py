@@ -705,3 +705,12 @@ def test_hold_opens_the_gripper_where_the_goal_asks_for_a_release():
     no_release = make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="last_action")
     first = no_release(_with_cube_at_goal(td, False))["action"]
     assert torch.equal(no_release(_with_cube_at_goal(td, True))["action"], first)  # near only: gripper as it was
+
+
+def test_refine_options_reach_the_guided_samplers_only():
+    mctd = make_policy("mctd", refine_steps=3, refine_rate=0.2)
+    assert (mctd.replanner.planner.denoiser.refine_steps, mctd.replanner.planner.denoiser.refine_rate) == (3, 0.2)
+    assert make_policy("df", refine_steps=3).replanner.denoiser.refine_steps == 3
+    assert make_policy("diffusion_policy", refine_steps=3).replanner.denoiser.refine_steps == 0  # no potential
+    with pytest.raises(ValueError, match="refine_steps"):
+        make_policy("mctd", refine_steps=-1)

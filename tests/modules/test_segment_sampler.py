@@ -226,3 +226,52 @@ def test_bad_inputs_name_the_problem(schedule):
         sampler(x, t, torch.zeros(C), [])
     with pytest.raises(ValueError, match="stride"):
         MetaAction(0, 8, 0)
+
+
+class TestRefine:
+    """Smoothed gradient steps on the clean segment after denoising (``refine_steps``)."""
+
+    def test_a_pull_on_the_last_token_moves_the_segment_along_a_ramp_hand_computed(self, schedule):
+        sampler = PartialDenoise(lambda x, t, c: torch.zeros_like(x), schedule, refine_steps=1, refine_rate=0.3,
+                                 refine_dims=2, clip_x0=None)
+        x = torch.randn(2, L, D, generator=torch.Generator().manual_seed(0))
+        segment = torch.zeros(2, L, dtype=torch.bool)
+        segment[:, 4:10] = True  # n = 6 tokens
+        weight = torch.tensor([2.0, 0.0])
+        out = sampler.refine(x, segment, weight, lambda plan: 5.0 * plan[:, 9, 0])
+        # step_i = rate * w / n * (i - 3) * dU/dx_9 for the segment's tokens i = 4..9, entry 0 only
+        expected = x[0, 4:10, 0] - 0.3 * 2.0 / 6 * torch.arange(1, 7, dtype=x.dtype) * 5.0
+        torch.testing.assert_close(out[0, 4:10, 0], expected)
+        assert torch.equal(out[0, :4], x[0, :4]) and torch.equal(out[0, 10:], x[0, 10:])
+        assert torch.equal(out[0, :, 1:], x[0, :, 1:])  # entry 1 has no gradient, entry 2 is past refine_dims
+        assert torch.equal(out[1], x[1])  # unguided candidate
+
+    def test_gripper_entries_keep_their_sampled_values(self, schedule):
+        sampler = PartialDenoise(lambda x, t, c: torch.zeros_like(x), schedule, refine_steps=3, refine_dims=2)
+        x = torch.randn(1, L, D)
+        segment = torch.ones(1, L, dtype=torch.bool)
+        out = sampler.refine(x, segment, torch.ones(1), _quadratic_potential(torch.full((D,), 2.0)))
+        assert torch.equal(out[..., 2], x[..., 2]) and not torch.equal(out[..., :2], x[..., :2])
+
+    def test_refinement_lowers_the_potential_and_spares_the_prefix(self, schedule, mixture_eps):
+        target = torch.tensor([0.5, -0.5, 0.25])
+        potential = _quadratic_potential(target)
+        x = torch.randn(L, D, generator=torch.Generator().manual_seed(3))
+        t = torch.full((L,), 500)
+        t[:6] = 0
+        outs = []
+        for steps in (0, 4):
+            sampler = PartialDenoise(mixture_eps(schedule, [-1.0, 1.0]), schedule, eta=0.0, refine_steps=steps,
+                                     refine_dims=None)
+            outs.append(sampler(x, t, torch.zeros(1), [MetaAction(6, L - 6, 4, guidance=0.2)], potential_fn=potential,
+                                prefix_len=6))
+        plain, refined = outs
+        assert float(potential(refined.x)[0]) < float(potential(plain.x)[0])
+        assert torch.equal(refined.x[0, :6], x[:6])
+        assert torch.equal(refined.x0_hat, refined.x)
+
+    def test_bad_options_are_named(self, schedule):
+        with pytest.raises(ValueError, match="refine_steps"):
+            PartialDenoise(lambda x, t, c: x, schedule, refine_steps=-1)
+        with pytest.raises(ValueError, match="refine_dims"):
+            PartialDenoise(lambda x, t, c: x, schedule, refine_dims=0)
