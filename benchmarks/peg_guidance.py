@@ -28,6 +28,7 @@ from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.evaluation.factory import make_policy
 from forge_tree.modules.scene_graph import Relation
+from forge_tree.modules.scene_options import ScoreWeights
 
 ENV_ID = "PegInsertionSide-v1"
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,6 +42,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=6)
     parser.add_argument("--refine-steps", type=int, default=0, help="policy.refine_steps of the guided children")
     parser.add_argument("--refine-rates", type=float, nargs="+", default=[0.1], help="policy.refine_rate values")
+    parser.add_argument("--path-weight", type=float, default=0.0, help="ScoreWeights.path of the scene graph")
     parser.add_argument("--entry", type=float, default=-0.03,
                         help="hole-frame x (m) where the entry column reads the head's off-axis error")
     parser.add_argument("--checkpoint", default=f"checkpoints/{ENV_ID}/dp_full_sequence.pt")
@@ -48,7 +50,7 @@ def main() -> None:
     torch.set_num_threads(1)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.at + 1, terminate_on_success=False, reward_mode="sparse")
-    scene_fn = scene_graph_for(ENV_ID)
+    scene_fn = scene_graph_for(ENV_ID, weights=ScoreWeights(path=args.path_weight))
     observation_dim = env.observation_spec["observation"].shape[-1]
     base = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
     base.update(commit_to_goal=4, diffusion_policy_eta=1.0)

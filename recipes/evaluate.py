@@ -25,7 +25,7 @@ from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import markdown_table, plot_success, write_run
 from forge_tree.evaluation.runner import run_episodes
 from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.modules.scene_options import PredicateOptions
+from forge_tree.modules.scene_options import PredicateOptions, ScoreWeights
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +69,7 @@ def main(cfg: DictConfig) -> None:
     probe = ManiSkillEnv(cfg.env_id)
     observation_dim = probe.observation_spec["observation"].shape[-1]
     probe.close()
-    _scene_adapter(cfg)  # fail before any episode: unknown predicate options
+    _scene_adapter(cfg)  # fail before any episode: unknown predicate options or score weights
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints
         load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
     out_dir = Path(to_absolute_path(cfg.out_dir))
@@ -116,24 +116,29 @@ def main(cfg: DictConfig) -> None:
     print(f"\nwrote {out_dir}/summary.md, summary.json, success.png and one json/csv per run")
 
 
-def _predicate_overrides(cfg: DictConfig) -> dict:
-    overrides = dict(OmegaConf.to_container(cfg.predicates, resolve=True)) if cfg.get("predicates") else {}
-    known = {field.name for field in dataclasses.fields(PredicateOptions)}
+def _overrides(cfg: DictConfig, group: str, options: type) -> dict:
+    overrides = dict(OmegaConf.to_container(cfg[group], resolve=True)) if cfg.get(group) else {}
+    known = {field.name for field in dataclasses.fields(options)}
     unknown = sorted(set(overrides) - known)
     if unknown:
-        raise ValueError(f"predicates: unknown option(s) {unknown}; PredicateOptions has {sorted(known)}")
+        raise ValueError(f"{group}: unknown option(s) {unknown}; {options.__name__} has {sorted(known)}")
     return overrides
 
 
 def _scene_adapter(cfg: DictConfig):
-    """The task's scene adapter, its planner tolerances overridden by ``cfg.predicates``."""
-    task_predicates = scene_graph_for(cfg.env_id).predicates
-    return scene_graph_for(cfg.env_id, predicates=dataclasses.replace(task_predicates, **_predicate_overrides(cfg)))
+    """The task's scene adapter, its planner tolerances and score weights overridden by the config."""
+    task = scene_graph_for(cfg.env_id)
+    return scene_graph_for(
+        cfg.env_id,
+        predicates=dataclasses.replace(task.predicates, **_overrides(cfg, "predicates", PredicateOptions)),
+        weights=dataclasses.replace(task.weights, **_overrides(cfg, "weights", ScoreWeights)),
+    )
 
 
 def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int) -> dict:
     """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json)."""
-    return {"policy": policy_options, "predicates": _predicate_overrides(cfg), "max_steps": max_steps,
+    return {"policy": policy_options, "predicates": _overrides(cfg, "predicates", PredicateOptions),
+            "weights": _overrides(cfg, "weights", ScoreWeights), "max_steps": max_steps,
             "success_hold_steps": int(cfg.success_hold_steps),
             "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode),
             "reconfigure_each_episode": bool(cfg.reconfigure_each_episode)}

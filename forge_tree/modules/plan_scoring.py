@@ -12,13 +12,15 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   plan never grasps, ``softmin_t ||tcp_t - p_o||^2`` (soft minimum over tokens, temperature
   ``reach_temperature`` in metres): the anchor that leads the TCP to what must be moved;
 - ``relation``: ``sum_r phi_r`` on the final state;
+- ``path``: ``mean_t sum_r phi_r`` over the states after each token (computed only where
+  ``weights.path != 0``; zero otherwise);
 - ``satisfaction``: ``mean_r sat_r`` on the final state, in ``(0, 1]`` (1 without relations);
 - ``collision``: ``sum`` over tokens, links and objects of ``relu(r_EE + r_o - gap)^2``, plus the
   table (links and the TCP point), see :class:`~forge_tree.modules.scene_options.CollisionOptions`;
 - ``roughness``: mean of ``||q_{k+1} - 2 q_k + q_{k-1}||^2`` over the arm joints at the segment
   boundaries ``k`` (all interior tokens when no boundaries are given).
 
-``U = w_terminal terminal + w_stage stage + w_reach reach + w_relation relation + w_collision collision``
+``U = w_terminal terminal + w_stage stage + w_reach reach + w_relation relation + w_path path + w_collision collision``
 (lower is better) and ``R = w_satisfaction satisfaction - (w_terminal terminal + w_stage stage +
 w_reach reach) - w_collision collision - w_roughness roughness`` (higher is better).
 """
@@ -353,7 +355,7 @@ def score_terms(
 
     Returns:
         A TensorDict of batch ``[*S, *B]`` with ``terminal``, ``stage``, ``reach``, ``relation``,
-        ``satisfaction``, ``collision`` and ``roughness``.
+        ``path``, ``satisfaction``, ``collision`` and ``roughness``.
     """
     tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
     plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
@@ -364,12 +366,16 @@ def score_terms(
     else:
         satisfied = plan.tcp_position.new_ones(batch)
     terminal, stage = _anchoring(plan, final_goal, stage_goal, stage_end)
+    path = plan.tcp_position.new_zeros(batch)
+    if violation.shape[-1] and graph.weights.path != 0:
+        path = graph.violations(plan.states(_finger_gap(joints[..., 7]))).sum(-1).mean(-1)
     return TensorDict(
         {
             "terminal": terminal,
             "stage": stage,
             "reach": _reach(graph, plan, violation),
             "relation": violation.sum(-1),
+            "path": path,
             "satisfaction": satisfied,
             "collision": _collision(graph, joints, plan, capsules),
             "roughness": _roughness(joints, boundaries),
@@ -394,6 +400,7 @@ def potential(
         + w.stage * terms["stage"]
         + w.reach * terms["reach"]
         + w.relation * terms["relation"]
+        + w.path * terms["path"]
         + w.collision * terms["collision"]
     )
 

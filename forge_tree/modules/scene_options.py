@@ -108,6 +108,9 @@ class ScoreWeights:
         stage: TCP at stage ends vs ``stage_goal`` (m^2).
         reach: soft minimum TCP distance (m^2) to objects that unmet relations need moved.
         relation: sum of ``phi_r`` on the final state (``U`` only).
+        path: mean over the plan's tokens of ``sum_r phi_r`` at each token (``U`` only; off by
+            default): a pull towards the goal along the whole plan, not at its end alone (a peg
+            must be on the hole's axis before it reaches the hole).
         satisfaction: mean ``sat_r`` on the final state (``R`` only).
         collision: link/object/table penalties (m^2, summed over tokens).
         roughness: second difference of the arm joints at segment boundaries (rad^2, ``R`` only).
@@ -122,6 +125,7 @@ class ScoreWeights:
     stage: float = 1.0
     reach: float = 1.0
     relation: float = 1.0
+    path: float = 0.0
     satisfaction: float = 1.0
     collision: float = 10.0
     roughness: float = 0.1

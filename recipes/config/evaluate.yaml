@@ -53,6 +53,7 @@ policy:                   # ForgeTreePolicy options shared by all variants
   seed: 0
 predicates:               # overrides of the task's planner tolerances (PredicateOptions; add others: +predicates.<name>=...)
   attach_rotation: true   # held objects turn with the plan's wrist (false: they only translate, as in sessions 1-9)
+weights: {}               # overrides of the plan score's ScoreWeights, e.g. +weights.path=1.0
 success_hold_steps: 10
 reseed_policy_each_episode: true  # the policy's generator restarts at every episode from its seed + policy.seed:
                           # runs that differ in one option are paired episode by episode, and a run split

@@ -127,6 +127,22 @@ class TestTokenViolations:
         assert good[placed - 1] == 0.0 and bool((good[:20] > 0.1).all())
         assert bool((per_token[1, :, 0] == per_token[1, 0, 0]).all())  # never grasped: cubeA never moves
 
+    def test_the_path_term_is_the_mean_of_the_token_violations_and_off_by_default(self, stack_graph):
+        import dataclasses
+
+        from forge_tree.modules.plan_scoring import token_violations
+
+        plans = _good_and_bad()
+        assert (stack_graph.score_terms(plans)["path"] == 0).all()
+        weighted = SceneGraph.from_scene(
+            _scene(cubeA=A, cubeB=B), list(stack_graph.relations), kinematics=PointKinematics(),
+            weights=dataclasses.replace(ScoreWeights(), path=2.0),
+        )
+        path = weighted.score_terms(plans)["path"]
+        torch.testing.assert_close(path, token_violations(stack_graph, plans).sum(-1).mean(-1))
+        torch.testing.assert_close(weighted.potential(plans) - stack_graph.potential(plans), 2.0 * path)
+        assert path[0] < path[1]  # the stacking plan meets on_top over its last tokens; the other never
+
     def test_near_the_tcp_reads_the_gripper_token_by_token(self):
         from forge_tree.modules.plan_scoring import token_violations
 

@@ -33,7 +33,7 @@ def test_evaluate_smoke_run(tmp_path):
     assert [r["checkpoint"] for r in rows] == ["dp_full_sequence.pt", "df_stage.pt"]
     assert [r["options"]["policy"].get("num_simulations") for r in rows] == [None, 1]  # what made each run
     assert rows[0]["options"]["max_steps"] == 8 and rows[0]["options"]["reseed_policy_each_episode"] is True
-    assert rows[0]["options"]["predicates"] == {"attach_rotation": True}
+    assert rows[0]["options"]["predicates"] == {"attach_rotation": True} and rows[0]["options"]["weights"] == {}
     for r in rows:
         assert r["episodes"] == 2
         assert 0.0 <= r["success_ci_low"] <= r["success"] <= r["success_ci_high"] <= 1.0
@@ -61,10 +61,13 @@ def test_a_variant_paired_with_an_unknown_head_fails_before_any_episode(tmp_path
     assert not (tmp_path / "summary.json").exists()
 
 
-def test_unknown_predicate_option_fails_before_any_episode(tmp_path):
+def test_unknown_predicate_option_or_weight_fails_before_any_episode(tmp_path):
     result = _evaluate("+predicates.grasp_raduis=0.05", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
     assert "predicates: unknown option(s) ['grasp_raduis']" in result.stderr
+    result = _evaluate("+weights.pathh=1.0", f"out_dir={tmp_path}", timeout=120)
+    assert result.returncode != 0
+    assert "weights: unknown option(s) ['pathh']; ScoreWeights has" in result.stderr
     assert not (tmp_path / "summary.json").exists()
 
 
