@@ -69,11 +69,10 @@ def main(cfg: DictConfig) -> None:
     probe = ManiSkillEnv(cfg.env_id)
     observation_dim = probe.observation_spec["observation"].shape[-1]
     probe.close()
-    _scene_adapter(cfg)  # fail before any episode: unknown predicate options or score weights
+    scene_fn = _scene_adapter(cfg)  # fail before any episode: unknown predicate options or score weights
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints
         load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
     out_dir = Path(to_absolute_path(cfg.out_dir))
-    scene_fn = _scene_adapter(cfg)
     metrics_fn = task_progress(cfg.env_id)
     rows = []
     for variant, budget in runs:

@@ -151,9 +151,9 @@ def rollout(
             f"plans need 8 entries per token (7 joints + gripper), got shape {tuple(joints.shape)}"
         )
     ndim = joints.dim() - 2
-    if tcp_position is None:
-        tcp_position, tcp_rotation = _tcp_path(graph, joints)
     tcp = tcp_position
+    if tcp is None:
+        tcp, tcp_rotation = _tcp_path(graph, joints)
     if not graph.predicate_options.attach_rotation:
         tcp_rotation = None
     gripper = joints[..., 7]

@@ -429,7 +429,8 @@ class ForgeTreePolicy(KeyedModule):
         self.replanner = self._make_replanner(
             num_inference_steps=num_inference_steps, stride=stride, eta=eta,
             diffusion_policy_eta=diffusion_policy_eta, guidance=guidance, temperature=temperature,
-            refine_steps=refine_steps, refine_rate=refine_rate, segment_lengths=segment_lengths, num_simulations=num_simulations,
+            refine_steps=refine_steps, refine_rate=refine_rate, segment_lengths=segment_lengths,
+            num_simulations=num_simulations,
             meta_actions=meta_actions, max_children=max_children, c_puct=c_puct, max_time_s=max_time_s,
             max_decisions=max_decisions, planner_options=dict(planner_options or {}),
         )

@@ -297,10 +297,11 @@ class PartialDenoise(nn.Module):
         guided = (weight != 0).nonzero().squeeze(-1)
         if not guided.numel():
             return x
-        mask = segment[guided].unsqueeze(-1).to(x.dtype)
+        in_segment = segment[guided].unsqueeze(-1).to(x.dtype)
+        mask = in_segment
         if self.refine_dims is not None:
             mask = mask * (torch.arange(x.shape[-1], device=x.device) < self.refine_dims).to(x.dtype)
-        count = segment[guided].sum(-1).clamp_min(1).view(-1, 1, 1).to(x.dtype)
+        count = in_segment.sum(-2, keepdim=True).clamp_min(1)
         scale = self.refine_rate * weight[guided].view(-1, 1, 1).to(x.dtype) / count
         plans = x[guided]
         for _ in range(self.refine_steps):
@@ -309,7 +310,7 @@ class PartialDenoise(nn.Module):
                 (grad,) = torch.autograd.grad(potential_fn(leaf).sum(), leaf)
             grad = grad.to(x.dtype) * mask
             # P grad with P_ij = min(i, j): sum over k <= i of the gradient from token k on
-            tail = grad.flip(-2).cumsum(-2).flip(-2) * segment[guided].unsqueeze(-1)
+            tail = grad.flip(-2).cumsum(-2).flip(-2) * in_segment
             step = tail.cumsum(-2) * mask
             plans = plans - scale * step
             if self.clip_x0 is not None:
