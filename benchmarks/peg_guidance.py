@@ -13,6 +13,13 @@ clears the peg by 3 mm), how deep its head is (x; ManiSkill counts x >= -0.015 m
 
 ``--refine-steps`` adds the smoothed gradient steps after denoising (``policy.refine_steps``); the
 entry column is the head's off-axis error at the first token whose head reaches ``--entry``.
+
+``--execute`` also plays each plan's future tokens open loop in the simulator from the same state
+(ManiSkill's state dict, restored before every plan) and adds where the simulated peg's head ends,
+how far it is from the predicted head at the plan's last token, and whether ManiSkill counts the peg
+inserted at any executed step: does the simulator follow the prediction?
+
+    .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 0 1 --refine-steps 8 --execute
 """
 from __future__ import annotations
 
@@ -43,14 +50,16 @@ def main() -> None:
     parser.add_argument("--refine-steps", type=int, default=0, help="policy.refine_steps of the guided children")
     parser.add_argument("--refine-rates", type=float, nargs="+", default=[0.1], help="policy.refine_rate values")
     parser.add_argument("--path-weight", type=float, default=0.0, help="ScoreWeights.path of the scene graph")
+    parser.add_argument("--wall-weight", type=float, default=0.0, help="ScoreWeights.wall of the scene graph")
     parser.add_argument("--entry", type=float, default=-0.03,
                         help="hole-frame x (m) where the entry column reads the head's off-axis error")
+    parser.add_argument("--execute", action="store_true", help="play each plan in the simulator too")
     parser.add_argument("--checkpoint", default=f"checkpoints/{ENV_ID}/dp_full_sequence.pt")
     args = parser.parse_args()
     torch.set_num_threads(1)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
-    env = ManiSkillEnv(ENV_ID, max_episode_steps=args.at + 1, terminate_on_success=False, reward_mode="sparse")
-    scene_fn = scene_graph_for(ENV_ID, weights=ScoreWeights(path=args.path_weight))
+    env = ManiSkillEnv(ENV_ID, max_episode_steps=args.at + 200, terminate_on_success=False, reward_mode="sparse")
+    scene_fn = scene_graph_for(ENV_ID, weights=ScoreWeights(path=args.path_weight, wall=args.wall_weight))
     observation_dim = env.observation_spec["observation"].shape[-1]
     base = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
     base.update(commit_to_goal=4, diffusion_policy_eta=1.0)
@@ -64,7 +73,7 @@ def main() -> None:
         with torch.no_grad():
             td = policy(td)
         td = env.step(td)["next"]
-    env.close()
+    start = env.unwrapped.get_state_dict()
 
     graph = scene_fn(td["scene"][0])
     peg, hole = graph.index("peg"), graph.index("hole")
@@ -79,9 +88,28 @@ def main() -> None:
     now = local(graph.objects["position"][peg] + head_offset)
     print(f"seed {args.seed}, step {args.at}: peg held {bool(graph.held_objects()[peg])}, head now "
           f"x {float(now[0]):+.3f} m, {1000 * float(now[1:].norm()):.1f} mm off axis")
+    def head_of(state_graph) -> torch.Tensor:
+        axis = state_graph.object_rotation[peg][:, 0]
+        return local(state_graph.objects["position"][peg] + axis * half_length)
+
+    def execute(actions: torch.Tensor) -> tuple[torch.Tensor, bool]:
+        """Play ``actions [K, 8]`` from the traced state: the simulated heads ``[K, 3]`` (hole frame), inserted?"""
+        env.unwrapped.set_state_dict(start)
+        step, inserted, heads = td, False, []
+        for action in actions:
+            step = env.step(step.set("action", action.unsqueeze(0).to(step["observation"])))["next"]
+            inserted |= bool(step["success"].any())
+            heads.append(head_of(scene_fn(step["scene"][0])))
+        return torch.stack(heads), inserted
+
+    # the box is as deep as the peg is long: its face is at x = -half_length in the hole's frame
+    face = -float(half_length)
+    simulated = ("| sim head off axis (mm) | sim head x (m) | sim vs predicted head (mm) | inserted in sim "
+                 "| before the face: predicted off axis (mm) | sim off axis (mm) | sim vs predicted (mm) "
+                 if args.execute else "")
     print("| guidance | refine rate | head off axis (mm) | at entry (mm) | centre off axis (mm) | head x (m) "
-          "| inserted violation | held at end |")
-    print("|---|---|---|---|---|---|---|---|")
+          f"| inserted violation | held at end {simulated}|")
+    print("|---|---|---|---|---|---|---|---|" + ("---|---|---|---|---|---|---|" if args.execute else ""))
     refine = [(0, 0.0)] if not args.refine_steps else [(args.refine_steps, rate) for rate in args.refine_rates]
     for weight, (steps, rate) in ((w, r) for w in args.weights for r in refine):
         rows = []
@@ -102,11 +130,29 @@ def main() -> None:
             head, centre = heads[-1], local(plan.object_position[-1, peg])
             entering = (heads[:, 0] >= args.entry).nonzero()
             entry = 1000 * float(heads[int(entering[0]), 1:].norm()) if len(entering) else float("nan")
-            rows.append((1000 * float(head[1:].norm()), entry, 1000 * float(centre[1:].norm()), float(head[0]),
-                         float(graph.violations(plan.final)[inserted]), bool(plan.held[-1, peg])))
+            row = (1000 * float(head[1:].norm()), entry, 1000 * float(centre[1:].norm()), float(head[0]),
+                   float(graph.violations(plan.final)[inserted]), bool(plan.held[-1, peg]))
+            if args.execute:
+                future = child.denormalize(window.x[window.pointer - 1:], child._envs[0].reference)  # token 0 answered td
+                sim_heads, sim_inserted = execute(future)
+                predicted = heads[window.pointer - 1:]
+                # the last executed token whose simulated head is still 1 cm short of the box's face
+                short = (sim_heads[:, 0] < face - 0.01).nonzero()
+                k = int(short[-1]) if len(short) else 0
+                row += (1000 * float(sim_heads[-1, 1:].norm()), float(sim_heads[-1, 0]),
+                        1000 * float((sim_heads[-1] - heads[-1]).norm()), sim_inserted,
+                        1000 * float(predicted[k, 1:].norm()), 1000 * float(sim_heads[k, 1:].norm()),
+                        1000 * float((sim_heads[k] - predicted[k]).norm()))
+            rows.append(row)
         mean = [statistics.mean(r[k] for r in rows) for k in range(5)]
-        print(f"| {weight:g} | {rate:g} | {mean[0]:.1f} | {mean[1]:.1f} | {mean[2]:.1f} | {mean[3]:+.3f} "
-              f"| {mean[4]:.4f} | {sum(r[5] for r in rows)}/{len(rows)} |")
+        line = (f"| {weight:g} | {rate:g} | {mean[0]:.1f} | {mean[1]:.1f} | {mean[2]:.1f} | {mean[3]:+.3f} "
+                f"| {mean[4]:.4f} | {sum(r[5] for r in rows)}/{len(rows)} |")
+        if args.execute:
+            sim = [statistics.mean(r[k] for r in rows) for k in (6, 7, 8, 10, 11, 12)]
+            line += (f" {sim[0]:.1f} | {sim[1]:+.3f} | {sim[2]:.1f} | {sum(r[9] for r in rows)}/{len(rows)} "
+                     f"| {sim[3]:.1f} | {sim[4]:.1f} | {sim[5]:.1f} |")
+        print(line)
+    env.close()
 
 
 if __name__ == "__main__":
