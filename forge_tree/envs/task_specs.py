@@ -60,8 +60,10 @@ def _pose_property(attr: str, half_size: Any) -> PoseReader:
 
 
 def _peg_hole_half_size(env: Any) -> torch.Tensor:
+    """The hole as a channel: as deep as ManiSkill's box (half depth = the peg's half length), open ``r``."""
     r = env.box_hole_radii.reshape(-1, 1)
-    return torch.cat([torch.full_like(r, 0.01), r, r], dim=-1)
+    depth = env.peg_half_sizes[:, :1].to(r)
+    return torch.cat([depth, r, r], dim=-1)
 
 
 _CUBE = (0.02, 0.02, 0.02)

@@ -14,15 +14,18 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
 - ``relation``: ``sum_r phi_r`` on the final state;
 - ``path``: ``mean_t sum_r phi_r`` over the states after each token (computed only where
   ``weights.path != 0``; zero otherwise);
+- ``wall``: ``sum_t phi_wall`` of every ``inserted`` relation over the states after each token, a
+  held bar swept through the wall around its hole (computed only where ``weights.wall != 0``);
 - ``satisfaction``: ``mean_r sat_r`` on the final state, in ``(0, 1]`` (1 without relations);
-- ``collision``: ``sum`` over tokens, links and objects of ``relu(r_EE + r_o - gap)^2``, plus the
-  table (links and the TCP point), see :class:`~forge_tree.modules.scene_options.CollisionOptions`;
+- ``collision``: ``sum`` over tokens, links and objects (holes excepted: they are open space) of
+  ``relu(r_EE + r_o - gap)^2``, plus the table (links and the TCP point), see :class:`~forge_tree.modules.scene_options.CollisionOptions`;
 - ``roughness``: mean of ``||q_{k+1} - 2 q_k + q_{k-1}||^2`` over the arm joints at the segment
   boundaries ``k`` (all interior tokens when no boundaries are given).
 
-``U = w_terminal terminal + w_stage stage + w_reach reach + w_relation relation + w_path path + w_collision collision``
-(lower is better) and ``R = w_satisfaction satisfaction - (w_terminal terminal + w_stage stage +
-w_reach reach) - w_collision collision - w_roughness roughness`` (higher is better).
+``U = w_terminal terminal + w_stage stage + w_reach reach + w_relation relation + w_path path + w_wall wall
++ w_collision collision`` (lower is better) and ``R = w_satisfaction satisfaction - (w_terminal terminal +
+w_stage stage + w_reach reach) - w_wall wall - w_collision collision - w_roughness roughness`` (higher is
+better).
 """
 from __future__ import annotations
 
@@ -278,7 +281,8 @@ def _collision(
         with torch.no_grad():
             to_tcp = (plan.object_position - plan.tcp_position.unsqueeze(-2)).norm(dim=-1)
             near_tcp = to_tcp < options.contact_radius
-            checked = ~((near_tcp & graph.related_objects) | plan.held)
+            # a hole is open space: the wall around it is wall_violation's, not a box's
+            checked = ~((near_tcp & graph.related_objects) | plan.held | graph.hole_objects)
         total = total + (penalty * checked.unsqueeze(-2)).sum((-1, -2, -3))
 
     links = _link_indices(options.table_capsules, range(1, num_links))
@@ -355,7 +359,8 @@ def score_terms(
 
     Returns:
         A TensorDict of batch ``[*S, *B]`` with ``terminal``, ``stage``, ``reach``, ``relation``,
-        ``path``, ``satisfaction``, ``collision`` and ``roughness``.
+        ``path``, ``wall``, ``satisfaction``, ``collision`` and ``roughness`` (``path`` and ``wall``
+        are zero, not computed, where their weight is).
     """
     tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
     plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
@@ -367,8 +372,13 @@ def score_terms(
         satisfied = plan.tcp_position.new_ones(batch)
     terminal, stage = _anchoring(plan, final_goal, stage_goal, stage_end)
     path = plan.tcp_position.new_zeros(batch)
-    if violation.shape[-1] and graph.weights.path != 0:
-        path = graph.violations(plan.states(_finger_gap(joints[..., 7]))).sum(-1).mean(-1)
+    wall = plan.tcp_position.new_zeros(batch)
+    if violation.shape[-1] and (graph.weights.path != 0 or graph.weights.wall != 0):
+        states = plan.states(_finger_gap(joints[..., 7]))
+        if graph.weights.path != 0:
+            path = graph.violations(states).sum(-1).mean(-1)
+        if graph.weights.wall != 0:
+            wall = graph.wall_violation(states).sum(-1)
     return TensorDict(
         {
             "terminal": terminal,
@@ -376,6 +386,7 @@ def score_terms(
             "reach": _reach(graph, plan, violation),
             "relation": violation.sum(-1),
             "path": path,
+            "wall": wall,
             "satisfaction": satisfied,
             "collision": _collision(graph, joints, plan, capsules),
             "roughness": _roughness(joints, boundaries),
@@ -401,6 +412,7 @@ def potential(
         + w.reach * terms["reach"]
         + w.relation * terms["relation"]
         + w.path * terms["path"]
+        + w.wall * terms["wall"]
         + w.collision * terms["collision"]
     )
 
@@ -428,6 +440,7 @@ def plan_return(
     return (
         w.satisfaction * terms["satisfaction"]
         - anchoring
+        - w.wall * terms["wall"]
         - w.collision * terms["collision"]
         - w.roughness * terms["roughness"]
     )

@@ -30,6 +30,7 @@ __all__ = [
     "released_violation",
     "satisfaction",
     "vertical_half_extent",
+    "wall_violation",
 ]
 
 
@@ -154,6 +155,18 @@ def inserted_violation(
         >>> inserted_violation(torch.tensor([-0.2, 0.01, 0.0]), *peg, *hole)  # 10 cm short, 7 mm off axis
         tensor(0.0949)
     """
+    end_local, centre_local = _bar_points(position_a, rotation_a, half_size_a, position_b, rotation_b)
+    clearance = _clearance(half_size_a, half_size_b, slack)
+    off_axis = torch.cat(
+        [torch.relu(end_local[..., 1:].abs() - clearance), torch.relu(centre_local[..., 1:].abs() - clearance)], dim=-1
+    )
+    return safe_norm(off_axis) + torch.relu(-depth - end_local[..., 0])
+
+
+def _bar_points(
+    position_a: Tensor, rotation_a: Tensor, half_size_a: Tensor, position_b: Tensor, rotation_b: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Bar A's end nearer B's centre and its centre, both in B's frame."""
     axis = _along_longest(rotation_a, half_size_a, half_size_a.max(-1, keepdim=True).values)
     ahead, behind = position_a + axis, position_a - axis
     nearer = (ahead - position_b).square().sum(-1, keepdim=True) <= (behind - position_b).square().sum(-1, keepdim=True)
@@ -162,12 +175,63 @@ def inserted_violation(
     def local(point: Tensor) -> Tensor:
         return ((point - position_b).unsqueeze(-2) @ rotation_b).squeeze(-2)
 
-    clearance = (half_size_b[..., 1:] - half_size_a.min(-1, keepdim=True).values).clamp_min(0.0) + slack
-    end_local, centre_local = local(end), local(position_a)
-    off_axis = torch.cat(
-        [torch.relu(end_local[..., 1:].abs() - clearance), torch.relu(centre_local[..., 1:].abs() - clearance)], dim=-1
-    )
-    return safe_norm(off_axis) + torch.relu(-depth - end_local[..., 0])
+    return local(end), local(position_a)
+
+
+def _clearance(half_size_a: Tensor, half_size_b: Tensor, slack: float) -> Tensor:
+    return (half_size_b[..., 1:] - half_size_a.min(-1, keepdim=True).values).clamp_min(0.0) + slack
+
+
+def wall_violation(
+    position_a: Tensor,
+    rotation_a: Tensor,
+    half_size_a: Tensor,
+    position_b: Tensor,
+    rotation_b: Tensor,
+    half_size_b: Tensor,
+    *,
+    ramp: float = 0.002,
+    slack: float = 0.0,
+) -> Tensor:
+    """``phi_wall(A, B)``: how far bar A has been pushed into the wall around hole B.
+
+    B is a channel along its local ``x`` axis, ``h_B^x`` deep on either side of its centre, so the
+    face it is entered from lies at ``x = -h_B^x``; outside the clearance ``k`` of
+    :func:`inserted_violation` that face is wall. For the end ``e`` of A nearer B's centre and A's
+    centre ``c`` (B's frame),
+
+    .. math:: \\phi = \\sum_{p \\in \\{e, c\\}} s(p_x)\\, \\lVert [\\,|p_{yz}| - k\\,]_+ \\rVert,
+        \\qquad s(x) = \\mathrm{clip}\\big((x + h_B^x + \\text{ramp}) / \\text{ramp},\\ 0,\\ 1\\big):
+
+    zero for a bar that reaches the face on the axis, growing with the off-axis error of every point
+    at or past the face (``ramp`` before it, the weight rises from 0 to 1; a motion-planner demo
+    brings the peg's end within 5 mm of the face still 12 mm off the axis, then lines it up). The weight ``s`` carries
+no gradient: ``phi``'s gradient moves points onto the axis, never back out of the hole (which
+would lower ``phi`` as well, and undo the insertion). :func:`inserted_violation`
+    judges only where the bar ends, so a plan can end in the hole after sweeping through the wall
+    sideways; a simulated peg stops at the face instead (PegInsertionSide: ``benchmarks/
+    peg_guidance.py --execute``). Summed over a plan's tokens, this tells such plans apart. The
+    wall is taken to extend without bound around the hole (ManiSkill's box is as wide as it is deep).
+
+    Examples:
+        >>> hole = (torch.zeros(3), torch.eye(3), torch.tensor([0.1, 0.023, 0.023]))
+        >>> peg = (torch.eye(3), torch.tensor([0.1, 0.02, 0.02]))
+        >>> wall_violation(torch.tensor([-0.3, 0.01, 0.0]), *peg, *hole)  # 10 cm before the face
+        tensor(0.)
+        >>> wall_violation(torch.tensor([-0.15, 0.0, 0.0]), *peg, *hole)  # entering on the axis
+        tensor(0.)
+        >>> wall_violation(torch.tensor([-0.15, 0.01, 0.0]), *peg, *hole)  # end 5 cm in, 7 mm off axis
+        tensor(0.0070)
+    """
+    end_local, centre_local = _bar_points(position_a, rotation_a, half_size_a, position_b, rotation_b)
+    clearance = _clearance(half_size_a, half_size_b, slack)
+    face = -half_size_b[..., 0]
+    total = end_local.new_zeros(end_local.shape[:-1])
+    for point in (end_local, centre_local):
+        # detached: pulling a point back out of the wall would lower phi too, but undoes the insertion
+        past = ((point[..., 0] - face + ramp) / ramp).clamp(0.0, 1.0).detach()
+        total = total + past * safe_norm(torch.relu(point[..., 1:].abs() - clearance))
+    return total
 
 
 def left_of_violation(position_a: Tensor, position_b: Tensor, *, margin: float = 0.0) -> Tensor:

@@ -199,6 +199,10 @@ class SceneGraph:
         self.related_objects = torch.tensor(
             [name in named for name in self.object_names], dtype=torch.bool, device=objects.device
         )
+        holes = {r.b for r in self.relations if r.kind == "inserted"}
+        self.hole_objects = torch.tensor(
+            [name in holes for name in self.object_names], dtype=torch.bool, device=objects.device
+        )
 
     @classmethod
     def from_scene(
@@ -378,6 +382,26 @@ class SceneGraph:
         if not self.relations:
             return state.tcp_position.new_zeros(state.tcp_position.shape[:-1] + (0,))
         return torch.stack([self._violation(relation, state) for relation in self.relations], dim=-1)
+
+    def wall_violation(self, state: SceneState | None = None) -> Tensor:
+        """``[...]`` :func:`~forge_tree.modules.predicates.wall_violation` summed over ``inserted`` relations.
+
+        Zero without one; ``PredicateOptions.inserted_slack`` widens the clearance as for ``inserted``.
+        """
+        state = self.state() if state is None else state
+        ndim = state.tcp_position.dim() - 1
+        total = state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
+        for _, a, b in (r for r in self.relations if r.kind == "inserted"):
+            total = total + P.wall_violation(
+                self._position(a, state, ndim),
+                self._rotation(a, state, ndim),
+                self._object_static(self.objects["half_size"], a, ndim),
+                self._position(b, state, ndim),
+                self._rotation(b, state, ndim),
+                self._object_static(self.objects["half_size"], b, ndim),
+                slack=self.predicate_options.inserted_slack,
+            )
+        return total
 
     def satisfaction(self, state: SceneState | None = None) -> Tensor:
         """``sat_r = 2 sigmoid(-gamma phi_r)`` in ``(0, 1]`` of every relation, ``[..., R]``."""

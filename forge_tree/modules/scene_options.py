@@ -111,6 +111,9 @@ class ScoreWeights:
         path: mean over the plan's tokens of ``sum_r phi_r`` at each token (``U`` only; off by
             default): a pull towards the goal along the whole plan, not at its end alone (a peg
             must be on the hole's axis before it reaches the hole).
+        wall: :func:`~forge_tree.modules.predicates.wall_violation` of every ``inserted`` relation,
+            summed over the plan's tokens (m; ``U`` and ``R``, off by default): a held bar that
+            sweeps through the wall around its hole, which a simulated peg cannot.
         satisfaction: mean ``sat_r`` on the final state (``R`` only).
         collision: link/object/table penalties (m^2, summed over tokens).
         roughness: second difference of the arm joints at segment boundaries (rad^2, ``R`` only).
@@ -126,6 +129,7 @@ class ScoreWeights:
     reach: float = 1.0
     relation: float = 1.0
     path: float = 0.0
+    wall: float = 0.0
     satisfaction: float = 1.0
     collision: float = 10.0
     roughness: float = 0.1

@@ -259,6 +259,23 @@ def test_inserted_holds_on_exactly_the_demo_frames_maniskill_counts_inserted(peg
     assert (inserted[success] == 0).all() and (inserted[~success] > 0).all()
 
 
+def test_the_demo_never_pushes_the_peg_into_the_wall(peg_episode):
+    """The hole is a channel as deep as ManiSkill's box; the motion planner lines the peg up before
+    its face, so ``wall_violation`` is zero on every frame, and the same frames with the peg moved
+    1 cm off the axis are in the wall wherever the peg has gone in."""
+    scene = episode_scene(peg_episode)
+    graph = scene_graph_for("PegInsertionSide-v1")(scene)
+    peg, hole = graph.index("peg"), graph.index("hole")
+    torch.testing.assert_close(graph.objects["half_size"][:, hole, 0], graph.objects["half_size"][:, peg, 0])
+    assert (graph.wall_violation() == 0).all()
+    aside = graph.object_rotation[:, hole, :, 1] * 0.01  # the hole's y axis, 1 cm
+    moved = scene.clone()
+    moved["peg", "position"] = scene["peg", "position"] + aside
+    wall = scene_graph_for("PegInsertionSide-v1")(moved).wall_violation()
+    success = state_success(peg_episode)
+    assert (wall[success] > 0.005).all() and (wall[0] == 0)
+
+
 @pytest.mark.parametrize("attach_rotation", [True, False])
 def test_the_attach_model_follows_the_simulated_peg_until_it_enters_the_hole(peg_episode, attach_rotation):
     """From the first held frame, roll the demo's own joint positions (gripper closed) through the

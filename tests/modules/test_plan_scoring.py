@@ -344,6 +344,70 @@ def test_collision_penalties_equal_score_terms_under_each_option(panda_graph):
     assert (shared[0] > shared[1]).any() and (shared[0] >= shared[1]).all()
 
 
+class TestWall:
+    """A peg (10 cm half length) held at the point TCP, and a 10 cm deep hole along world x whose
+    face is at x = 0.35: two plans leave the peg inserted, one along the axis, one sweeping through
+    the wall from 3 cm aside."""
+
+    @staticmethod
+    def _graph(weights=None, relation="inserted", peg=(0.1, 0.0, 0.1), opening=0.04):
+        scene = _scene(tcp=peg, opening=opening, hole=(0.45, 0.0, 0.1))
+        scene["peg"] = _box(peg)
+        scene["peg", "half_size"] = torch.tensor([0.1, 0.02, 0.02], dtype=torch.float64)
+        scene["hole", "half_size"] = torch.tensor([0.1, 0.023, 0.023], dtype=torch.float64)
+        return SceneGraph.from_scene(
+            scene, [Relation(relation, "peg", "hole")], kinematics=PointKinematics(), weights=weights
+        )
+
+    @staticmethod
+    def _plans():
+        straight = _plan((0.1, 0.0, 0.1), ((0.35, 0.0, 0.1), CLOSED, 16))
+        swept = _plan((0.1, 0.0, 0.1), ((0.3, 0.03, 0.1), CLOSED, 8), ((0.35, 0.0, 0.1), CLOSED, 8))
+        return torch.stack([straight, swept])
+
+    def test_only_the_plan_through_the_wall_pays(self):
+        import dataclasses
+
+        off, on = self._graph(), self._graph(dataclasses.replace(ScoreWeights(), wall=2.0))
+        assert off.held_objects()[off.index("peg")]
+        plans = self._plans()
+        terms = on.score_terms(plans)
+        assert (off.score_terms(plans)["wall"] == 0).all()
+        assert terms["relation"].abs().max() < 1e-12  # both end inserted
+        assert terms["wall"][0] == 0.0 and terms["wall"][1] > 0.05
+        torch.testing.assert_close(on.potential(plans) - off.potential(plans), 2.0 * terms["wall"])
+        torch.testing.assert_close(off.plan_return(plans) - on.plan_return(plans), 2.0 * terms["wall"])
+
+    def test_the_swept_plans_wall_is_its_tokens_past_the_face(self):
+        import dataclasses
+
+        from forge_tree.modules.plan_scoring import rollout
+        from forge_tree.modules.predicates import wall_violation
+
+        graph = self._graph(dataclasses.replace(ScoreWeights(), wall=1.0))
+        swept = self._plans()[1]
+        peg = rollout(graph, swept).object_position[:, graph.index("peg")]
+        eye = torch.eye(3, dtype=torch.float64)
+        half, hole = graph.objects["half_size"], graph.index("hole")
+        expected = sum(
+            wall_violation(p, eye, half[graph.index("peg")], graph.objects["position"][hole], eye, half[hole],
+                           slack=graph.predicate_options.inserted_slack)
+            for p in peg
+        )
+        torch.testing.assert_close(graph.score_terms(swept)["wall"], expected)
+
+    def test_a_hole_is_open_space_for_the_arm(self):
+        # the hand passes through the channel 8 cm from the hole's centre, beyond the contact radius
+        tcp = (0.53, 0.0, 0.05)
+        plan = _plan(tcp, (tcp, OPEN, 2))
+        far = (-0.2, 0.3, 0.02)  # the peg on the table, not held
+        hole = self._graph(peg=far, opening=0.08)
+        box = self._graph(relation="near", peg=far, opening=0.08)
+        assert hole.hole_objects[hole.index("hole")] and hole.hole_objects.sum() == 1
+        assert not box.hole_objects.any()
+        assert hole.score_terms(plan)["collision"] == 0.0 and box.score_terms(plan)["collision"] > 0.0
+
+
 class TestHeldObjectsTurnWithTheWrist:
     """A peg held in a top-down grasp and a hole turned 0.3 rad about z from it: turning the last
     joint turns the peg (``attach_rotation``), so ``aligned_with`` depends on the plan and its

@@ -19,6 +19,7 @@ from forge_tree.modules.predicates import (
     on_top_violation,
     satisfaction,
     vertical_half_extent,
+    wall_violation,
 )
 from forge_tree.modules.rotations import quaternion_multiply, quaternion_to_matrix
 
@@ -84,6 +85,52 @@ class TestIn:
         half = _t(0.1, 0.1, 0.1).requires_grad_()
         rotation = quaternion_to_matrix(_about((1, 2, 3), 0.4))
         assert torch.autograd.gradcheck(lambda a, b, h: in_violation(a, b, rotation, h), (a, b, half))
+
+
+class TestWall:
+    """The hole of TestInserted as a 10 cm deep channel: its face at x = -0.1, 3 mm of clearance."""
+
+    PEG = _t(0.1, 0.02, 0.02)
+    HOLE = _t(0.1, 0.023, 0.023)
+
+    def _phi(self, position, *, peg_rotation=None, **options):
+        eye = torch.eye(3, dtype=torch.float64)
+        return wall_violation(
+            _t(*position), eye if peg_rotation is None else peg_rotation, self.PEG,
+            _t(0.0, 0.0, 0.0), eye, self.HOLE, **options,
+        ).item()
+
+    @pytest.mark.parametrize(
+        "position, expected",
+        [
+            ((-0.3, 0.05, 0.0), 0.0),  # the end 10 cm before the face, far off the axis
+            ((-0.15, 0.0, 0.002), 0.0),  # the end 5 cm into the hole, within the clearance
+            ((-0.15, 0.01, 0.0), 0.007),  # the end 5 cm in, 7 mm beyond the clearance; the centre outside
+            ((-0.201, 0.01, 0.0), 0.5 * 0.007),  # the end half-way up the 2 mm ramp before the face
+            ((-0.203, 0.01, 0.0), 0.0),  # 3 mm before the face
+            ((-0.05, 0.01, 0.0), 2 * 0.007),  # end and centre past the face, both 7 mm out
+            ((-0.15, 0.01, 0.01), math.sqrt(2) * 0.007),  # out along y and z
+        ],
+    )
+    def test_hand_computed(self, position, expected):
+        assert self._phi(position) == pytest.approx(expected, abs=1e-12)
+
+    def test_the_gradient_pulls_onto_the_axis_not_out_of_the_hole(self):
+        position = _t(-0.201, 0.01, 0.0).requires_grad_()  # in the ramp, where phi rises along x
+        eye = torch.eye(3, dtype=torch.float64)
+        (gradient,) = torch.autograd.grad(wall_violation(position, eye, self.PEG, _t(0, 0, 0), eye, self.HOLE), position)
+        assert gradient[0] == 0.0 and gradient[1] == pytest.approx(0.5)
+
+    def test_slack_widens_the_clearance(self):
+        assert self._phi((-0.15, 0.0035, 0.0)) > 0.0
+        assert self._phi((-0.15, 0.0035, 0.0), slack=0.001) == 0.0
+
+    def test_gradcheck(self):
+        a = _t(-0.12, 0.012, -0.006).requires_grad_()  # the end past the face, the centre before its ramp
+        rotation = quaternion_to_matrix(_about((0, 0, 1), 0.05))
+        assert torch.autograd.gradcheck(
+            lambda a: wall_violation(a, rotation, self.PEG, _t(0, 0, 0), torch.eye(3).double(), self.HOLE), (a,)
+        )
 
 
 class TestInserted:
