@@ -123,7 +123,7 @@ class SceneAdapter:
             and device), built on first use.
         predicates: planner tolerances, default the task's.
         success_predicates: success tolerances, default the task's.
-        collisions: :class:`CollisionOptions` of every graph.
+        collisions: :class:`CollisionOptions` of every graph (default: the task's).
         weights: :class:`ScoreWeights` of the planner's graph.
 
     Examples:
@@ -164,7 +164,7 @@ class SceneAdapter:
         self.kinematics = kinematics if kinematics is not None else _SHARED_KINEMATICS
         self.predicates = predicates or task.predicates
         self.success_predicates = success_predicates or task.success_predicates
-        self.collisions = collisions or CollisionOptions()
+        self.collisions = collisions or task.collisions
         self.weights = weights or ScoreWeights()
         self._parsed: dict[str, list[Relation]] = {}
 

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.modules.scene_graph import GOAL, SceneGraph
-from forge_tree.modules.scene_options import PredicateOptions
+from forge_tree.modules.scene_options import CollisionOptions, PredicateOptions
 
 __all__ = ["TASK_SCENES", "TaskScene", "TargetFn"]
 
@@ -66,6 +66,7 @@ class TaskScene:
         aliases: words that name the task's nodes in instructions (colours), for the parser.
         predicates: tolerances of the planner's graph.
         success_predicates: tolerances matching ManiSkill's success check.
+        collisions: the planner's collision geometry (nodes that are open space).
 
     Examples:
         >>> TASK_SCENES["StackCube-v1"].aliases["red"]
@@ -78,6 +79,7 @@ class TaskScene:
     aliases: Mapping[str, str] = field(default_factory=dict)
     predicates: PredicateOptions = PredicateOptions()
     success_predicates: PredicateOptions = PredicateOptions()
+    collisions: CollisionOptions = CollisionOptions()
 
     @property
     def node_names(self) -> tuple[str, ...]:
@@ -135,6 +137,7 @@ TASK_SCENES: dict[str, TaskScene] = {
             aliases={"box": "hole"},
             predicates=PredicateOptions(near_radius=0.01, aligned_axis=0, aligned_tolerance=0.05),
             success_predicates=PredicateOptions(near_radius=0.015, aligned_axis=0, aligned_tolerance=0.1),
+            collisions=CollisionOptions(open_objects=("hole",)),  # a channel through the box
         ),
         # charger within 5 mm of the goal pose and within 0.2 rad of its orientation; plugged in, the
         # charger's centre sits at the receptacle's and its body's end 2 cm short of it (its pins go in)

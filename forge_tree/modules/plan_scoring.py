@@ -17,8 +17,9 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
 - ``wall``: ``sum_t phi_wall`` of every ``inserted`` relation over the states after each token, a
   held bar swept through the wall around its hole (computed only where ``weights.wall != 0``);
 - ``satisfaction``: ``mean_r sat_r`` on the final state, in ``(0, 1]`` (1 without relations);
-- ``collision``: ``sum`` over tokens, links and objects (holes excepted: they are open space) of
-  ``relu(r_EE + r_o - gap)^2``, plus the table (links and the TCP point), see :class:`~forge_tree.modules.scene_options.CollisionOptions`;
+- ``collision``: ``sum`` over tokens, links and objects (but ``CollisionOptions.open_objects``) of
+  ``relu(r_EE + r_o - gap)^2``, plus the table (links and the TCP point), see
+  :class:`~forge_tree.modules.scene_options.CollisionOptions`;
 - ``roughness``: mean of ``||q_{k+1} - 2 q_k + q_{k-1}||^2`` over the arm joints at the segment
   boundaries ``k`` (all interior tokens when no boundaries are given).
 
@@ -281,8 +282,7 @@ def _collision(
         with torch.no_grad():
             to_tcp = (plan.object_position - plan.tcp_position.unsqueeze(-2)).norm(dim=-1)
             near_tcp = to_tcp < options.contact_radius
-            # a hole is open space: the wall around it is wall_violation's, not a box's
-            checked = ~((near_tcp & graph.related_objects) | plan.held | graph.hole_objects)
+            checked = ~((near_tcp & graph.related_objects) | plan.held | graph.open_objects)
         total = total + (penalty * checked.unsqueeze(-2)).sum((-1, -2, -3))
 
     links = _link_indices(options.table_capsules, range(1, num_links))

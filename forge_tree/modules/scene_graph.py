@@ -199,9 +199,15 @@ class SceneGraph:
         self.related_objects = torch.tensor(
             [name in named for name in self.object_names], dtype=torch.bool, device=objects.device
         )
-        holes = {r.b for r in self.relations if r.kind == "inserted"}
-        self.hole_objects = torch.tensor(
-            [name in holes for name in self.object_names], dtype=torch.bool, device=objects.device
+        unknown = set(self.collision_options.open_objects) - set(self.object_names)
+        if unknown:
+            raise ValueError(
+                f"CollisionOptions.open_objects names {sorted(unknown)}, not objects of this scene: {list(self.object_names)}"
+            )
+        self.open_objects = torch.tensor(
+            [name in self.collision_options.open_objects for name in self.object_names],
+            dtype=torch.bool,
+            device=objects.device,
         )
 
     @classmethod

@@ -83,6 +83,9 @@ class CollisionOptions:
             is checked like every other link.
         tcp_table_clearance: the TCP must stay this far above the table (m).
         iterations: golden-section steps of the capsule-box distance.
+        open_objects: names of nodes that are open space, never checked against the links (a hole:
+            PegInsertionSide's is a channel as deep as its box; the wall around it is
+            :func:`~forge_tree.modules.predicates.wall_violation`'s).
 
     Examples:
         >>> CollisionOptions(object_margin=0.01, table_capsules=(1, 2, 3)).table_capsules
@@ -97,6 +100,7 @@ class CollisionOptions:
     table_capsules: tuple[int, ...] | None = None
     tcp_table_clearance: float = 0.0
     iterations: int = 14
+    open_objects: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -267,6 +267,7 @@ def test_the_demo_never_pushes_the_peg_into_the_wall(peg_episode):
     graph = scene_graph_for("PegInsertionSide-v1")(scene)
     peg, hole = graph.index("peg"), graph.index("hole")
     torch.testing.assert_close(graph.objects["half_size"][:, hole, 0], graph.objects["half_size"][:, peg, 0])
+    assert graph.open_objects.tolist() == [name == "hole" for name in graph.object_names]  # no box for the arm
     assert (graph.wall_violation() == 0).all()
     aside = graph.object_rotation[:, hole, :, 1] * 0.01  # the hole's y axis, 1 cm
     moved = scene.clone()

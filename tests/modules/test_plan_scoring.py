@@ -350,13 +350,14 @@ class TestWall:
     the wall from 3 cm aside."""
 
     @staticmethod
-    def _graph(weights=None, relation="inserted", peg=(0.1, 0.0, 0.1), opening=0.04):
+    def _graph(weights=None, peg=(0.1, 0.0, 0.1), opening=0.04, collisions=None):
         scene = _scene(tcp=peg, opening=opening, hole=(0.45, 0.0, 0.1))
         scene["peg"] = _box(peg)
         scene["peg", "half_size"] = torch.tensor([0.1, 0.02, 0.02], dtype=torch.float64)
         scene["hole", "half_size"] = torch.tensor([0.1, 0.023, 0.023], dtype=torch.float64)
         return SceneGraph.from_scene(
-            scene, [Relation(relation, "peg", "hole")], kinematics=PointKinematics(), weights=weights
+            scene, [Relation("inserted", "peg", "hole")], kinematics=PointKinematics(), weights=weights,
+            collisions=collisions,
         )
 
     @staticmethod
@@ -396,16 +397,20 @@ class TestWall:
         )
         torch.testing.assert_close(graph.score_terms(swept)["wall"], expected)
 
-    def test_a_hole_is_open_space_for_the_arm(self):
+    def test_an_open_object_is_never_checked_against_the_arm(self):
         # the hand passes through the channel 8 cm from the hole's centre, beyond the contact radius
         tcp = (0.53, 0.0, 0.05)
         plan = _plan(tcp, (tcp, OPEN, 2))
         far = (-0.2, 0.3, 0.02)  # the peg on the table, not held
-        hole = self._graph(peg=far, opening=0.08)
-        box = self._graph(relation="near", peg=far, opening=0.08)
-        assert hole.hole_objects[hole.index("hole")] and hole.hole_objects.sum() == 1
-        assert not box.hole_objects.any()
+        box = self._graph(peg=far, opening=0.08)
+        hole = self._graph(peg=far, opening=0.08, collisions=CollisionOptions(open_objects=("hole",)))
+        assert hole.open_objects.tolist() == [name == "hole" for name in hole.object_names]
+        assert not box.open_objects.any()
         assert hole.score_terms(plan)["collision"] == 0.0 and box.score_terms(plan)["collision"] > 0.0
+
+    def test_an_unknown_open_object_is_named(self):
+        with pytest.raises(ValueError, match=r"open_objects names \['socket'\]"):
+            self._graph(collisions=CollisionOptions(open_objects=("socket",)))
 
 
 class TestHeldObjectsTurnWithTheWrist:
