@@ -80,30 +80,29 @@ def main() -> None:
     inserted = list(graph.relations).index(Relation("inserted", "peg", "hole"))
     rotation, origin = graph.object_rotation[hole], graph.objects["position"][hole]
     half_length = graph.objects["half_size"][peg][0]  # ManiSkill's peg head is its +x end
-    head_offset = graph.object_rotation[peg][:, 0] * half_length
 
     def local(point: torch.Tensor) -> torch.Tensor:
         return (point - origin) @ rotation
 
-    now = local(graph.objects["position"][peg] + head_offset)
-    print(f"seed {args.seed}, step {args.at}: peg held {bool(graph.held_objects()[peg])}, head now "
-          f"x {float(now[0]):+.3f} m, {1000 * float(now[1:].norm()):.1f} mm off axis")
     def head_of(state_graph) -> torch.Tensor:
         axis = state_graph.object_rotation[peg][:, 0]
         return local(state_graph.objects["position"][peg] + axis * half_length)
 
+    now = head_of(graph)
+    print(f"seed {args.seed}, step {args.at}: peg held {bool(graph.held_objects()[peg])}, head now "
+          f"x {float(now[0]):+.3f} m, {1000 * float(now[1:].norm()):.1f} mm off axis")
+
     def execute(actions: torch.Tensor) -> tuple[torch.Tensor, bool]:
         """Play ``actions [K, 8]`` from the traced state: the simulated heads ``[K, 3]`` (hole frame), inserted?"""
         env.unwrapped.set_state_dict(start)
-        step, inserted, heads = td, False, []
+        step, went_in, heads = td, False, []
         for action in actions:
             step = env.step(step.set("action", action.unsqueeze(0).to(step["observation"])))["next"]
-            inserted |= bool(step["success"].any())
+            went_in |= bool(step["success"].any())
             heads.append(head_of(scene_fn(step["scene"][0])))
-        return torch.stack(heads), inserted
+        return torch.stack(heads), went_in
 
-    # the box is as deep as the peg is long: its face is at x = -half_length in the hole's frame
-    face = -float(half_length)
+    face = -float(graph.objects["half_size"][hole][0])  # the hole is a channel through the box
     simulated = ("| sim head off axis (mm) | sim head x (m) | sim vs predicted head (mm) | inserted in sim "
                  "| before the face: predicted off axis (mm) | sim off axis (mm) | sim vs predicted (mm) "
                  if args.execute else "")

@@ -205,9 +205,9 @@ def wall_violation(
 
     zero for a bar that reaches the face on the axis, growing with the off-axis error of every point
     at or past the face (``ramp`` before it, the weight rises from 0 to 1; a motion-planner demo
-    brings the peg's end within 5 mm of the face still 12 mm off the axis, then lines it up). The weight ``s`` carries
-no gradient: ``phi``'s gradient moves points onto the axis, never back out of the hole (which
-would lower ``phi`` as well, and undo the insertion). :func:`inserted_violation`
+    brings the peg's end within 5 mm of the face still 12 mm off the axis, then lines it up). The
+    weight ``s`` carries no gradient: ``phi``'s gradient moves points onto the axis, never back out
+    of the hole (which would lower ``phi`` as well, and undo the insertion). :func:`inserted_violation`
     judges only where the bar ends, so a plan can end in the hole after sweeping through the wall
     sideways; a simulated peg stops at the face instead (PegInsertionSide: ``benchmarks/
     peg_guidance.py --execute``). Summed over a plan's tokens, this tells such plans apart. The
@@ -228,7 +228,6 @@ would lower ``phi`` as well, and undo the insertion). :func:`inserted_violation`
     face = -half_size_b[..., 0]
     total = end_local.new_zeros(end_local.shape[:-1])
     for point in (end_local, centre_local):
-        # detached: pulling a point back out of the wall would lower phi too, but undoes the insertion
         past = ((point[..., 0] - face + ramp) / ramp).clamp(0.0, 1.0).detach()
         total = total + past * safe_norm(torch.relu(point[..., 1:].abs() - clearance))
     return total
