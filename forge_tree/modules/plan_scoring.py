@@ -16,6 +16,8 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   ``weights.path != 0``; zero otherwise);
 - ``wall``: ``sum_t phi_wall`` of every ``inserted`` relation over the states after each token, a
   held bar swept through the wall around its hole (computed only where ``weights.wall != 0``);
+- ``approach``: ``sum_t phi_approach`` likewise, a held bar that nears its hole's face off the axis
+  (computed only where ``weights.approach != 0``);
 - ``satisfaction``: ``mean_r sat_r`` on the final state, in ``(0, 1]`` (1 without relations);
 - ``collision``: ``sum`` over tokens, links and objects (but ``CollisionOptions.open_objects``) of
   ``relu(r_EE + r_o - gap)^2``, plus the table (links and the TCP point), see
@@ -24,9 +26,9 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   boundaries ``k`` (all interior tokens when no boundaries are given).
 
 ``U = w_terminal terminal + w_stage stage + w_reach reach + w_relation relation + w_path path + w_wall wall
-+ w_collision collision`` (lower is better) and ``R = w_satisfaction satisfaction - (w_terminal terminal +
-w_stage stage + w_reach reach) - w_wall wall - w_collision collision - w_roughness roughness`` (higher is
-better).
++ w_approach approach + w_collision collision`` (lower is better) and ``R = w_satisfaction satisfaction -
+(w_terminal terminal + w_stage stage + w_reach reach) - w_wall wall - w_approach approach - w_collision
+collision - w_roughness roughness`` (higher is better).
 """
 from __future__ import annotations
 
@@ -359,8 +361,8 @@ def score_terms(
 
     Returns:
         A TensorDict of batch ``[*S, *B]`` with ``terminal``, ``stage``, ``reach``, ``relation``,
-        ``path``, ``wall``, ``satisfaction``, ``collision`` and ``roughness`` (``path`` and ``wall``
-        are zero, not computed, where their weight is).
+        ``path``, ``wall``, ``approach``, ``satisfaction``, ``collision`` and ``roughness``
+        (``path``, ``wall`` and ``approach`` are zero, not computed, where their weight is).
     """
     tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
     plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
@@ -373,12 +375,16 @@ def score_terms(
     terminal, stage = _anchoring(plan, final_goal, stage_goal, stage_end)
     path = plan.tcp_position.new_zeros(batch)
     wall = plan.tcp_position.new_zeros(batch)
-    if violation.shape[-1] and (graph.weights.path != 0 or graph.weights.wall != 0):
+    approach = plan.tcp_position.new_zeros(batch)
+    w = graph.weights
+    if violation.shape[-1] and (w.path != 0 or w.wall != 0 or w.approach != 0):
         states = plan.states(_finger_gap(joints[..., 7]))
-        if graph.weights.path != 0:
+        if w.path != 0:
             path = graph.violations(states).sum(-1).mean(-1)
-        if graph.weights.wall != 0:
+        if w.wall != 0:
             wall = graph.wall_violation(states).sum(-1)
+        if w.approach != 0:
+            approach = graph.approach_violation(states).sum(-1)
     return TensorDict(
         {
             "terminal": terminal,
@@ -387,6 +393,7 @@ def score_terms(
             "relation": violation.sum(-1),
             "path": path,
             "wall": wall,
+            "approach": approach,
             "satisfaction": satisfied,
             "collision": _collision(graph, joints, plan, capsules),
             "roughness": _roughness(joints, boundaries),
@@ -413,6 +420,7 @@ def potential(
         + w.relation * terms["relation"]
         + w.path * terms["path"]
         + w.wall * terms["wall"]
+        + w.approach * terms["approach"]
         + w.collision * terms["collision"]
     )
 
@@ -441,6 +449,7 @@ def plan_return(
         w.satisfaction * terms["satisfaction"]
         - anchoring
         - w.wall * terms["wall"]
+        - w.approach * terms["approach"]
         - w.collision * terms["collision"]
         - w.roughness * terms["roughness"]
     )

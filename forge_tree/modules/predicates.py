@@ -18,6 +18,7 @@ from forge_tree.modules.rotations import quaternion_multiply, quaternion_to_matr
 
 __all__ = [
     "aligned_rotation_violation",
+    "approach_violation",
     "aligned_with_violation",
     "grasp_axis",
     "grasp_point",
@@ -231,6 +232,54 @@ def wall_violation(
         past = ((point[..., 0] - face + ramp) / ramp).clamp(0.0, 1.0).detach()
         total = total + past * safe_norm(torch.relu(point[..., 1:].abs() - clearance))
     return total
+
+
+def approach_violation(
+    position_a: Tensor,
+    rotation_a: Tensor,
+    half_size_a: Tensor,
+    position_b: Tensor,
+    rotation_b: Tensor,
+    half_size_b: Tensor,
+    *,
+    standoff: float = 0.01,
+    ramp: float = 0.002,
+    slack: float = 0.0,
+) -> Tensor:
+    """``phi_approach(A, B)``: bar A is off hole B's axis when its end comes near B's face.
+
+    The motion planner's pre-insertion pose (ManiSkill's ``peg_insertion_side`` solution): the peg
+    on the hole's axis, its end ``standoff`` before the face; only then does it push. With ``e``,
+    ``c``, ``k`` and the face ``x = -h_B^x`` as in :func:`wall_violation`,
+
+    .. math:: \\phi = s(e_x) \\big( \\lVert [\\,|e_{yz}| - k\\,]_+ \\rVert
+        + \\lVert [\\,|c_{yz}| - k\\,]_+ \\rVert \\big), \\qquad
+        s(x) = \\mathrm{clip}\\big((x + h_B^x + \\text{standoff} + \\text{ramp}) / \\text{ramp},\\ 0,\\ 1\\big):
+
+    once the end is within ``standoff`` of the face (or past it), end and centre must both lie on
+    the axis, so the bar is lined up, not only its end (ManiSkill's dense reward pulls both onto the
+    goal's axis for the same reason). :func:`wall_violation` judges each point only once it is past
+    the face, where a simulated peg already stops; this judges the approach, the tokens a plan can
+    still correct. As there, the gate ``s`` carries no gradient. A motion-planner demo is not zero
+    everywhere: it first comes 5 mm short of the face a centimetre off the axis, backs off and lines
+    up (tests/envs/test_scenes.py).
+
+    Examples:
+        >>> hole = (torch.zeros(3), torch.eye(3), torch.tensor([0.1, 0.023, 0.023]))
+        >>> peg = (torch.eye(3), torch.tensor([0.1, 0.02, 0.02]))
+        >>> approach_violation(torch.tensor([-0.22, 0.01, 0.0]), *peg, *hole)  # the end 2 cm before the face
+        tensor(0.)
+        >>> approach_violation(torch.tensor([-0.205, 0.01, 0.0]), *peg, *hole)  # 5 mm before, 7 mm off
+        tensor(0.0140)
+    """
+    end_local, centre_local = _bar_points(position_a, rotation_a, half_size_a, position_b, rotation_b)
+    clearance = _clearance(half_size_a, half_size_b, slack)
+    face = -half_size_b[..., 0]
+    near = ((end_local[..., 0] - face + standoff + ramp) / ramp).clamp(0.0, 1.0).detach()
+    off_axis = safe_norm(torch.relu(end_local[..., 1:].abs() - clearance)) + safe_norm(
+        torch.relu(centre_local[..., 1:].abs() - clearance)
+    )
+    return near * off_axis
 
 
 def left_of_violation(position_a: Tensor, position_b: Tensor, *, margin: float = 0.0) -> Tensor:

@@ -394,11 +394,22 @@ class SceneGraph:
 
         Zero without one; ``PredicateOptions.inserted_slack`` widens the clearance as for ``inserted``.
         """
+        return self._inserted_bars(P.wall_violation, state)
+
+    def approach_violation(self, state: SceneState | None = None) -> Tensor:
+        """``[...]`` :func:`~forge_tree.modules.predicates.approach_violation` summed over ``inserted``
+        relations, ``PredicateOptions.approach_standoff`` before each hole's face.
+
+        Zero without one; ``PredicateOptions.inserted_slack`` widens the clearance as for ``inserted``.
+        """
+        return self._inserted_bars(P.approach_violation, state, standoff=self.predicate_options.approach_standoff)
+
+    def _inserted_bars(self, predicate, state: SceneState | None, **options) -> Tensor:
         state = self.state() if state is None else state
         ndim = state.tcp_position.dim() - 1
         total = state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
         for _, a, b in (r for r in self.relations if r.kind == "inserted"):
-            total = total + P.wall_violation(
+            total = total + predicate(
                 self._position(a, state, ndim),
                 self._rotation(a, state, ndim),
                 self._object_static(self.objects["half_size"], a, ndim),
@@ -406,6 +417,7 @@ class SceneGraph:
                 self._rotation(b, state, ndim),
                 self._object_static(self.objects["half_size"], b, ndim),
                 slack=self.predicate_options.inserted_slack,
+                **options,
             )
         return total
 

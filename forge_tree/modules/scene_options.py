@@ -35,6 +35,8 @@ class PredicateOptions:
         inserted_slack: ``inserted``: off-axis distance allowed beyond the clearance (m); a peg
             tilted inside its hole's 3 mm clearance has its centre a fraction of a millimetre
             further off (PegInsertionSide demos, tests/envs/test_scenes.py).
+        approach_standoff: ``approach``: how far before a hole's face the inserted bar must be
+            lined up with its axis (m; the motion planner's pre-insertion pose is 1 cm before it).
         attach_rotation: the attach model moves a held object rigidly with the plan's TCP pose, so
             turning the wrist turns it (and swings a peg held near its end); ``False``: held
             objects only translate with the TCP and keep their orientation (sessions 1-9).
@@ -58,6 +60,7 @@ class PredicateOptions:
     near_radius: float = 0.025
     inserted_depth: float = 0.015
     inserted_slack: float = 0.001
+    approach_standoff: float = 0.01
     attach_rotation: bool = True
 
 
@@ -118,6 +121,9 @@ class ScoreWeights:
         wall: :func:`~forge_tree.modules.predicates.wall_violation` of every ``inserted`` relation,
             summed over the plan's tokens (m; ``U`` and ``R``, off by default): a held bar that
             sweeps through the wall around its hole, which a simulated peg cannot.
+        approach: :func:`~forge_tree.modules.predicates.approach_violation` of every ``inserted``
+            relation, summed over the plan's tokens (m; ``U`` and ``R``, off by default): a held
+            bar that nears its hole's face off the axis, where a plan can still line it up.
         satisfaction: mean ``sat_r`` on the final state (``R`` only).
         collision: link/object/table penalties (m^2, summed over tokens).
         roughness: second difference of the arm joints at segment boundaries (rad^2, ``R`` only).
@@ -134,6 +140,7 @@ class ScoreWeights:
     relation: float = 1.0
     path: float = 0.0
     wall: float = 0.0
+    approach: float = 0.0
     satisfaction: float = 1.0
     collision: float = 10.0
     roughness: float = 0.1

@@ -277,6 +277,23 @@ def test_the_demo_never_pushes_the_peg_into_the_wall(peg_episode):
     assert (wall[success] > 0.005).all() and (wall[0] == 0)
 
 
+def test_the_demo_is_lined_up_before_it_pushes(peg_episode):
+    """The motion planner first brings the peg's head 5 mm short of the box's face a centimetre off
+    the axis, then refines its pre-insertion pose onto the axis and pushes: ``approach_violation``
+    is positive on that first pass and zero on the frames before the head crosses the face and
+    every frame after."""
+    from forge_tree.modules.predicates import _bar_points
+
+    graph = scene_graph_for("PegInsertionSide-v1")(episode_scene(peg_episode))
+    peg, hole = graph.index("peg"), graph.index("hole")
+    position, rotation, half = graph.objects["position"], graph.object_rotation, graph.objects["half_size"]
+    head, _ = _bar_points(position[:, peg], rotation[:, peg], half[:, peg], position[:, hole], rotation[:, hole])
+    crossed = int((head[:, 0] > -half[:, hole, 0]).nonzero()[0])
+    approach = graph.approach_violation()
+    assert approach[:crossed - 10].max() > 0.01
+    assert (approach[crossed - 10:] == 0).all()
+
+
 @pytest.mark.parametrize("attach_rotation", [True, False])
 def test_the_attach_model_follows_the_simulated_peg_until_it_enters_the_hole(peg_episode, attach_rotation):
     """From the first held frame, roll the demo's own joint positions (gripper closed) through the

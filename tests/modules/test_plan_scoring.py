@@ -350,14 +350,14 @@ class TestWall:
     the wall from 3 cm aside."""
 
     @staticmethod
-    def _graph(weights=None, peg=(0.1, 0.0, 0.1), opening=0.04, collisions=None):
+    def _graph(weights=None, peg=(0.1, 0.0, 0.1), opening=0.04, collisions=None, predicates=None):
         scene = _scene(tcp=peg, opening=opening, hole=(0.45, 0.0, 0.1))
         scene["peg"] = _box(peg)
         scene["peg", "half_size"] = torch.tensor([0.1, 0.02, 0.02], dtype=torch.float64)
         scene["hole", "half_size"] = torch.tensor([0.1, 0.023, 0.023], dtype=torch.float64)
         return SceneGraph.from_scene(
             scene, [Relation("inserted", "peg", "hole")], kinematics=PointKinematics(), weights=weights,
-            collisions=collisions,
+            collisions=collisions, predicates=predicates,
         )
 
     @staticmethod
@@ -411,6 +411,62 @@ class TestWall:
     def test_an_unknown_open_object_is_named(self):
         with pytest.raises(ValueError, match=r"open_objects names \['socket'\]"):
             self._graph(collisions=CollisionOptions(open_objects=("socket",)))
+
+
+class TestApproach:
+    """TestWall's peg and channel (face at x = 0.35): two plans line the peg up and push it in, one
+    lined up 5 cm before the face, one that first comes 5 mm short of it 1 cm aside (as a
+    motion-planner demo does); neither touches the wall."""
+
+    EARLY = ((0.2, 0.01, 0.1), (0.24, 0.0, 0.1))  # peg centres: the head 15 cm, then 1 cm, before the face
+    LATE = ((0.245, 0.01, 0.1), (0.24, 0.0, 0.1))  # the head 5 mm before the face, 1 cm aside
+
+    @classmethod
+    def _plans(cls):
+        return torch.stack([
+            _plan((0.1, 0.0, 0.1), (first, CLOSED, 6), (second, CLOSED, 4), ((0.35, 0.0, 0.1), CLOSED, 6))
+            for first, second in (cls.EARLY, cls.LATE)
+        ])
+
+    @staticmethod
+    def _graph(predicates=None, **weights):
+        import dataclasses
+
+        return TestWall._graph(dataclasses.replace(ScoreWeights(), **weights), predicates=predicates)
+
+    def test_only_the_late_plan_pays(self):
+        off, on = self._graph(), self._graph(approach=3.0, wall=1.0)
+        plans = self._plans()
+        terms = on.score_terms(plans)
+        assert (off.score_terms(plans)["approach"] == 0).all()
+        assert terms["relation"].abs().max() < 1e-12 and (terms["wall"] == 0).all()
+        assert terms["approach"][0] == 0.0 and terms["approach"][1] > 0.01
+        torch.testing.assert_close(on.potential(plans) - off.potential(plans), 3.0 * terms["approach"])
+        torch.testing.assert_close(off.plan_return(plans) - on.plan_return(plans), 3.0 * terms["approach"])
+
+    def test_the_term_is_the_predicate_summed_over_tokens(self):
+        from forge_tree.modules.plan_scoring import rollout
+        from forge_tree.modules.predicates import approach_violation
+
+        graph = self._graph(approach=1.0)
+        late = self._plans()[1]
+        peg = rollout(graph, late).object_position[:, graph.index("peg")]
+        eye = torch.eye(3, dtype=torch.float64)
+        half, hole = graph.objects["half_size"], graph.index("hole")
+        options = graph.predicate_options
+        expected = sum(
+            approach_violation(p, eye, half[graph.index("peg")], graph.objects["position"][hole], eye, half[hole],
+                               standoff=options.approach_standoff, slack=options.inserted_slack)
+            for p in peg
+        )
+        torch.testing.assert_close(graph.score_terms(late)["approach"], expected)
+        assert options.approach_standoff == 0.01
+
+    def test_a_standoff_of_2_mm_lets_the_late_plan_pass(self):
+        from forge_tree.modules.scene_options import PredicateOptions
+
+        graph = self._graph(PredicateOptions(approach_standoff=0.002), approach=1.0)
+        assert graph.score_terms(self._plans())["approach"].abs().max() == 0.0
 
 
 class TestHeldObjectsTurnWithTheWrist:

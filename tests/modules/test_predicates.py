@@ -8,6 +8,7 @@ import torch
 from forge_tree.modules.predicates import (
     aligned_rotation_violation,
     aligned_with_violation,
+    approach_violation,
     grasp_axis,
     grasp_point,
     grasped_violation,
@@ -130,6 +131,60 @@ class TestWall:
         rotation = quaternion_to_matrix(_about((0, 0, 1), 0.05))
         assert torch.autograd.gradcheck(
             lambda a: wall_violation(a, rotation, self.PEG, _t(0, 0, 0), torch.eye(3).double(), self.HOLE), (a,)
+        )
+
+
+class TestApproach:
+    """TestWall's channel (face at x = -0.1, 3 mm of clearance), judged 1 cm before its face."""
+
+    PEG = _t(0.1, 0.02, 0.02)
+    HOLE = _t(0.1, 0.023, 0.023)
+
+    def _phi(self, position, *, peg_rotation=None, **options):
+        eye = torch.eye(3, dtype=torch.float64)
+        return approach_violation(
+            _t(*position), eye if peg_rotation is None else peg_rotation, self.PEG,
+            _t(0.0, 0.0, 0.0), eye, self.HOLE, **options,
+        ).item()
+
+    @pytest.mark.parametrize(
+        "position, expected",
+        [
+            ((-0.22, 0.01, 0.0), 0.0),  # the end 2 cm before the face, 7 mm beyond the clearance
+            ((-0.205, 0.01, 0.0), 2 * 0.007),  # 5 mm before: end and centre both 7 mm out
+            ((-0.211, 0.01, 0.0), 0.5 * 2 * 0.007),  # 11 mm before: half-way up the 2 mm ramp
+            ((-0.205, 0.002, -0.003), 0.0),  # within the clearance
+            ((-0.05, 0.01, 0.01), 2 * math.sqrt(2) * 0.007),  # past the face, out along y and z
+        ],
+    )
+    def test_hand_computed(self, position, expected):
+        assert self._phi(position) == pytest.approx(expected, abs=1e-12)
+
+    def test_a_tilted_bar_is_not_lined_up(self):
+        # the end 5 mm before the face on the axis, the centre 0.1 sin(0.1) aside: only the centre is out
+        tilted = quaternion_to_matrix(_about((0, 0, 1), 0.1))
+        end = (-0.105, 0.0, 0.0)
+        centre = (end[0] - 0.1 * math.cos(0.1), -0.1 * math.sin(0.1), 0.0)
+        assert self._phi(centre, peg_rotation=tilted) == pytest.approx(0.1 * math.sin(0.1) - 0.003, abs=1e-12)
+        assert wall_violation(_t(*centre), tilted, self.PEG, _t(0, 0, 0), torch.eye(3).double(), self.HOLE) == 0.0
+
+    def test_the_standoff_moves_the_judged_region(self):
+        assert self._phi((-0.205, 0.01, 0.0), standoff=0.002) == 0.0  # 5 mm before, judged from 4 mm
+        assert self._phi((-0.225, 0.01, 0.0), standoff=0.03) == pytest.approx(2 * 0.007)
+
+    def test_the_gradient_pulls_onto_the_axis_not_back(self):
+        position = _t(-0.211, 0.01, 0.0).requires_grad_()  # in the ramp
+        eye = torch.eye(3, dtype=torch.float64)
+        (gradient,) = torch.autograd.grad(
+            approach_violation(position, eye, self.PEG, _t(0, 0, 0), eye, self.HOLE), position
+        )
+        assert gradient[0] == 0.0 and gradient[1] == pytest.approx(1.0) and gradient[2] == 0.0
+
+    def test_gradcheck(self):
+        a = _t(-0.203, 0.012, -0.006).requires_grad_()
+        rotation = quaternion_to_matrix(_about((0, 0, 1), 0.05))
+        assert torch.autograd.gradcheck(
+            lambda a: approach_violation(a, rotation, self.PEG, _t(0, 0, 0), torch.eye(3).double(), self.HOLE), (a,)
         )
 
 
