@@ -24,6 +24,7 @@ inserted at any executed step: does the simulator follow the prediction?
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import statistics
 from pathlib import Path
@@ -33,6 +34,7 @@ from omegaconf import OmegaConf
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
+from forge_tree.envs.task_scenes import TASK_SCENES
 from forge_tree.evaluation.factory import make_policy
 from forge_tree.modules.scene_graph import Relation
 from forge_tree.modules.scene_options import ScoreWeights
@@ -49,8 +51,12 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=6)
     parser.add_argument("--refine-steps", type=int, default=0, help="policy.refine_steps of the guided children")
     parser.add_argument("--refine-rates", type=float, nargs="+", default=[0.1], help="policy.refine_rate values")
+    parser.add_argument("--refine-max-step", type=float, default=None, help="policy.refine_max_step")
+    parser.add_argument("--refine-mode", default="smoothed", help="policy.refine_mode")
     parser.add_argument("--path-weight", type=float, default=0.0, help="ScoreWeights.path of the scene graph")
     parser.add_argument("--wall-weight", type=float, default=0.0, help="ScoreWeights.wall of the scene graph")
+    parser.add_argument("--approach-weight", type=float, default=0.0, help="ScoreWeights.approach of the scene graph")
+    parser.add_argument("--standoff", type=float, default=None, help="PredicateOptions.approach_standoff (m)")
     parser.add_argument("--entry", type=float, default=-0.03,
                         help="hole-frame x (m) where the entry column reads the head's off-axis error")
     parser.add_argument("--execute", action="store_true", help="play each plan in the simulator too")
@@ -59,7 +65,11 @@ def main() -> None:
     torch.set_num_threads(1)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.at + 200, terminate_on_success=False, reward_mode="sparse")
-    scene_fn = scene_graph_for(ENV_ID, weights=ScoreWeights(path=args.path_weight, wall=args.wall_weight))
+    predicates = TASK_SCENES[ENV_ID].predicates
+    if args.standoff is not None:
+        predicates = dataclasses.replace(predicates, approach_standoff=args.standoff)
+    weights = ScoreWeights(path=args.path_weight, wall=args.wall_weight, approach=args.approach_weight)
+    scene_fn = scene_graph_for(ENV_ID, weights=weights, predicates=predicates)
     observation_dim = env.observation_spec["observation"].shape[-1]
     base = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
     base.update(commit_to_goal=4, diffusion_policy_eta=1.0)
@@ -76,6 +86,7 @@ def main() -> None:
     start = env.unwrapped.get_state_dict()
 
     graph = scene_fn(td["scene"][0])
+    judge = scene_graph_for(ENV_ID, weights=ScoreWeights(approach=1.0), predicates=predicates)(td["scene"][0])
     peg, hole = graph.index("peg"), graph.index("hole")
     inserted = list(graph.relations).index(Relation("inserted", "peg", "hole"))
     rotation, origin = graph.object_rotation[hole], graph.objects["position"][hole]
@@ -107,13 +118,14 @@ def main() -> None:
                  "| before the face: predicted off axis (mm) | sim off axis (mm) | sim vs predicted (mm) "
                  if args.execute else "")
     print("| guidance | refine rate | head off axis (mm) | at entry (mm) | centre off axis (mm) | head x (m) "
-          f"| inserted violation | held at end {simulated}|")
-    print("|---|---|---|---|---|---|---|---|" + ("---|---|---|---|---|---|---|" if args.execute else ""))
+          f"| inserted violation | held at end {simulated}| approach (m, summed) |")
+    print("|---|---|---|---|---|---|---|---|" + ("---|---|---|---|---|---|---|" if args.execute else "") + "---|")
     refine = [(0, 0.0)] if not args.refine_steps else [(args.refine_steps, rate) for rate in args.refine_rates]
     for weight, (steps, rate) in ((w, r) for w in args.weights for r in refine):
         rows = []
         for sample in range(args.samples):
             options = dict(base, num_simulations=1, seed=sample, refine_steps=steps, refine_rate=rate,
+                           refine_max_step=args.refine_max_step, refine_mode=args.refine_mode,
                            meta_actions=dict(lengths=[64], start_window=0, strides=[4], guidance=[weight],
                                              temperatures=[1.0]))
             child = make_policy("mctd", args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
@@ -122,7 +134,8 @@ def main() -> None:
             with torch.no_grad():
                 child(td.clone())
             window = child.plan_window()
-            plan = graph.rollout(child.denormalize(window.x, child._envs[0].reference))
+            joints = child.denormalize(window.x, child._envs[0].reference)
+            plan = graph.rollout(joints)
             axis = (plan.object_rotation[:, peg, :, 0] if plan.object_rotation is not None
                     else graph.object_rotation[peg][:, 0].expand(plan.tcp_position.shape))
             heads = local(plan.object_position[:, peg] + axis * half_length)  # [L, 3]
@@ -142,7 +155,7 @@ def main() -> None:
                         1000 * float((sim_heads[-1] - heads[-1]).norm()), sim_inserted,
                         1000 * float(predicted[k, 1:].norm()), 1000 * float(sim_heads[k, 1:].norm()),
                         1000 * float((sim_heads[k] - predicted[k]).norm()))
-            rows.append(row)
+            rows.append(row + (float(judge.score_terms(joints)["approach"]),))
         mean = [statistics.mean(r[k] for r in rows) for k in range(5)]
         line = (f"| {weight:g} | {rate:g} | {mean[0]:.1f} | {mean[1]:.1f} | {mean[2]:.1f} | {mean[3]:+.3f} "
                 f"| {mean[4]:.4f} | {sum(r[5] for r in rows)}/{len(rows)} |")
@@ -150,7 +163,7 @@ def main() -> None:
             sim = [statistics.mean(r[k] for r in rows) for k in (6, 7, 8, 10, 11, 12)]
             line += (f" {sim[0]:.1f} | {sim[1]:+.3f} | {sim[2]:.1f} | {sum(r[9] for r in rows)}/{len(rows)} "
                      f"| {sim[3]:.1f} | {sim[4]:.1f} | {sim[5]:.1f} |")
-        print(line)
+        print(line + f" {statistics.mean(r[-1] for r in rows):.3f} |")
     env.close()
 
 

@@ -241,6 +241,10 @@ class ForgeTreePolicy(KeyedModule):
         refine_steps (int, optional): smoothed gradient steps on each guided plan segment after
             its last denoising step (``"df"`` and MCTD; :class:`PartialDenoise`). Defaults to ``0``.
         refine_rate (float, optional): their step size, times the guidance weight. Defaults to ``0.1``.
+        refine_max_step (float, optional): the most one of those steps may move any token entry
+            (standardized units; :class:`PartialDenoise`). ``None``: unbounded. Defaults to ``None``.
+        refine_mode (str, optional): ``"smoothed"`` steps (above) or ``"normalized"`` ones, whose
+            largest entry moves by ``refine_rate`` (:class:`PartialDenoise`). Defaults to ``"smoothed"``.
         temperature (float, optional): noise temperature of ``"df"``. Defaults to ``1.0``.
         segment_lengths (tuple of int, optional): ``(min, max)`` ``"df"`` segment. Defaults to ``(8, 16)``.
         num_simulations (int, optional): MCTD budget per decision, ``>= 1``. Defaults to ``16``.
@@ -331,6 +335,8 @@ class ForgeTreePolicy(KeyedModule):
         guidance: float = 0.0,
         refine_steps: int = 0,
         refine_rate: float = 0.1,
+        refine_max_step: float | None = None,
+        refine_mode: str = "smoothed",
         temperature: float = 1.0,
         segment_lengths: tuple[int, int] = (8, 16),
         num_simulations: int = 16,
@@ -429,8 +435,8 @@ class ForgeTreePolicy(KeyedModule):
         self.replanner = self._make_replanner(
             num_inference_steps=num_inference_steps, stride=stride, eta=eta,
             diffusion_policy_eta=diffusion_policy_eta, guidance=guidance, temperature=temperature,
-            refine_steps=refine_steps, refine_rate=refine_rate, segment_lengths=segment_lengths,
-            num_simulations=num_simulations,
+            refine_steps=refine_steps, refine_rate=refine_rate, refine_max_step=refine_max_step,
+            refine_mode=refine_mode, segment_lengths=segment_lengths, num_simulations=num_simulations,
             meta_actions=meta_actions, max_children=max_children, c_puct=c_puct, max_time_s=max_time_s,
             max_decisions=max_decisions, planner_options=dict(planner_options or {}),
         )
@@ -450,6 +456,8 @@ class ForgeTreePolicy(KeyedModule):
         temperature: float,
         refine_steps: int,
         refine_rate: float,
+        refine_max_step: float | None,
+        refine_mode: str,
         segment_lengths: tuple[int, int],
         num_simulations: int,
         meta_actions: MetaActionSpace | Mapping[str, Any] | Sequence[MetaAction] | None,
@@ -467,7 +475,10 @@ class ForgeTreePolicy(KeyedModule):
 
         if self.variant == "diffusion_policy":
             return FullSequenceReplanner(denoiser(diffusion_policy_eta), stride=stride)
-        sampler = denoiser(eta, refine_steps=refine_steps, refine_rate=refine_rate)
+        sampler = denoiser(
+            eta, refine_steps=refine_steps, refine_rate=refine_rate, refine_max_step=refine_max_step,
+            refine_mode=refine_mode,
+        )
         if self.variant == "df":
             return StageReplanner(
                 sampler, stride=stride, guidance=guidance, temperature=temperature, segment_lengths=segment_lengths

@@ -124,6 +124,17 @@ class PartialDenoise(nn.Module):
         refine_rate (float, optional): step size ``eta_r`` of those steps. Defaults to ``0.1``.
         refine_dims (int, optional): only the first ``refine_dims`` entries of a token are refined
             (the arm joints; the gripper keeps its sampled command). ``None``: all. Defaults to ``7``.
+        refine_max_step (float, optional): the most any entry of a plan may move in one refinement
+            step (standardized units); a larger step is scaled down as a whole, keeping its
+            direction. A potential summed over many tokens (``ScoreWeights.wall``, ``approach``)
+            otherwise takes steps of whole standard deviations and throws the plan off (PegInsertionSide,
+            docs/results.md); capped, it still raised the approach term there, which
+            ``refine_mode="normalized"`` lowers. ``None``: unbounded. Only for
+            ``refine_mode="smoothed"``. Defaults to ``None``.
+        refine_mode (str, optional): ``"smoothed"`` (below) or ``"normalized"``: steps
+            ``x <- x - eta_r grad U / max |grad U|`` along the plain gradient, whose largest entry
+            moves by exactly ``eta_r`` whatever the potential's scale (``w`` only selects the
+            candidates). Defaults to ``"smoothed"``.
 
     Guidance scales with ``(1 - abar) / abar``, so it vanishes over the last denoising steps, and
     a weight large enough to move a plan by centimetres early on overshoots. Refinement takes
@@ -163,6 +174,8 @@ class PartialDenoise(nn.Module):
         refine_steps: int = 0,
         refine_rate: float = 0.1,
         refine_dims: int | None = 7,
+        refine_max_step: float | None = None,
+        refine_mode: str = "smoothed",
     ) -> None:
         super().__init__()
         if update not in ("ddim", "renoise"):
@@ -173,9 +186,17 @@ class PartialDenoise(nn.Module):
             raise ValueError(f"refine_steps and refine_rate must be >= 0, got {refine_steps} and {refine_rate}.")
         if refine_dims is not None and refine_dims < 1:
             raise ValueError(f"refine_dims must be >= 1 or None, got {refine_dims}.")
+        if refine_max_step is not None and refine_max_step <= 0:
+            raise ValueError(f"refine_max_step must be > 0 or None, got {refine_max_step}.")
+        if refine_mode not in ("smoothed", "normalized"):
+            raise ValueError(f"refine_mode must be 'smoothed' or 'normalized', got {refine_mode!r}.")
+        if refine_mode == "normalized" and refine_max_step is not None:
+            raise ValueError("refine_max_step bounds smoothed steps; normalized steps are refine_rate long already.")
+        self.refine_mode = refine_mode
         self.refine_steps = int(refine_steps)
         self.refine_rate = float(refine_rate)
         self.refine_dims = refine_dims
+        self.refine_max_step = None if refine_max_step is None else float(refine_max_step)
         self.eps_fn = eps_fn
         self.schedule = schedule if schedule is not None else CosineSchedule()
         self.num_inference_steps = int(num_inference_steps)
@@ -191,7 +212,12 @@ class PartialDenoise(nn.Module):
         )
 
     def extra_repr(self) -> str:
-        refine = f", refine_steps={self.refine_steps}, refine_rate={self.refine_rate}" if self.refine_steps else ""
+        refine = (
+            f", refine_steps={self.refine_steps}, refine_rate={self.refine_rate}, refine_mode={self.refine_mode!r}, "
+            f"refine_max_step={self.refine_max_step}"
+            if self.refine_steps
+            else ""
+        )
         return (
             f"num_inference_steps={self.num_inference_steps}, eta={self.eta}, update={self.update!r}, "
             f"clip_x0={self.clip_x0}, context_dim={self.context_dim}{refine}"
@@ -290,7 +316,8 @@ class PartialDenoise(nn.Module):
     def refine(
         self, x: torch.Tensor, segment: torch.Tensor, weight: torch.Tensor, potential_fn: PotentialFn
     ) -> torch.Tensor:
-        """``refine_steps`` preconditioned steps ``x <- x - eta_r w P grad U`` on ``segment [B, L]``.
+        """``refine_steps`` steps on ``segment [B, L]``: ``x <- x - eta_r w P grad U`` (``"smoothed"``)
+        or ``x <- x - eta_r grad U / max |grad U|`` (``"normalized"``).
 
         Candidates with ``weight [B] == 0`` and tokens off ``segment`` are returned as they are.
         """
@@ -309,10 +336,17 @@ class PartialDenoise(nn.Module):
                 leaf = plans.detach().requires_grad_(True)
                 (grad,) = torch.autograd.grad(potential_fn(leaf).sum(), leaf)
             grad = grad.to(x.dtype) * mask
-            # P grad with P_ij = min(i, j): sum over k <= i of the gradient from token k on
-            tail = grad.flip(-2).cumsum(-2).flip(-2) * in_segment
-            step = tail.cumsum(-2) * mask
-            plans = plans - scale * step
+            if self.refine_mode == "normalized":
+                largest = grad.abs().amax(dim=(-2, -1), keepdim=True)
+                step = self.refine_rate * grad / torch.where(largest > 0, largest, torch.ones_like(largest))
+            else:
+                # P grad with P_ij = min(i, j): sum over k <= i of the gradient from token k on
+                tail = grad.flip(-2).cumsum(-2).flip(-2) * in_segment
+                step = scale * tail.cumsum(-2) * mask
+            if self.refine_max_step is not None:
+                largest = step.abs().amax(dim=(-2, -1), keepdim=True)
+                step = step * (self.refine_max_step / largest.clamp_min(self.refine_max_step))
+            plans = plans - step
             if self.clip_x0 is not None:
                 plans = torch.where(mask.bool(), plans.clamp(-self.clip_x0, self.clip_x0), plans)
         return x.index_copy(0, guided, plans)

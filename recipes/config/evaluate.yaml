@@ -39,6 +39,8 @@ policy:                   # ForgeTreePolicy options shared by all variants
   diffusion_policy_eta: 0.0  # the baseline's DDIM stochasticity (1.0: as stochastic as DF / MCTD's sampler)
   refine_steps: 0         # smoothed gradient steps on each guided plan after denoising (df, mctd; PartialDenoise)
   refine_rate: 0.1        # their step size, times the child's guidance weight
+  refine_max_step: null   # the most one step moves any token entry (standardized); null: unbounded
+  refine_mode: smoothed   # normalized: plain gradient steps whose largest entry moves by refine_rate
   max_children: 8
   meta_actions:           # MCTD grid (MetaActionSpace options; null: the library's segment grid)
     lengths: [64]         # whole-window edits from the frontier: the full-sequence head never saw a

@@ -708,8 +708,10 @@ def test_hold_opens_the_gripper_where_the_goal_asks_for_a_release():
 
 
 def test_refine_options_reach_the_guided_samplers_only():
-    mctd = make_policy("mctd", refine_steps=3, refine_rate=0.2)
-    assert (mctd.replanner.planner.denoiser.refine_steps, mctd.replanner.planner.denoiser.refine_rate) == (3, 0.2)
+    mctd = make_policy("mctd", refine_steps=3, refine_rate=0.2, refine_max_step=0.05)
+    denoiser = mctd.replanner.planner.denoiser
+    assert (denoiser.refine_steps, denoiser.refine_rate, denoiser.refine_max_step) == (3, 0.2, 0.05)
+    assert make_policy("mctd", refine_mode="normalized").replanner.planner.denoiser.refine_mode == "normalized"
     assert make_policy("df", refine_steps=3).replanner.denoiser.refine_steps == 3
     assert make_policy("diffusion_policy", refine_steps=3).replanner.denoiser.refine_steps == 0  # no potential
     with pytest.raises(ValueError, match="refine_steps"):

@@ -246,6 +246,36 @@ class TestRefine:
         assert torch.equal(out[0, :, 1:], x[0, :, 1:])  # entry 1 has no gradient, entry 2 is past refine_dims
         assert torch.equal(out[1], x[1])  # unguided candidate
 
+    def test_a_step_larger_than_refine_max_step_is_scaled_down_whole(self, schedule):
+        def sampler(max_step):
+            return PartialDenoise(lambda x, t, c: torch.zeros_like(x), schedule, refine_steps=1, refine_rate=0.3,
+                                  refine_dims=2, clip_x0=None, refine_max_step=max_step)
+
+        x = torch.randn(2, L, D, generator=torch.Generator().manual_seed(0))
+        segment = torch.zeros(2, L, dtype=torch.bool)
+        segment[:, 4:10] = True
+        weight = torch.tensor([2.0, 1e-4])  # the second candidate's step is 0.0015 at most
+        potential = lambda plan: 5.0 * plan[:, 9, 0] + 1.0 * plan[:, 9, 1]  # noqa: E731
+        free, bounded = sampler(None).refine(x, segment, weight, potential), sampler(0.5).refine(x, segment, weight, potential)
+        step, bounded_step = x - free, x - bounded
+        # the free step moves token 9's entry 0 by 0.3 * 2 / 6 * 6 * 5 = 3: scaled by 0.5 / 3, same direction
+        assert float(step[0].abs().max()) == pytest.approx(3.0)
+        torch.testing.assert_close(bounded_step[0], step[0] * (0.5 / 3.0))
+        torch.testing.assert_close(bounded[1], free[1])  # a step under the bound is left as it is
+
+    def test_a_normalized_step_moves_the_largest_entry_by_the_rate_whatever_the_weight(self, schedule):
+        sampler = PartialDenoise(lambda x, t, c: torch.zeros_like(x), schedule, refine_steps=1, refine_rate=0.3,
+                                 refine_dims=2, clip_x0=None, refine_mode="normalized")
+        x = torch.randn(2, L, D, generator=torch.Generator().manual_seed(0))
+        segment = torch.zeros(2, L, dtype=torch.bool)
+        segment[:, 4:10] = True
+        potential = lambda plan: 50.0 * plan[:, 9, 0] + 10.0 * plan[:, 9, 1] + plan[:, 2, 0]  # noqa: E731
+        out = sampler.refine(x, segment, torch.tensor([2.0, 1e-4]), potential)
+        expected = x.clone()
+        expected[:, 9, 0] -= 0.3  # the largest gradient entry moves by the rate
+        expected[:, 9, 1] -= 0.3 * 10.0 / 50.0  # the others in proportion; token 2 is off the segment
+        torch.testing.assert_close(out, expected)
+
     def test_gripper_entries_keep_their_sampled_values(self, schedule):
         sampler = PartialDenoise(lambda x, t, c: torch.zeros_like(x), schedule, refine_steps=3, refine_dims=2)
         x = torch.randn(1, L, D)
@@ -253,7 +283,8 @@ class TestRefine:
         out = sampler.refine(x, segment, torch.ones(1), _quadratic_potential(torch.full((D,), 2.0)))
         assert torch.equal(out[..., 2], x[..., 2]) and not torch.equal(out[..., :2], x[..., :2])
 
-    def test_refinement_lowers_the_potential_and_spares_the_prefix(self, schedule, mixture_eps):
+    @pytest.mark.parametrize("mode", ["smoothed", "normalized"])
+    def test_refinement_lowers_the_potential_and_spares_the_prefix(self, schedule, mixture_eps, mode):
         target = torch.tensor([0.5, -0.5, 0.25])
         potential = _quadratic_potential(target)
         x = torch.randn(L, D, generator=torch.Generator().manual_seed(3))
@@ -262,7 +293,7 @@ class TestRefine:
         outs = []
         for steps in (0, 4):
             sampler = PartialDenoise(mixture_eps(schedule, [-1.0, 1.0]), schedule, eta=0.0, refine_steps=steps,
-                                     refine_dims=None)
+                                     refine_dims=None, refine_mode=mode)
             outs.append(sampler(x, t, torch.zeros(1), [MetaAction(6, L - 6, 4, guidance=0.2)], potential_fn=potential,
                                 prefix_len=6))
         plain, refined = outs
@@ -275,3 +306,9 @@ class TestRefine:
             PartialDenoise(lambda x, t, c: x, schedule, refine_steps=-1)
         with pytest.raises(ValueError, match="refine_dims"):
             PartialDenoise(lambda x, t, c: x, schedule, refine_dims=0)
+        with pytest.raises(ValueError, match="refine_max_step must be > 0"):
+            PartialDenoise(lambda x, t, c: x, schedule, refine_max_step=0.0)
+        with pytest.raises(ValueError, match="refine_mode must be 'smoothed' or 'normalized', got 'adam'"):
+            PartialDenoise(lambda x, t, c: x, schedule, refine_mode="adam")
+        with pytest.raises(ValueError, match="refine_max_step bounds smoothed steps"):
+            PartialDenoise(lambda x, t, c: x, schedule, refine_mode="normalized", refine_max_step=0.1)
