@@ -18,6 +18,10 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   held bar swept through the wall around its hole (computed only where ``weights.wall != 0``);
 - ``approach``: ``sum_t phi_approach`` likewise, a held bar that nears its hole's face off the axis
   (computed only where ``weights.approach != 0``);
+- ``retreat``: ``sum_t s(d_{t-1}) [d_{t-1} - d_t]_+`` of every ``inserted`` relation, with ``d_t``
+  the bar's :func:`~forge_tree.modules.predicates.insertion_depth` after token ``t`` and ``s`` a
+  gradient-free 2 mm ramp from the face in: how far a plan pulls an entered bar back out (computed
+  only where ``weights.retreat != 0``);
 - ``satisfaction``: ``mean_r sat_r`` on the final state, in ``(0, 1]`` (1 without relations);
 - ``collision``: ``sum`` over tokens, links and objects (but ``CollisionOptions.open_objects``) of
   ``relu(r_EE + r_o - gap)^2``, plus the table (links and the TCP point), see
@@ -26,9 +30,9 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   boundaries ``k`` (all interior tokens when no boundaries are given).
 
 ``U = w_terminal terminal + w_stage stage + w_reach reach + w_relation relation + w_path path + w_wall wall
-+ w_approach approach + w_collision collision`` (lower is better) and ``R = w_satisfaction satisfaction -
-(w_terminal terminal + w_stage stage + w_reach reach) - w_wall wall - w_approach approach - w_collision
-collision - w_roughness roughness`` (higher is better).
++ w_approach approach + w_retreat retreat + w_collision collision`` (lower is better) and ``R = w_satisfaction
+satisfaction - (w_terminal terminal + w_stage stage + w_reach reach) - w_wall wall - w_approach approach -
+w_retreat retreat - w_collision collision - w_roughness roughness`` (higher is better).
 """
 from __future__ import annotations
 
@@ -343,6 +347,13 @@ def _roughness(joints: Tensor, boundaries: Tensor | Sequence[int] | None) -> Ten
     return (values * valid).sum(-1) / valid.sum(-1).clamp_min(1)
 
 
+def _retreat(depth: Tensor, ramp: float = 0.002) -> Tensor:
+    """``[...]`` depth lost from token to token by entered bars, ``depth [..., L, K]`` (m)."""
+    previous, following = depth[..., :-1, :], depth[..., 1:, :]
+    entered = (previous / ramp).clamp(0.0, 1.0).detach()
+    return (entered * torch.relu(previous - following)).sum((-2, -1))
+
+
 def score_terms(
     graph: SceneGraph,
     joints: Tensor,
@@ -361,8 +372,8 @@ def score_terms(
 
     Returns:
         A TensorDict of batch ``[*S, *B]`` with ``terminal``, ``stage``, ``reach``, ``relation``,
-        ``path``, ``wall``, ``approach``, ``satisfaction``, ``collision`` and ``roughness``
-        (``path``, ``wall`` and ``approach`` are zero, not computed, where their weight is).
+        ``path``, ``wall``, ``approach``, ``retreat``, ``satisfaction``, ``collision`` and ``roughness``
+        (``path``, ``wall``, ``approach`` and ``retreat`` are zero, not computed, where their weight is).
     """
     tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
     plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
@@ -376,8 +387,9 @@ def score_terms(
     path = plan.tcp_position.new_zeros(batch)
     wall = plan.tcp_position.new_zeros(batch)
     approach = plan.tcp_position.new_zeros(batch)
+    retreat = plan.tcp_position.new_zeros(batch)
     w = graph.weights
-    if violation.shape[-1] and (w.path != 0 or w.wall != 0 or w.approach != 0):
+    if violation.shape[-1] and (w.path != 0 or w.wall != 0 or w.approach != 0 or w.retreat != 0):
         states = plan.states(_finger_gap(joints[..., 7]))
         if w.path != 0:
             path = graph.violations(states).sum(-1).mean(-1)
@@ -385,6 +397,8 @@ def score_terms(
             wall = graph.wall_violation(states).sum(-1)
         if w.approach != 0:
             approach = graph.approach_violation(states).sum(-1)
+        if w.retreat != 0:
+            retreat = _retreat(graph.insertion_depth(states))
     return TensorDict(
         {
             "terminal": terminal,
@@ -394,6 +408,7 @@ def score_terms(
             "path": path,
             "wall": wall,
             "approach": approach,
+            "retreat": retreat,
             "satisfaction": satisfied,
             "collision": _collision(graph, joints, plan, capsules),
             "roughness": _roughness(joints, boundaries),
@@ -421,6 +436,7 @@ def potential(
         + w.path * terms["path"]
         + w.wall * terms["wall"]
         + w.approach * terms["approach"]
+        + w.retreat * terms["retreat"]
         + w.collision * terms["collision"]
     )
 
@@ -450,6 +466,7 @@ def plan_return(
         - anchoring
         - w.wall * terms["wall"]
         - w.approach * terms["approach"]
+        - w.retreat * terms["retreat"]
         - w.collision * terms["collision"]
         - w.roughness * terms["roughness"]
     )

@@ -18,13 +18,14 @@ from forge_tree.modules.rotations import quaternion_multiply, quaternion_to_matr
 
 __all__ = [
     "aligned_rotation_violation",
-    "approach_violation",
     "aligned_with_violation",
+    "approach_violation",
     "grasp_axis",
     "grasp_point",
     "grasped_violation",
     "in_violation",
     "inserted_violation",
+    "insertion_depth",
     "left_of_violation",
     "near_violation",
     "on_top_violation",
@@ -280,6 +281,30 @@ def approach_violation(
         torch.relu(centre_local[..., 1:].abs() - clearance)
     )
     return near * off_axis
+
+
+def insertion_depth(
+    position_a: Tensor,
+    rotation_a: Tensor,
+    half_size_a: Tensor,
+    position_b: Tensor,
+    rotation_b: Tensor,
+    half_size_b: Tensor,
+) -> Tensor:
+    """``d(A, B) = e_x + h_B^x``: how far bar A's end is past hole B's face (m; negative before it).
+
+    ``e`` is the end of A nearer B's centre in B's frame, and the face lies at ``x = -h_B^x``, as in
+    :func:`wall_violation`. A plan's ``retreat`` term (:mod:`~forge_tree.modules.plan_scoring`)
+    sums how much this falls from token to token once the bar is in.
+
+    Examples:
+        >>> hole = (torch.zeros(3), torch.eye(3), torch.tensor([0.1, 0.023, 0.023]))
+        >>> peg = (torch.eye(3), torch.tensor([0.1, 0.02, 0.02]))
+        >>> insertion_depth(torch.tensor([-0.15, 0.0, 0.0]), *peg, *hole)  # the end 5 cm in
+        tensor(0.0500)
+    """
+    end_local, _ = _bar_points(position_a, rotation_a, half_size_a, position_b, rotation_b)
+    return end_local[..., 0] + half_size_b[..., 0]
 
 
 def left_of_violation(position_a: Tensor, position_b: Tensor, *, margin: float = 0.0) -> Tensor:

@@ -404,22 +404,38 @@ class SceneGraph:
         """
         return self._inserted_bars(P.approach_violation, state, standoff=self.predicate_options.approach_standoff)
 
+    def insertion_depth(self, state: SceneState | None = None) -> Tensor:
+        """``[..., K]`` :func:`~forge_tree.modules.predicates.insertion_depth` of each of the ``K``
+        ``inserted`` relations, in their order (``K = 0`` without one)."""
+        state = self.state() if state is None else state
+        depths = self._per_inserted_bar(P.insertion_depth, state)
+        if not depths:
+            return state.tcp_position.new_zeros(state.tcp_position.shape[:-1] + (0,))
+        return torch.stack(depths, dim=-1)
+
     def _inserted_bars(self, predicate, state: SceneState | None, **options) -> Tensor:
         state = self.state() if state is None else state
-        ndim = state.tcp_position.dim() - 1
         total = state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
-        for _, a, b in (r for r in self.relations if r.kind == "inserted"):
-            total = total + predicate(
+        for value in self._per_inserted_bar(
+            predicate, state, slack=self.predicate_options.inserted_slack, **options
+        ):
+            total = total + value
+        return total
+
+    def _per_inserted_bar(self, predicate, state: SceneState, **options) -> list[Tensor]:
+        ndim = state.tcp_position.dim() - 1
+        return [
+            predicate(
                 self._position(a, state, ndim),
                 self._rotation(a, state, ndim),
                 self._object_static(self.objects["half_size"], a, ndim),
                 self._position(b, state, ndim),
                 self._rotation(b, state, ndim),
                 self._object_static(self.objects["half_size"], b, ndim),
-                slack=self.predicate_options.inserted_slack,
                 **options,
             )
-        return total
+            for _, a, b in (r for r in self.relations if r.kind == "inserted")
+        ]
 
     def satisfaction(self, state: SceneState | None = None) -> Tensor:
         """``sat_r = 2 sigmoid(-gamma phi_r)`` in ``(0, 1]`` of every relation, ``[..., R]``."""

@@ -124,6 +124,9 @@ class ScoreWeights:
         approach: :func:`~forge_tree.modules.predicates.approach_violation` of every ``inserted``
             relation, summed over the plan's tokens (m; ``U`` and ``R``, off by default): a held
             bar that nears its hole's face off the axis, where a plan can still line it up.
+        retreat: depth lost by an entered bar from token to token, summed (m; ``U`` and ``R``, off by
+            default): a plan that pulls an inserted peg back out to push it in again, which nothing
+            else scores while its end is in the hole (PegInsertionSide traces, docs/results.md).
         satisfaction: mean ``sat_r`` on the final state (``R`` only).
         collision: link/object/table penalties (m^2, summed over tokens).
         roughness: second difference of the arm joints at segment boundaries (rad^2, ``R`` only).
@@ -141,6 +144,7 @@ class ScoreWeights:
     path: float = 0.0
     wall: float = 0.0
     approach: float = 0.0
+    retreat: float = 0.0
     satisfaction: float = 1.0
     collision: float = 10.0
     roughness: float = 0.1

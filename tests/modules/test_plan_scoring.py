@@ -469,6 +469,57 @@ class TestApproach:
         assert graph.score_terms(self._plans())["approach"].abs().max() == 0.0
 
 
+class TestRetreat:
+    """TestWall's peg and channel (face at x = 0.35, the peg's end 10 cm ahead of its centre): one
+    plan pushes the peg straight in, one pushes it 5 cm in, pulls it 3 cm back and pushes again."""
+
+    @staticmethod
+    def _plans():
+        straight = _plan((0.1, 0.0, 0.1), ((0.25, 0.0, 0.1), CLOSED, 8), ((0.35, 0.0, 0.1), CLOSED, 12))
+        in_out = _plan(
+            (0.1, 0.0, 0.1), ((0.3, 0.0, 0.1), CLOSED, 8), ((0.27, 0.0, 0.1), CLOSED, 4), ((0.35, 0.0, 0.1), CLOSED, 8)
+        )
+        return torch.stack([straight, in_out])
+
+    @staticmethod
+    def _graph(**weights):
+        import dataclasses
+
+        return TestWall._graph(dataclasses.replace(ScoreWeights(), **weights))
+
+    def test_the_pulled_back_depth_is_the_term(self):
+        off, on = self._graph(), self._graph(retreat=5.0)
+        plans = self._plans()
+        terms = on.score_terms(plans)
+        assert (off.score_terms(plans)["retreat"] == 0).all()
+        assert terms["relation"].abs().max() < 1e-12  # both end inserted
+        assert terms["retreat"][0] == 0.0
+        assert terms["retreat"][1].item() == pytest.approx(0.03, abs=1e-12)
+        torch.testing.assert_close(on.potential(plans) - off.potential(plans), 5.0 * terms["retreat"])
+        torch.testing.assert_close(off.plan_return(plans) - on.plan_return(plans), 5.0 * terms["retreat"])
+
+    def test_backing_off_before_the_face_is_free(self):
+        # the end stops 2 cm before the face, backs off 3 cm, then goes in
+        plan = _plan((0.1, 0.0, 0.1), ((0.23, 0.0, 0.1), CLOSED, 8), ((0.2, 0.0, 0.1), CLOSED, 4),
+                     ((0.35, 0.0, 0.1), CLOSED, 8))
+        assert self._graph(retreat=1.0).score_terms(plan)["retreat"] == 0.0
+
+    def test_the_gradient_pushes_the_pulled_back_token_in(self):
+        graph = self._graph(retreat=1.0)
+        plan = self._plans()[1].clone().requires_grad_(True)
+        (gradient,) = torch.autograd.grad(graph.score_terms(plan)["retreat"], plan)
+        # TCP x of the token at the deepest point before the pull-back, and of the last one pulled back
+        assert gradient[7, 0] > 0 and gradient[11, 0] < 0
+        assert gradient[:7].abs().max() == 0 and gradient[12:].abs().max() == 0
+        assert gradient[..., 1:].abs().max() == 0
+
+    def test_depth_of_the_scene_graph(self):
+        graph = self._graph()
+        assert graph.insertion_depth().item() == pytest.approx(-0.15, abs=1e-12)  # the end at 0.2, face 0.35
+        free = SceneGraph.from_scene(_scene(cube=(0.1, 0.0, 0.02)), [], kinematics=PointKinematics())
+        assert free.insertion_depth().shape == (0,)
+
+
 class TestHeldObjectsTurnWithTheWrist:
     """A peg held in a top-down grasp and a hole turned 0.3 rad about z from it: turning the last
     joint turns the peg (``attach_rotation``), so ``aligned_with`` depends on the plan and its

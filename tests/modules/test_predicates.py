@@ -15,6 +15,7 @@ from forge_tree.modules.predicates import (
     released_violation,
     in_violation,
     inserted_violation,
+    insertion_depth,
     left_of_violation,
     near_violation,
     on_top_violation,
@@ -186,6 +187,31 @@ class TestApproach:
         assert torch.autograd.gradcheck(
             lambda a: approach_violation(a, rotation, self.PEG, _t(0, 0, 0), torch.eye(3).double(), self.HOLE), (a,)
         )
+
+
+class TestInsertionDepth:
+    """TestWall's channel (face at x = -0.1): the depth is the bar's nearer end past the face."""
+
+    PEG = _t(0.1, 0.02, 0.02)
+    HOLE = _t(0.1, 0.023, 0.023)
+
+    @pytest.mark.parametrize(
+        "centre, expected",
+        [
+            ((-0.3, 0.0, 0.0), -0.1),  # the end 10 cm before the face
+            ((-0.15, 0.01, 0.0), 0.05),  # 5 cm in, off the axis: depth is along the axis only
+            ((0.12, 0.0, 0.0), 0.12),  # pushed through: the end nearer the centre is the back one
+        ],
+    )
+    def test_hand_computed(self, centre, expected):
+        eye = torch.eye(3, dtype=torch.float64)
+        depth = insertion_depth(_t(*centre), eye, self.PEG, _t(0, 0, 0), eye, self.HOLE)
+        assert depth.item() == pytest.approx(expected, abs=1e-12)
+
+    def test_in_a_turned_hole(self):
+        turned = quaternion_to_matrix(_about((0, 0, 1), math.pi / 2))  # the hole's axis along world y
+        depth = insertion_depth(_t(0.0, -0.15, 0.0), turned, self.PEG, _t(0, 0, 0), turned, self.HOLE)
+        assert depth.item() == pytest.approx(0.05, abs=1e-12)
 
 
 class TestInserted:
