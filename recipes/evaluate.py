@@ -4,7 +4,9 @@
 
 Writes ``<out_dir>/<variant>[_b<budget>].json|csv`` per run, ``summary.md`` (the table) and
 ``success.png`` (success vs budget and vs planning time). Every checkpoint and variant is checked before
-the first episode runs.
+the first episode runs. While a run is going, its finished episodes are in
+``<out_dir>/<name>.episodes.jsonl``: the same command after a kill resumes where it stopped
+(:class:`~forge_tree.evaluation.episode_log.EpisodeLog`; a log from other options is refused).
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ from tqdm import tqdm
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for, task_progress
+from forge_tree.evaluation.episode_log import EpisodeLog
 from forge_tree.evaluation.factory import EVALUATION_VARIANTS, HEAD_FOR_VARIANT, load_head, make_policy
 from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import markdown_table, plot_success, write_run
@@ -82,22 +85,32 @@ def main(cfg: DictConfig) -> None:
             options["num_simulations"] = budget
         policy = make_policy(variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
                              scene_graph_fn=scene_fn, options=options)
+        episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
+            "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
+            "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": _run_options(cfg, options, max_steps),
+        })
+        episodes = _resumed(episode_log, cfg)[: int(cfg.episodes)]
+        episode_log.start(episodes)
         bar = tqdm(total=int(cfg.episodes), desc=f"{cfg.env_id} {name}", unit="ep", disable=not cfg.progress)
-        successes = 0
+        bar.update(len(episodes))
+        successes = sum(e["success_any"] for e in episodes)
 
-        def on_episode(rec, bar=bar):
+        def on_episode(rec, bar=bar, episode_log=episode_log):
             nonlocal successes
+            episode_log.append(rec)
             successes += rec["success_any"]
             bar.update(1)
             bar.set_postfix(success=f"{successes}/{bar.n}")
 
-        make_env = _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode))
-        episodes = run_episodes(
-            make_env, policy, num_episodes=int(cfg.episodes), seed=int(cfg.seed), max_steps=max_steps,
-            num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
-            success_hold_steps=int(cfg.success_hold_steps), on_episode=on_episode, record_frames=bool(cfg.video),
-            policy_seed=int(cfg.policy.seed) if cfg.reseed_policy_each_episode else None,
-        )
+        if len(episodes) < int(cfg.episodes):
+            make_env = _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode))
+            episodes += run_episodes(
+                make_env, policy, num_episodes=int(cfg.episodes) - len(episodes), seed=int(cfg.seed) + len(episodes),
+                max_steps=max_steps, num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
+                success_hold_steps=int(cfg.success_hold_steps), on_episode=on_episode,
+                record_frames=bool(cfg.video) and not episodes,
+                policy_seed=int(cfg.policy.seed) if cfg.reseed_policy_each_episode else None,
+            )
         bar.close()
         if cfg.video and episodes and "frames" in episodes[0]:
             _write_video(out_dir / f"{name}.mp4", episodes[0]["frames"])
@@ -105,6 +118,7 @@ def main(cfg: DictConfig) -> None:
                    "checkpoint": _checkpoint(cfg, variant).name, **summarize_episodes(episodes),
                    "options": _run_options(cfg, options, max_steps)}
         write_run(out_dir, name, summary, episodes)
+        episode_log.remove()
         rows.append(summary)
         log.info("%s: success %.0f%% over %d episodes", name, 100 * summary["success"], summary["episodes"])
     table = markdown_table(rows)
@@ -113,6 +127,23 @@ def main(cfg: DictConfig) -> None:
     plot_success(rows, out_dir / "success.png")
     print(table)
     print(f"\nwrote {out_dir}/summary.md, summary.json, success.png and one json/csv per run")
+
+
+def _resumed(episode_log: EpisodeLog, cfg: DictConfig) -> list[dict]:
+    """The episodes a killed run with this run's options finished (none without its log)."""
+    episodes = episode_log.load()
+    if episodes:
+        if not cfg.reseed_policy_each_episode:
+            raise ValueError(
+                f"{episode_log.path} holds {len(episodes)} episodes of a killed run, but with "
+                "reseed_policy_each_episode=false the episodes left depend on the ones before them and would "
+                "not equal an uninterrupted run's; delete the log to start afresh."
+            )
+        if len(episodes) % int(cfg.num_workers):
+            raise ValueError(f"{episode_log.path} holds {len(episodes)} episodes, not whole rounds of "
+                             f"num_workers={cfg.num_workers}; delete it to start afresh.")
+        log.info("resuming from %s: %d episodes done", episode_log.path, len(episodes))
+    return episodes
 
 
 def _overrides(cfg: DictConfig, group: str, options: type) -> dict:

@@ -47,6 +47,45 @@ def test_evaluate_smoke_run(tmp_path):
     assert (out / "success.png").stat().st_size > 0
 
 
+def _log_header(summary: dict, seed: int = 100000) -> dict:
+    """What evaluate.py writes at the top of a run's episode log: the summary's identity fields."""
+    keys = ("task", "variant", "budget", "checkpoint")
+    return {**{k: summary[k] for k in keys}, "seed": seed, "num_workers": 1, "options": summary["options"]}
+
+
+def test_a_killed_run_resumes_where_it_stopped(tmp_path):
+    run = ("env_id=StackCube-v1", "episodes=2", "max_steps=8", "variants=[diffusion_policy]")
+    whole = _evaluate(*run, f"out_dir={tmp_path / 'whole'}")
+    assert whole.returncode == 0, whole.stderr[-3000:]
+    summary, episodes = json.loads((tmp_path / "whole" / "diffusion_policy.json").read_text()).values()
+    assert not (tmp_path / "whole" / "diffusion_policy.episodes.jsonl").exists()  # removed once the run is written
+    # the log a run killed after its first episode leaves; wall_s marks the record as the logged one
+    log = tmp_path / "resumed" / "diffusion_policy.episodes.jsonl"
+    log.parent.mkdir()
+    first = {**episodes[0], "wall_s": -1.0}
+    log.write_text(json.dumps({"header": _log_header(summary)}) + "\n" + json.dumps(first) + "\n")
+    resumed = _evaluate(*run, f"out_dir={tmp_path / 'resumed'}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    output = resumed.stdout + resumed.stderr  # hydra logs to stdout
+    assert "resuming from" in output and "1 episodes done" in output
+    again = json.loads((tmp_path / "resumed" / "diffusion_policy.json").read_text())["episodes"]
+    assert again[0] == first  # not run again
+    keys = ("seed", "success_any", "steps", "nfe", "terminal_error", "best_terminal_error")
+    assert {k: again[1][k] for k in keys} == {k: episodes[1][k] for k in keys}  # the second, as the whole run had it
+    assert not log.exists()
+
+
+def test_a_log_from_other_options_is_refused_before_any_episode(tmp_path):
+    log = tmp_path / "diffusion_policy.episodes.jsonl"
+    log.write_text(json.dumps({"header": {"task": "StackCube-v1", "variant": "diffusion_policy"}}) + "\n")
+    result = _evaluate("env_id=StackCube-v1", "episodes=2", "max_steps=8", "variants=[diffusion_policy]",
+                       f"out_dir={tmp_path}")
+    assert result.returncode != 0
+    assert "other options" in result.stderr and "diffusion_policy.episodes.jsonl" in result.stderr
+    assert "budget: None there" not in result.stderr and "checkpoint: None there" in result.stderr
+    assert not (tmp_path / "diffusion_policy.json").exists()
+
+
 def test_unknown_variant_fails_before_any_episode(tmp_path):
     result = _evaluate("variants=[alphago]", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
