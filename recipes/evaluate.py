@@ -89,8 +89,11 @@ def main(cfg: DictConfig) -> None:
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
             "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": _run_options(cfg, options, max_steps),
         })
-        episodes = _resumed(episode_log, cfg)[: int(cfg.episodes)]
-        episode_log.start(episodes)
+        logged = _resumed(episode_log, cfg)
+        episodes = logged[: int(cfg.episodes)]
+        keep_log = len(logged) > len(episodes)  # a smaller episodes= than was run: report, lose nothing
+        if not keep_log:
+            episode_log.start(episodes)
         bar = tqdm(total=int(cfg.episodes), desc=f"{cfg.env_id} {name}", unit="ep", disable=not cfg.progress)
         bar.update(len(episodes))
         successes = sum(e["success_any"] for e in episodes)
@@ -118,7 +121,11 @@ def main(cfg: DictConfig) -> None:
                    "checkpoint": _checkpoint(cfg, variant).name, **summarize_episodes(episodes),
                    "options": _run_options(cfg, options, max_steps)}
         write_run(out_dir, name, summary, episodes)
-        episode_log.remove()
+        if keep_log:
+            log.info("kept %s: it holds %d episodes, %s reports the first %d", episode_log.path, len(logged), name,
+                     len(episodes))
+        else:
+            episode_log.remove()
         rows.append(summary)
         log.info("%s: success %.0f%% over %d episodes", name, 100 * summary["success"], summary["episodes"])
     table = markdown_table(rows)

@@ -73,6 +73,12 @@ def test_a_killed_run_resumes_where_it_stopped(tmp_path):
     keys = ("seed", "success_any", "steps", "nfe", "terminal_error", "best_terminal_error")
     assert {k: again[1][k] for k in keys} == {k: episodes[1][k] for k in keys}  # the second, as the whole run had it
     assert not log.exists()
+    # a smaller episodes= reports the first ones logged, runs none, and keeps the log whole
+    log.write_text("\n".join(json.dumps(line) for line in [{"header": _log_header(summary)}, *episodes]) + "\n")
+    fewer = _evaluate(*run[:1], "episodes=1", *run[2:], f"out_dir={tmp_path / 'resumed'}")
+    assert fewer.returncode == 0, fewer.stderr[-3000:]
+    assert json.loads((tmp_path / "resumed" / "diffusion_policy.json").read_text())["episodes"] == episodes[:1]
+    assert len(log.read_text().splitlines()) == 3
 
 
 def test_a_log_from_other_options_is_refused_before_any_episode(tmp_path):
