@@ -6,7 +6,7 @@ while held: the peg slid in the fingers). At a replan while held, the new plan's
 (past the face / off the axis, mm) at every 6th token. Session 12 (docs/results.md):
 
     .venv/bin/python results/PegInsertionSide-v1/session12/trace_episode.py 50010 \
-        --approach 10 --refine 15 --rate 0.02 --mode normalized
+        --approach 10 --refine 15 --rate 0.02 --mode normalized  # session 13: --retreat 10
 
 Not the evaluation's episode: the policy seed and scene rebuild differ from recipes/evaluate.py's.
 """
@@ -22,14 +22,14 @@ from forge_tree.modules.scene_options import ScoreWeights
 ENV_ID = "PegInsertionSide-v1"
 ROOT = Path(__file__).resolve().parents[3]
 p = argparse.ArgumentParser()
-p.add_argument("seed", type=int); p.add_argument("--approach", type=float, default=0.0)
+p.add_argument("seed", type=int); p.add_argument("--approach", type=float, default=0.0); p.add_argument("--retreat", type=float, default=0.0)
 p.add_argument("--refine", type=int, default=0); p.add_argument("--max-step", type=float, default=None)
 p.add_argument("--variant", default="mctd"); p.add_argument("--steps", type=int, default=400)
 p.add_argument("--n-exec", type=int, default=None); p.add_argument("--mode", default="smoothed"); p.add_argument("--rate", type=float, default=0.1)
 a = p.parse_args()
 torch.set_num_threads(1); logging.getLogger("mani_skill").setLevel(logging.ERROR)
 env = ManiSkillEnv(ENV_ID, max_episode_steps=a.steps, terminate_on_success=False, reward_mode="sparse")
-scene_fn = scene_graph_for(ENV_ID, weights=ScoreWeights(approach=a.approach))
+scene_fn = scene_graph_for(ENV_ID, weights=ScoreWeights(approach=a.approach, retreat=a.retreat))
 base = OmegaConf.to_container(OmegaConf.load(str(ROOT / "recipes" / "config" / "evaluate.yaml")).policy)
 base.update(commit_to_goal=4, refine_steps=a.refine, refine_rate=a.rate, refine_max_step=a.max_step, refine_mode=a.mode, num_simulations=16)
 if a.n_exec: base.update(n_exec=a.n_exec)
