@@ -85,9 +85,12 @@ def main(cfg: DictConfig) -> None:
             options["num_simulations"] = budget
         policy = make_policy(variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
                              scene_graph_fn=scene_fn, options=options)
-        episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
+        identity = {
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
-            "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": _run_options(cfg, options, max_steps),
+        }
+        run_options = _run_options(cfg, options, max_steps)
+        episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
+            **identity, "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": run_options,
         })
         logged = _resumed(episode_log, cfg)
         episodes = logged[: int(cfg.episodes)]
@@ -117,9 +120,7 @@ def main(cfg: DictConfig) -> None:
         bar.close()
         if cfg.video and episodes and "frames" in episodes[0]:
             _write_video(out_dir / f"{name}.mp4", episodes[0]["frames"])
-        summary = {"task": cfg.env_id, "variant": variant, "budget": budget,
-                   "checkpoint": _checkpoint(cfg, variant).name, **summarize_episodes(episodes),
-                   "options": _run_options(cfg, options, max_steps)}
+        summary = {**identity, **summarize_episodes(episodes), "options": run_options}
         write_run(out_dir, name, summary, episodes)
         if keep_log:
             log.info("kept %s: it holds %d episodes, %s reports the first %d", episode_log.path, len(logged), name,
@@ -137,9 +138,10 @@ def main(cfg: DictConfig) -> None:
 
 
 def _resumed(episode_log: EpisodeLog, cfg: DictConfig) -> list[dict]:
-    """The episodes a killed run with this run's options finished (none without its log)."""
+    """The episodes a killed run with this run's options finished (none without its log); refused
+    where the episodes still to run would not equal an uninterrupted run's."""
     episodes = episode_log.load()
-    if episodes:
+    if episodes and len(episodes) < int(cfg.episodes):
         if not cfg.reseed_policy_each_episode:
             raise ValueError(
                 f"{episode_log.path} holds {len(episodes)} episodes of a killed run, but with "
