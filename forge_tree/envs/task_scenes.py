@@ -139,18 +139,20 @@ TASK_SCENES: dict[str, TaskScene] = {
             success_predicates=PredicateOptions(near_radius=0.015, aligned_axis=0, aligned_tolerance=0.1),
             collisions=CollisionOptions(open_objects=("hole",)),  # a channel through the box
         ),
-        # charger within 5 mm of the goal pose and within 0.2 rad of its orientation; plugged in, the
-        # charger's centre sits at the receptacle's and its body's end 2 cm short of it (its pins go in)
+        # charger within 5 mm of the goal pose and within 0.2 rad of its orientation. Plugged in, the
+        # charger's centre (the front of its base, where its pins start) sits at the receptacle's,
+        # so the end of the modelled 4 cm bar is 2 cm past it: `inserted` asks for 1.5 cm past it,
+        # within ManiSkill's 5 mm of plugged in
         TaskScene(
             "PlugCharger-v1",
             subject="charger",
             target=_to_goal,
             aliases={"plug": "charger", "socket": "receptacle", "outlet": "receptacle"},
             predicates=PredicateOptions(
-                near_radius=0.003, aligned_axis=0, aligned_tolerance=0.1, inserted_depth=0.025
+                near_radius=0.003, aligned_axis=0, aligned_tolerance=0.1, inserted_depth=-0.015
             ),
             success_predicates=PredicateOptions(
-                near_radius=0.005, aligned_axis=0, aligned_tolerance=0.2, inserted_depth=0.025
+                near_radius=0.005, aligned_axis=0, aligned_tolerance=0.2, inserted_depth=-0.015
             ),
         ),
     )

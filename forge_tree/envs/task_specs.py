@@ -114,7 +114,10 @@ TASKS: dict[str, TaskSpec] = {
             instruction="plug the charger into the receptacle",
             objects=(
                 ObjectSpec("charger", _actor("charger", (0.02, 0.015, 0.012))),
-                ObjectSpec("receptacle", _actor("receptacle", (0.01, 0.05, 0.05))),
+                # the receptacle turned half round (ManiSkill's goal pose, at its position): its x
+                # axis then points into the socket, the convention of ``inserted``; the actor's own
+                # x axis points out, towards the charger
+                ObjectSpec("receptacle", _pose_property("goal_pose", (0.01, 0.05, 0.05))),
             ),
             goal=lambda e: e.goal_pose.p,
             max_episode_steps=400,

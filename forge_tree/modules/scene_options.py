@@ -31,7 +31,8 @@ class PredicateOptions:
             ``released`` needs the gap wider than that.
         near_radius: ``near`` radius (m).
         inserted_depth: ``inserted``: how far short of the hole's centre, along its axis, the
-            inserted end may stop (m; ManiSkill's ``has_peg_inserted`` allows 1.5 cm).
+            inserted end may stop (m; ManiSkill's ``has_peg_inserted`` allows 1.5 cm; negative:
+            how far past the centre it must go).
         inserted_slack: ``inserted``: off-axis distance allowed beyond the clearance (m); a peg
             tilted inside its hole's 3 mm clearance has its centre a fraction of a millimetre
             further off (PegInsertionSide demos, tests/envs/test_scenes.py).

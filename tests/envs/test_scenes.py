@@ -343,6 +343,17 @@ def test_every_insertion_relation_holds_at_the_goal_pose(env_id, subject):
         getattr(task, subject).set_pose(task.goal_pose)  # where ManiSkill's success puts it
         assert bool(task.evaluate()["success"].all())
         graph = adapter(env._scene_td()[0])
+        # 3 cm back out along the goal's axis (PlugCharger's receptacle x axis once pointed out of
+        # its socket, so `inserted` held 4 cm short and the depth fell as the charger went in)
+        from mani_skill.utils.structs.pose import Pose
+
+        getattr(task, subject).set_pose(task.goal_pose * Pose.create_from_pq(p=[-0.03, 0.0, 0.0]))
+        assert not bool(task.evaluate()["success"].any())
+        short = adapter(env._scene_td()[0])
     finally:
         env.close()
     assert (graph.violations() == 0).all(), dict(zip(graph.relations, graph.violations().tolist()))
+    inserted = [i for i, r in enumerate(graph.relations) if r.kind == "inserted"]
+    assert short.violations()[inserted].min() > 0.005
+    assert graph.insertion_depth() - short.insertion_depth() == pytest.approx(0.03, abs=1e-3)
+    assert graph.insertion_depth().item() > 0.01  # in, past the face
