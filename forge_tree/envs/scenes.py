@@ -14,6 +14,7 @@ are the known disagreements, measured by ``benchmarks/bench_relation_agreement.p
 from __future__ import annotations
 
 import dataclasses
+import math
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
@@ -218,6 +219,15 @@ class SceneAdapter:
         i = graph.index(self.task.subject)
         return graph.objects["position"][..., i, 2] - graph.object_half_height[..., i]
 
+    def insertion_depth(self, graph: SceneGraph) -> Tensor:
+        """``[*S]`` deepest :meth:`~forge_tree.modules.scene_graph.SceneGraph.insertion_depth` (m) over
+        the graph's ``inserted`` relations: how far a bar's end is past its hole's face, negative
+        before it; NaN for a task without an insertion."""
+        depths = graph.insertion_depth()
+        if depths.shape[-1] == 0:
+            return torch.full(graph.batch_size, math.nan, dtype=depths.dtype, device=depths.device)
+        return depths.amax(-1)
+
     @torch.no_grad()
     def progress(
         self,
@@ -246,7 +256,7 @@ class SceneAdapter:
             A TensorDict of batch ``[*S]``: ``satisfaction`` (mean ``sat_r``), ``satisfied`` (every
             relation holds), ``relation_sat`` and ``violation`` (``{relation_name: [*S]}``),
             ``terminal_error`` (m), ``lift_height`` (m, the manipulated object's bottom above the
-            table); with ``joints``, ``collision`` (the planner's penalty of the current
+            table), ``insertion_depth`` (m, :meth:`insertion_depth`; NaN without an insertion); with ``joints``, ``collision`` (the planner's penalty of the current
             configuration, m^2, margins included) and ``in_collision`` (a link capsule penetrates an
             object or the table, no margins; contacts the task needs are exempt).
         """
@@ -263,6 +273,7 @@ class SceneAdapter:
                 "violation": TensorDict({n: phi[..., i] for i, n in enumerate(names)}, batch_size=batch),
                 "terminal_error": self.terminal_error(graph),
                 "lift_height": self.lift_height(graph),
+                "insertion_depth": self.insertion_depth(graph),
             },
             batch_size=batch,
         )
@@ -305,7 +316,8 @@ class TaskProgress:
     the robot's joint positions, for the collision check) and ``instruction`` (default: the task's),
     it returns one plain dict per env: ``relation_sat`` (mean ``sat_r``), ``satisfied`` (every relation
     holds), ``terminal_error`` (m, the manipulated object to where the task wants it), ``lift_height``
-    (m, that object's bottom above the table), ``collision`` (a link penetrates an object or the
+    (m, that object's bottom above the table), ``insertion_depth`` (m, a bar's end past its hole's
+    face; NaN for a task without an insertion), ``collision`` (a link penetrates an object or the
     table), ``collision_penalty`` (m^2) and ``sat_<relation name>``.
 
     Args:
@@ -359,6 +371,7 @@ class TaskProgress:
             "satisfied": progress["satisfied"].tolist(),
             "terminal_error": progress["terminal_error"].tolist(),
             "lift_height": progress["lift_height"].tolist(),
+            "insertion_depth": progress["insertion_depth"].tolist(),
         }
         if "collision" in progress.keys():
             columns["collision"] = progress["in_collision"].tolist()

@@ -6,10 +6,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["wilson_interval", "summarize_episodes", "LIFTED_HEIGHT_M"]
+__all__ = ["wilson_interval", "summarize_episodes", "LIFTED_HEIGHT_M", "ENTERED_DEPTH_M"]
 
 LIFTED_HEIGHT_M = 0.02
 """An episode lifted its object where the object's bottom rose this high (m) above the table."""
+
+ENTERED_DEPTH_M = 0.01
+"""An insertion episode entered the hole where the bar's end went this far (m) past the hole's face."""
 
 
 def wilson_interval(successes: int, n: int, *, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -37,10 +40,10 @@ def _nanmean(values: Sequence[float]) -> float:
     return float(arr[np.isfinite(arr)].mean()) if np.isfinite(arr).any() else float("nan")
 
 
-def _lifted_share(heights: Sequence[float]) -> float:
-    arr = np.asarray(heights, dtype=float)
+def _share_at_least(values: Sequence[float], threshold: float) -> float:
+    arr = np.asarray(values, dtype=float)
     known = arr[np.isfinite(arr)]
-    return float((known >= LIFTED_HEIGHT_M).mean()) if known.size else float("nan")
+    return float((known >= threshold).mean()) if known.size else float("nan")
 
 
 def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float]:
@@ -50,8 +53,10 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float
     per replan), ``nfe`` (network evaluations) and ``actions``, ``collisions``, ``terminal_error`` (final
     distance of the manipulated object to its target, NaN without one) and ``relation_sat`` (final mean
     relation satisfaction); optionally the partial progress ``best_terminal_error`` (smallest over the
-    episode) and ``max_lift_height`` (m). ``lifted`` is the share of episodes whose object rose
-    :data:`LIFTED_HEIGHT_M` or more above the table, among those that report a height.
+    episode), ``max_lift_height`` (m) and ``max_insertion_depth`` (m, insertion tasks). ``lifted`` is
+    the share of episodes whose object rose :data:`LIFTED_HEIGHT_M` or more above the table, among
+    those that report a height; ``entered`` the share whose bar went :data:`ENTERED_DEPTH_M` or more
+    past the hole's face, among those that report a depth (NaN for other tasks).
     """
     n = len(episodes)
     if n == 0:
@@ -76,6 +81,8 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float
         "terminal_error_m": _nanmean([e["terminal_error"] for e in episodes]),
         "relation_satisfaction": _nanmean([e["relation_sat"] for e in episodes]),
         "best_terminal_error_m": _nanmean([e.get("best_terminal_error", math.nan) for e in episodes]),
-        "lifted": _lifted_share([e.get("max_lift_height", math.nan) for e in episodes]),
+        "lifted": _share_at_least([e.get("max_lift_height", math.nan) for e in episodes], LIFTED_HEIGHT_M),
+        "max_insertion_depth_m": _nanmean([e.get("max_insertion_depth", math.nan) for e in episodes]),
+        "entered": _share_at_least([e.get("max_insertion_depth", math.nan) for e in episodes], ENTERED_DEPTH_M),
         "steps_mean": float(np.mean([e["steps"] for e in episodes])),
     }

@@ -26,6 +26,8 @@ _COLUMNS = (
     ("terminal_error_m", "terminal error (m)", "{:.3f}"),
     ("best_terminal_error_m", "best error (m)", "{:.3f}"),
     ("lifted", "lifted", "{:.0%}"),
+    ("entered", "entered", "{:.0%}"),
+    ("max_insertion_depth_m", "max depth (m)", "{:.3f}"),
     ("relation_satisfaction", "relation sat", "{:.2f}"),
 )
 
@@ -41,11 +43,20 @@ def _cell(row: Mapping[str, Any], key: str, fmt: str) -> str:
     return fmt.format(value)
 
 
+# shown only where some row reports them (insertion tasks)
+_OPTIONAL_COLUMNS = frozenset({"entered", "max_insertion_depth_m"})
+
+
+def _reported(rows: Sequence[Mapping[str, Any]], key: str) -> bool:
+    return any(_cell(r, key, "{}") != "-" for r in rows)
+
+
 def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """One line per (task, variant, budget) summary row."""
-    head = "| " + " | ".join(title for _, title, _ in _COLUMNS) + " |"
-    sep = "|" + "|".join("---" for _ in _COLUMNS) + "|"
-    body = ["| " + " | ".join(_cell(r, k, f) for k, _, f in _COLUMNS) + " |" for r in rows]
+    """One line per (task, variant, budget) summary row; the insertion columns only where reported."""
+    columns = [c for c in _COLUMNS if c[0] not in _OPTIONAL_COLUMNS or _reported(rows, c[0])]
+    head = "| " + " | ".join(title for _, title, _ in columns) + " |"
+    sep = "|" + "|".join("---" for _ in columns) + "|"
+    body = ["| " + " | ".join(_cell(r, k, f) for k, _, f in columns) + " |" for r in rows]
     return "\n".join([head, sep, *body])
 
 

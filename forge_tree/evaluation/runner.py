@@ -16,7 +16,8 @@ __all__ = ["EvaluationPolicy", "run_episodes"]
 logger = logging.getLogger(__name__)
 
 # metrics_fn(tensordict of one step's "next" state, flattened to [N]) -> per env dict of
-# {"collision": bool, "relation_sat": float, "terminal_error": float, "lift_height": float}
+# {"collision": bool, "relation_sat": float, "terminal_error": float, "lift_height": float,
+#  "insertion_depth": float (NaN or absent without an insertion)}
 MetricsFn = Callable[[TensorDictBase], Sequence[dict[str, float]]]
 
 
@@ -70,7 +71,8 @@ def run_episodes(
     ``actions``, ``nfe``, ``plan_times`` (s per replan), ``collisions`` (steps flagged by
     ``metrics_fn``), ``terminal_error`` and ``relation_sat`` (at the last step), the partial progress
     over the episode (``best_terminal_error``, the smallest terminal error at any step, and
-    ``max_lift_height``, how high the manipulated object's bottom rose above the table), ``wall_s`` and,
+    ``max_lift_height``, how high the manipulated object's bottom rose above the table, and
+    ``max_insertion_depth``, how far a bar's end went past its hole's face; NaN where not reported), ``wall_s`` and,
     with ``record_frames``, ``frames``.
     """
     if num_episodes < 1:
@@ -128,6 +130,7 @@ def _run_round(
     last_metrics: list[dict[str, float]] = [{} for _ in range(n)]
     best_error = np.full(n, np.inf)
     max_lift = np.full(n, -np.inf)
+    max_depth = np.full(n, -np.inf)
     frames: list[np.ndarray] = []
     for step in range(max_steps):
         with torch.no_grad():
@@ -150,6 +153,9 @@ def _run_round(
                     last_metrics[i] = m
                     best_error[i] = min(best_error[i], m.get("terminal_error", np.inf))
                     max_lift[i] = max(max_lift[i], m.get("lift_height", -np.inf))
+                    depth = m.get("insertion_depth", math.nan)
+                    if math.isfinite(depth):
+                        max_depth[i] = max(max_depth[i], depth)
         if record_frames:
             frames.append(_frame(env))
         finished |= hold >= success_hold_steps
@@ -176,6 +182,7 @@ def _run_round(
             "relation_sat": float(last_metrics[i].get("relation_sat", math.nan)),
             "best_terminal_error": float(best_error[i]) if np.isfinite(best_error[i]) else math.nan,
             "max_lift_height": float(max_lift[i]) if np.isfinite(max_lift[i]) else math.nan,
+            "max_insertion_depth": float(max_depth[i]) if np.isfinite(max_depth[i]) else math.nan,
             "wall_s": wall,
         }
         if record_frames:

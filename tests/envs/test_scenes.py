@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -175,6 +177,10 @@ class TestAdapter:
         assert metrics["collision"] is False and metrics["satisfied"] is False
         assert metrics["terminal_error"] == pytest.approx(progress["terminal_error"].item())
         assert metrics["lift_height"] == pytest.approx(progress["lift_height"].item())
+        has_insertion = any(r.kind == "inserted" for r in TASK_RELATIONS[env_id])
+        assert math.isnan(metrics["insertion_depth"]) != has_insertion
+        if has_insertion:
+            assert metrics["insertion_depth"] < 0  # at reset every bar is outside its hole
         assert 0.0 < metrics["relation_sat"] <= 1.0
 
 
@@ -246,6 +252,11 @@ def test_a_peg_held_near_its_end_is_held_and_no_obstacle(peg_episode):
         TensorDict(scene=scene, observation=observation, batch_size=[observation.shape[0]])
     )
     assert not progress["in_collision"][carried].any()
+    # the planner pushes the peg in: from before the face to past it, where ManiSkill counts it inserted
+    depth = progress["insertion_depth"]
+    assert depth[0] < -0.05 and depth[-1] > 0.01
+    success = torch.as_tensor(peg_episode.success)
+    assert (depth[1:][success] > 0.01).all()
 
 
 def test_inserted_holds_on_exactly_the_demo_frames_maniskill_counts_inserted(peg_episode):

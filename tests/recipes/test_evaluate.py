@@ -9,6 +9,7 @@ import torch
 
 from forge_tree.evaluation.factory import CheckpointError, load_head, make_policy
 from forge_tree.evaluation.metrics import summarize_episodes, wilson_interval
+from forge_tree.evaluation.report import markdown_table
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints" / "StackCube-v1"
@@ -148,6 +149,20 @@ def test_wilson_interval_against_hand_values():
     lifted = {**rec, "best_terminal_error": 0.02, "max_lift_height": 0.05}
     s = summarize_episodes([lifted, {**lifted, "best_terminal_error": 0.04, "max_lift_height": 0.019}])
     assert s["best_terminal_error_m"] == pytest.approx(0.03) and s["lifted"] == 0.5
+    assert math.isnan(s["entered"]) and math.isnan(s["max_insertion_depth_m"])  # no insertion: not zero
+
+
+def test_entered_counts_bars_a_centimetre_past_the_face_and_the_table_shows_it_only_then():
+    rec = dict(success_any=False, success_end=False, steps=4, plan_times=[0.5], nfe=8, actions=4,
+               collisions=0, terminal_error=0.1, relation_sat=0.5)
+    depths = [0.03, 0.0099, -0.02, float("nan")]  # the last episode reports no depth
+    s = summarize_episodes([{**rec, "max_insertion_depth": d} for d in depths])
+    assert s["entered"] == pytest.approx(1 / 3) and s["max_insertion_depth_m"] == pytest.approx((0.03 + 0.0099 - 0.02) / 3)
+    row = {**s, "task": "PegInsertionSide-v1", "variant": "mctd", "budget": 16, "checkpoint": "x"}
+    stack = {**summarize_episodes([rec]), "task": "StackCube-v1", "variant": "mctd", "budget": 16, "checkpoint": "x"}
+    assert "| entered | max depth (m) |" in markdown_table([row, stack])
+    assert "| 33% | 0.007 |" in markdown_table([row]) and "| - | - |" in markdown_table([row, stack])
+    assert "entered" not in markdown_table([stack])
 
 
 @pytest.mark.parametrize("name", ["df_stage.pt", "dp_full_sequence.pt"])
