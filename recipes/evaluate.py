@@ -2,17 +2,19 @@
 
     python recipes/evaluate.py env_id=StackCube-v1 episodes=20 variants=[diffusion_policy,mctd] budgets=[1,16]
 
-Writes ``<out_dir>/<variant>[_b<budget>].json|csv`` per run, ``summary.md`` (the table) and
-``success.png`` (success vs budget and vs planning time). Every checkpoint and variant is checked before
-the first episode runs. While a run is going, its finished episodes are in
-``<out_dir>/<name>.episodes.jsonl``: the same command after a kill resumes where it stopped
-(:class:`~forge_tree.evaluation.episode_log.EpisodeLog`; a log from other options is refused).
+Writes ``<out_dir>/<variant>[_b<budget>].json|csv`` per run, ``summary.md`` (the table, rewritten as
+each run ends) and ``success.png`` (success vs budget and vs planning time). Every checkpoint and
+variant is checked before the first episode runs. Until the command ends, each run's finished
+episodes are in ``<out_dir>/<name>.episodes.jsonl``: the same command after a kill skips the runs it
+finished and resumes the one it stopped in (:class:`~forge_tree.evaluation.episode_log.EpisodeLog`;
+a log from other options is refused).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 import logging
+import os
 from pathlib import Path
 
 import hydra
@@ -77,7 +79,7 @@ def main(cfg: DictConfig) -> None:
         load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
     out_dir = Path(to_absolute_path(cfg.out_dir))
     metrics_fn = task_progress(cfg.env_id)
-    rows = []
+    rows, finished_logs = [], []
     for variant, budget in runs:
         name = variant if budget is None else f"{variant}_b{budget}"
         options = dict(OmegaConf.to_container(cfg.policy, resolve=True))
@@ -126,15 +128,23 @@ def main(cfg: DictConfig) -> None:
             log.info("kept %s: it holds %d episodes, %s reports the first %d", episode_log.path, len(logged), name,
                      len(episodes))
         else:
-            episode_log.remove()
+            finished_logs.append(episode_log)
         rows.append(summary)
+        _write_summary(out_dir, rows)  # a command killed in a later run still leaves the table of the finished ones
         log.info("%s: success %.0f%% over %d episodes", name, 100 * summary["success"], summary["episodes"])
+    for episode_log in finished_logs:  # kept until every run is written: a killed command skips the finished ones
+        episode_log.remove()
     table = markdown_table(rows)
-    (out_dir / "summary.md").write_text(table + "\n")
-    (out_dir / "summary.json").write_text(json.dumps(rows, indent=1))
     plot_success(rows, out_dir / "success.png")
     print(table)
     print(f"\nwrote {out_dir}/summary.md, summary.json, success.png and one json/csv per run")
+
+
+def _write_summary(out_dir: Path, rows: list[dict]) -> None:
+    for name, text in (("summary.md", markdown_table(rows) + "\n"), ("summary.json", json.dumps(rows, indent=1))):
+        tmp = out_dir / f"{name}.tmp"
+        tmp.write_text(text)
+        os.replace(tmp, out_dir / name)
 
 
 def _resumed(episode_log: EpisodeLog, cfg: DictConfig) -> list[dict]:

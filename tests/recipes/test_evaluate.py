@@ -2,6 +2,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -80,6 +81,28 @@ def test_a_killed_run_resumes_where_it_stopped(tmp_path):
     assert fewer.returncode == 0, fewer.stderr[-3000:]
     assert json.loads((tmp_path / "resumed" / "diffusion_policy.json").read_text())["episodes"] == episodes[:1]
     assert len(log.read_text().splitlines()) == 3
+
+
+def test_a_command_killed_in_its_second_run_does_not_run_the_first_again(tmp_path):
+    out = tmp_path / "eval"
+    command = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), "progress=false", "env_id=StackCube-v1",
+               "episodes=1", "max_steps=6", "budgets=[1]", "variants=[diffusion_policy,mctd]", "policy.max_children=2",
+               f"out_dir={out}"]
+    second = out / "mctd_b1.episodes.jsonl"  # its header is written before the second run's first episode
+    with subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) as proc:
+        deadline = time.monotonic() + 600
+        while not second.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        proc.kill()
+    assert second.exists() and not (out / "mctd_b1.json").exists(), "the command ended before the kill"
+    first = json.loads((out / "diffusion_policy.json").read_text())["episodes"]
+    assert (out / "diffusion_policy.episodes.jsonl").exists()  # kept until the command ends
+    assert [r["variant"] for r in json.loads((out / "summary.json").read_text())] == ["diffusion_policy"]
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert json.loads((out / "diffusion_policy.json").read_text())["episodes"] == first  # not run again
+    assert [r["variant"] for r in json.loads((out / "summary.json").read_text())] == ["diffusion_policy", "mctd"]
+    assert not list(out.glob("*.episodes.jsonl"))  # removed once every run is written
 
 
 def test_a_log_from_other_options_is_refused_before_any_episode(tmp_path):
