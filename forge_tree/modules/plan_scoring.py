@@ -22,6 +22,10 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   the bar's :func:`~forge_tree.modules.predicates.insertion_depth` after token ``t`` and ``s`` a
   gradient-free 2 mm ramp from the face in: how far a plan pulls an entered bar back out (computed
   only where ``weights.retreat != 0``);
+- ``overlap``: ``sum_t sum_{i<j} min_k [e_i^k + e_j^k - |p_i^k - p_j^k|]_+`` over pairs of objects
+  (but ``CollisionOptions.open_objects``), with ``e`` the half extents of their world-aligned
+  bounding boxes: objects the plan moves into one another, a held cube dragged across the top
+  of the one it goes on or pressed into it (computed only where ``weights.overlap != 0``);
 - ``satisfaction``: ``mean_r sat_r`` on the final state, in ``(0, 1]`` (1 without relations);
 - ``collision``: ``sum`` over tokens, links and objects (but ``CollisionOptions.open_objects``) of
   ``relu(r_EE + r_o - gap)^2``, plus the table (links and the TCP point), see
@@ -30,9 +34,10 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   boundaries ``k`` (all interior tokens when no boundaries are given).
 
 ``U = w_terminal terminal + w_stage stage + w_reach reach + w_relation relation + w_path path + w_wall wall
-+ w_approach approach + w_retreat retreat + w_collision collision`` (lower is better) and ``R = w_satisfaction
-satisfaction - (w_terminal terminal + w_stage stage + w_reach reach) - w_wall wall - w_approach approach -
-w_retreat retreat - w_collision collision - w_roughness roughness`` (higher is better).
++ w_approach approach + w_retreat retreat + w_overlap overlap + w_collision collision`` (lower is better)
+and ``R = w_satisfaction satisfaction - (w_terminal terminal + w_stage stage + w_reach reach) - w_wall wall
+- w_approach approach - w_retreat retreat - w_overlap overlap - w_collision collision - w_roughness
+roughness`` (higher is better).
 """
 from __future__ import annotations
 
@@ -354,6 +359,24 @@ def _retreat(depth: Tensor, ramp: float = 0.002) -> Tensor:
     return (entered * torch.relu(previous - following)).sum((-2, -1))
 
 
+def _overlap(graph: SceneGraph, plan: PlanRollout) -> Tensor:
+    """``[...]`` summed overlap of the objects' world-aligned boxes over tokens and pairs (m)."""
+    ndim = plan.tcp_position.dim() - 2
+    rotation = graph.align(graph.object_rotation, ndim).unsqueeze(-4)  # [..., 1, N, 3, 3]
+    if plan.object_rotation is not None:
+        rotation = plan.object_rotation
+    half_size = graph.align(graph.objects["half_size"], ndim).unsqueeze(-3)  # [..., 1, N, 3]
+    extent = (rotation.abs() @ half_size.unsqueeze(-1)).squeeze(-1)  # [..., L, N, 3]
+    position = plan.object_position
+    gap = (position.unsqueeze(-2) - position.unsqueeze(-3)).abs()  # [..., L, N, N, 3]
+    overlap = torch.relu(extent.unsqueeze(-2) + extent.unsqueeze(-3) - gap).amin(-1)
+    n = len(graph.object_names)
+    pairs = torch.ones(n, n, dtype=torch.bool, device=overlap.device).triu(1)
+    solid = ~graph.open_objects.to(overlap.device)
+    pairs &= solid.unsqueeze(-1) & solid.unsqueeze(-2)
+    return (overlap * pairs).sum((-1, -2, -3))
+
+
 def score_terms(
     graph: SceneGraph,
     joints: Tensor,
@@ -372,8 +395,9 @@ def score_terms(
 
     Returns:
         A TensorDict of batch ``[*S, *B]`` with ``terminal``, ``stage``, ``reach``, ``relation``,
-        ``path``, ``wall``, ``approach``, ``retreat``, ``satisfaction``, ``collision`` and ``roughness``
-        (``path``, ``wall``, ``approach`` and ``retreat`` are zero, not computed, where their weight is).
+        ``path``, ``wall``, ``approach``, ``retreat``, ``overlap``, ``satisfaction``, ``collision`` and
+        ``roughness`` (``path``, ``wall``, ``approach``, ``retreat`` and ``overlap`` are zero, not
+        computed, where their weight is).
     """
     tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
     plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
@@ -399,6 +423,7 @@ def score_terms(
             approach = graph.approach_violation(states).sum(-1)
         if w.retreat != 0:
             retreat = _retreat(graph.insertion_depth(states))
+    overlap = _overlap(graph, plan) if w.overlap != 0 else plan.tcp_position.new_zeros(batch)
     return TensorDict(
         {
             "terminal": terminal,
@@ -409,6 +434,7 @@ def score_terms(
             "wall": wall,
             "approach": approach,
             "retreat": retreat,
+            "overlap": overlap,
             "satisfaction": satisfied,
             "collision": _collision(graph, joints, plan, capsules),
             "roughness": _roughness(joints, boundaries),
@@ -437,6 +463,7 @@ def potential(
         + w.wall * terms["wall"]
         + w.approach * terms["approach"]
         + w.retreat * terms["retreat"]
+        + w.overlap * terms["overlap"]
         + w.collision * terms["collision"]
     )
 
@@ -467,6 +494,7 @@ def plan_return(
         - w.wall * terms["wall"]
         - w.approach * terms["approach"]
         - w.retreat * terms["retreat"]
+        - w.overlap * terms["overlap"]
         - w.collision * terms["collision"]
         - w.roughness * terms["roughness"]
     )

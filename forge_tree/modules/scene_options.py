@@ -128,6 +128,10 @@ class ScoreWeights:
         retreat: depth lost by an entered bar from token to token, summed (m; ``U`` and ``R``, off by
             default): a plan that pulls an inserted peg back out to push it in again, which nothing
             else scores while its end is in the hole (PegInsertionSide traces, docs/results.md).
+        overlap: boxes of two objects (but open ones) overlapping, summed over the plan's tokens
+            and the pairs (m; ``U`` and ``R``, off by default): the smallest axis overlap of their
+            world-aligned bounding boxes, so a held cube dragged across or pressed into the cube it
+            is placed on counts, and one resting on it does not (StackCube traces, docs/results.md).
         satisfaction: mean ``sat_r`` on the final state (``R`` only).
         collision: link/object/table penalties (m^2, summed over tokens).
         roughness: second difference of the arm joints at segment boundaries (rad^2, ``R`` only).
@@ -146,6 +150,7 @@ class ScoreWeights:
     wall: float = 0.0
     approach: float = 0.0
     retreat: float = 0.0
+    overlap: float = 0.0
     satisfaction: float = 1.0
     collision: float = 10.0
     roughness: float = 0.1

@@ -520,6 +520,56 @@ class TestRetreat:
         assert free.insertion_depth().shape == (0,)
 
 
+class TestOverlap:
+    """StackCube's pick and place, once as planned (A set down resting on B) and once pressing A
+    7 mm into B, where a simulated cube cannot go and the arm then drags it across B's top."""
+
+    @staticmethod
+    def _graph(**weights):
+        import dataclasses
+
+        return SceneGraph.from_scene(
+            _scene(cubeA=A, cubeB=B), [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
+            weights=dataclasses.replace(ScoreWeights(), **weights),
+        )
+
+    @staticmethod
+    def _plans():
+        pressed = [((0.1, 0.15, 0.053), g, n) if target == (0.1, 0.15, 0.06) else (target, g, n)
+                   for target, g, n in PICK_AND_PLACE]
+        return torch.stack([_plan((0.1, 0.0, 0.15), *PICK_AND_PLACE), _plan((0.1, 0.0, 0.15), *pressed)])
+
+    def test_resting_is_free_and_pressing_in_costs_its_depth_on_every_token(self):
+        off, on = self._graph(), self._graph(overlap=10.0)
+        plans = self._plans()
+        terms = on.score_terms(plans)
+        assert (off.score_terms(plans)["overlap"] == 0).all()
+        assert terms["overlap"][0].abs() < 1e-12  # resting: the boxes touch
+        # 7 mm from the last lowering token on: 1 token down, 4 opening, 8 lifting (A stays where it was let go)
+        assert terms["overlap"][1].item() == pytest.approx(0.007 * 13, abs=1e-12)
+        torch.testing.assert_close(on.potential(plans) - off.potential(plans), 10.0 * terms["overlap"])
+        torch.testing.assert_close(off.plan_return(plans) - on.plan_return(plans), 10.0 * terms["overlap"])
+
+    def test_the_gradient_lifts_the_pressed_cube(self):
+        plan = self._plans()[1].clone().requires_grad_(True)
+        (gradient,) = torch.autograd.grad(self._graph(overlap=1.0).score_terms(plan)["overlap"], plan)
+        lowered = 8 + 4 + 8 + 8 + 8 - 1  # the last token of the move down onto B
+        assert gradient[lowered, 2] < 0  # raising the TCP there (and A with it) lowers the term
+        # the other token it reaches is the grasp's (A's offset from the TCP is fixed there)
+        assert gradient[8, 2] > 0 and (gradient.abs() > 0).sum() == 2 and gradient[..., :2].abs().max() == 0
+
+    def test_open_objects_never_overlap(self):
+        import dataclasses
+
+        from forge_tree.modules.scene_options import CollisionOptions
+
+        graph = SceneGraph.from_scene(
+            _scene(cubeA=A, cubeB=B), [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
+            weights=dataclasses.replace(ScoreWeights(), overlap=1.0), collisions=CollisionOptions(open_objects=("cubeB",)),
+        )
+        assert graph.score_terms(self._plans()[1])["overlap"] == 0.0
+
+
 class TestHeldObjectsTurnWithTheWrist:
     """A peg held in a top-down grasp and a hole turned 0.3 rad about z from it: turning the last
     joint turns the peg (``attach_rotation``), so ``aligned_with`` depends on the plan and its
