@@ -26,6 +26,10 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   (but ``CollisionOptions.open_objects``), with ``e`` the half extents of their world-aligned
   bounding boxes: objects the plan moves into one another, a held cube dragged across the top
   of the one it goes on or pressed into it (computed only where ``weights.overlap != 0``);
+- ``settle``: ``sum_t sum_o released_{t,o} sum_{s=t-w+1}^{t} ||p_{s,o} - p_{s-1,o}||`` with ``w``
+  ``settle_tokens`` and ``released_{t,o}`` an object held after token ``t - 1`` and not after
+  ``t``: how far what a plan lets go moved just before it let go (computed only where
+  ``weights.settle != 0``);
 - ``satisfaction``: ``mean_r sat_r`` on the final state, in ``(0, 1]`` (1 without relations);
 - ``collision``: ``sum`` over tokens, links and objects (but ``CollisionOptions.open_objects``) of
   ``relu(r_EE + r_o - gap)^2``, plus the table (links and the TCP point), see
@@ -34,10 +38,10 @@ Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
   boundaries ``k`` (all interior tokens when no boundaries are given).
 
 ``U = w_terminal terminal + w_stage stage + w_reach reach + w_relation relation + w_path path + w_wall wall
-+ w_approach approach + w_retreat retreat + w_overlap overlap + w_collision collision`` (lower is better)
-and ``R = w_satisfaction satisfaction - (w_terminal terminal + w_stage stage + w_reach reach) - w_wall wall
-- w_approach approach - w_retreat retreat - w_overlap overlap - w_collision collision - w_roughness
-roughness`` (higher is better).
++ w_approach approach + w_retreat retreat + w_overlap overlap + w_settle settle + w_collision collision``
+(lower is better) and ``R = w_satisfaction satisfaction - (w_terminal terminal + w_stage stage + w_reach
+reach) - w_wall wall - w_approach approach - w_retreat retreat - w_overlap overlap - w_settle settle -
+w_collision collision - w_roughness roughness`` (higher is better).
 """
 from __future__ import annotations
 
@@ -377,6 +381,22 @@ def _overlap(graph: SceneGraph, plan: PlanRollout) -> Tensor:
     return (overlap * pairs).sum((-1, -2, -3))
 
 
+def _settle(graph: SceneGraph, plan: PlanRollout) -> Tensor:
+    """``[...]`` how far each released object moved over the window before its release (m)."""
+    ndim = plan.held.dim() - 2
+    held = graph.align(graph.held_objects(), ndim).unsqueeze(-2)  # [..., 1, N]
+    before = torch.cat([held.expand_as(plan.held[..., :1, :]), plan.held[..., :-1, :]], dim=-2)
+    released = (before & ~plan.held).to(plan.object_position.dtype)  # [..., L, N]
+    start = graph.align(graph.objects["position"], ndim).unsqueeze(-3)  # [..., 1, N, 3]
+    path = torch.cat([start.expand_as(plan.object_position[..., :1, :, :]), plan.object_position], dim=-3)
+    step = safe_norm(path[..., 1:, :, :] - path[..., :-1, :, :])  # [..., L, N]: moved during token t
+    total = torch.cumsum(step, dim=-2)
+    window = int(graph.weights.settle_tokens)
+    earlier = torch.cat([torch.zeros_like(total[..., :window, :]), total[..., :-window, :]], dim=-2)
+    moved = total - earlier[..., : total.shape[-2], :]  # over tokens t - w + 1 .. t
+    return (released * moved).sum((-1, -2))
+
+
 def score_terms(
     graph: SceneGraph,
     joints: Tensor,
@@ -395,9 +415,9 @@ def score_terms(
 
     Returns:
         A TensorDict of batch ``[*S, *B]`` with ``terminal``, ``stage``, ``reach``, ``relation``,
-        ``path``, ``wall``, ``approach``, ``retreat``, ``overlap``, ``satisfaction``, ``collision`` and
-        ``roughness`` (``path``, ``wall``, ``approach``, ``retreat`` and ``overlap`` are zero, not
-        computed, where their weight is).
+        ``path``, ``wall``, ``approach``, ``retreat``, ``overlap``, ``settle``, ``satisfaction``,
+        ``collision`` and ``roughness`` (``path``, ``wall``, ``approach``, ``retreat``, ``overlap`` and
+        ``settle`` are zero, not computed, where their weight is).
     """
     tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
     plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
@@ -424,6 +444,7 @@ def score_terms(
         if w.retreat != 0:
             retreat = _retreat(graph.insertion_depth(states))
     overlap = _overlap(graph, plan) if w.overlap != 0 else plan.tcp_position.new_zeros(batch)
+    settle = _settle(graph, plan) if w.settle != 0 else plan.tcp_position.new_zeros(batch)
     return TensorDict(
         {
             "terminal": terminal,
@@ -435,6 +456,7 @@ def score_terms(
             "approach": approach,
             "retreat": retreat,
             "overlap": overlap,
+            "settle": settle,
             "satisfaction": satisfied,
             "collision": _collision(graph, joints, plan, capsules),
             "roughness": _roughness(joints, boundaries),
@@ -464,6 +486,7 @@ def potential(
         + w.approach * terms["approach"]
         + w.retreat * terms["retreat"]
         + w.overlap * terms["overlap"]
+        + w.settle * terms["settle"]
         + w.collision * terms["collision"]
     )
 
@@ -495,6 +518,7 @@ def plan_return(
         - w.approach * terms["approach"]
         - w.retreat * terms["retreat"]
         - w.overlap * terms["overlap"]
+        - w.settle * terms["settle"]
         - w.collision * terms["collision"]
         - w.roughness * terms["roughness"]
     )

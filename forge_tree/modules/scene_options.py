@@ -132,6 +132,11 @@ class ScoreWeights:
             and the pairs (m; ``U`` and ``R``, off by default): the smallest axis overlap of their
             world-aligned bounding boxes, so a held cube dragged across or pressed into the cube it
             is placed on counts, and one resting on it does not (StackCube traces, docs/results.md).
+        settle: how far each object a plan lets go moved over the ``settle_tokens`` tokens before
+            the release, summed (m; ``U`` and ``R``, off by default): the simulated arm lags its
+            joint targets by a few tokens, so a cube let go while still moving drops where the arm
+            was, not where the plan put it (StackCube traces, docs/results.md).
+        settle_tokens: the window of ``settle`` (tokens).
         satisfaction: mean ``sat_r`` on the final state (``R`` only).
         collision: link/object/table penalties (m^2, summed over tokens).
         roughness: second difference of the arm joints at segment boundaries (rad^2, ``R`` only).
@@ -151,7 +156,13 @@ class ScoreWeights:
     approach: float = 0.0
     retreat: float = 0.0
     overlap: float = 0.0
+    settle: float = 0.0
+    settle_tokens: int = 8
     satisfaction: float = 1.0
     collision: float = 10.0
     roughness: float = 0.1
     reach_temperature: float = 0.01
+
+    def __post_init__(self) -> None:
+        if int(self.settle_tokens) < 1:
+            raise ValueError(f"ScoreWeights.settle_tokens must be at least 1, got {self.settle_tokens}")

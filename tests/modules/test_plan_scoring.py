@@ -570,6 +570,52 @@ class TestOverlap:
         assert graph.score_terms(self._plans()[1])["overlap"] == 0.0
 
 
+class TestSettle:
+    """StackCube's pick and place opens the gripper on the token after A arrives over B, at the end
+    of a 9 cm descent in 8 equal steps; a settled plan holds A there 4 more tokens first."""
+
+    @staticmethod
+    def _graph(**weights):
+        import dataclasses
+
+        return SceneGraph.from_scene(
+            _scene(cubeA=A, cubeB=B), [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
+            weights=dataclasses.replace(ScoreWeights(), **weights),
+        )
+
+    @staticmethod
+    def _plans():
+        settled = [*PICK_AND_PLACE[:5], ((0.1, 0.15, 0.06), CLOSED, 4), *PICK_AND_PLACE[5:-1], ((0.1, 0.15, 0.15), OPEN, 4)]
+        return torch.stack([_plan((0.1, 0.0, 0.15), *PICK_AND_PLACE), _plan((0.1, 0.0, 0.15), *settled)])
+
+    @pytest.mark.parametrize(("window", "descent_steps"), [(4, 3), (8, 7)])
+    def test_the_distance_moved_in_the_window_before_the_release(self, window, descent_steps):
+        off, on = self._graph(), self._graph(settle=2.0, settle_tokens=window)
+        plans = self._plans()
+        terms = on.score_terms(plans)
+        assert (off.score_terms(plans)["settle"] == 0).all()
+        # the release is the first opening token, so the window ends on it and holds descent_steps
+        # of the descent's 8 steps
+        assert terms["settle"][0].item() == pytest.approx(descent_steps * 0.09 / 8, abs=1e-9)
+        if window == 4:
+            assert terms["settle"][1].abs() < 1e-12  # still over the window: nothing moved
+        torch.testing.assert_close(on.potential(plans) - off.potential(plans), 2.0 * terms["settle"])
+        torch.testing.assert_close(off.plan_return(plans) - on.plan_return(plans), 2.0 * terms["settle"])
+
+    def test_an_object_already_held_and_never_released_costs_nothing(self):
+        scene = _scene(tcp=(0.1, 0.0, 0.03), opening=0.04, cubeA=A, cubeB=B)
+        graph = SceneGraph.from_scene(scene, [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
+                                      weights=ScoreWeights(settle=1.0))
+        carry = _plan((0.1, 0.0, 0.03), ((0.1, 0.15, 0.15), CLOSED, 8))
+        assert graph.score_terms(carry)["settle"] == 0.0
+        drop = _plan((0.1, 0.0, 0.03), ((0.1, 0.15, 0.15), CLOSED, 8), ((0.1, 0.15, 0.15), OPEN, 1))
+        assert graph.score_terms(drop)["settle"] > 0.1  # let go at the end of a 19 cm move
+
+    def test_an_empty_window_is_refused(self):
+        with pytest.raises(ValueError, match="settle_tokens"):
+            ScoreWeights(settle=1.0, settle_tokens=0)
+
+
 class TestHeldObjectsTurnWithTheWrist:
     """A peg held in a top-down grasp and a hole turned 0.3 rad about z from it: turning the last
     joint turns the peg (``attach_rotation``), so ``aligned_with`` depends on the plan and its
