@@ -33,6 +33,7 @@ from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.modules.scene_options import PredicateOptions, ScoreWeights
 
 log = logging.getLogger(__name__)
+HOLD_TOLERANCES = ("planner", "success")
 
 
 def _runs(cfg: DictConfig) -> list[tuple[str, int | None]]:
@@ -75,6 +76,7 @@ def main(cfg: DictConfig) -> None:
     observation_dim = probe.observation_spec["observation"].shape[-1]
     probe.close()
     scene_fn = _scene_adapter(cfg)  # fail before any episode: unknown predicate options or score weights
+    _hold_graph_fn(cfg, scene_fn)  # and an unknown hold_tolerances
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints
         load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
     out_dir = Path(to_absolute_path(cfg.out_dir))
@@ -86,7 +88,8 @@ def main(cfg: DictConfig) -> None:
         if budget is not None:
             options["num_simulations"] = budget
         policy = make_policy(variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
-                             scene_graph_fn=scene_fn, options=options)
+                             scene_graph_fn=scene_fn, hold_scene_graph_fn=_hold_graph_fn(cfg, scene_fn),
+                             options=options)
         identity = {
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
         }
@@ -184,13 +187,23 @@ def _scene_adapter(cfg: DictConfig):
     )
 
 
+def _hold_graph_fn(cfg: DictConfig, scene_fn):
+    """The graph ``policy.hold_when_satisfied`` judges with: the planner's (``None``) or the task's success one."""
+    choice = cfg.get("hold_tolerances", "planner")
+    if choice not in HOLD_TOLERANCES:
+        raise ValueError(f"unknown hold_tolerances {choice!r}; choose one of {list(HOLD_TOLERANCES)}")
+    return scene_fn.success_graph if choice == "success" else None
+
+
 def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int) -> dict:
     """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json)."""
     return {"policy": policy_options, "predicates": _overrides(cfg, "predicates", PredicateOptions),
             "weights": _overrides(cfg, "weights", ScoreWeights), "max_steps": max_steps,
             "success_hold_steps": int(cfg.success_hold_steps),
             "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode),
-            "reconfigure_each_episode": bool(cfg.reconfigure_each_episode)}
+            "reconfigure_each_episode": bool(cfg.reconfigure_each_episode),
+            # only where not the default, so runs from before the option pool with runs after it
+            **({"hold_tolerances": cfg.hold_tolerances} if cfg.get("hold_tolerances", "planner") != "planner" else {})}
 
 
 def _write_video(path: Path, frames) -> None:

@@ -72,6 +72,7 @@ def make_policy(
     env_id: str,
     observation_dim: int,
     scene_graph_fn: Any = None,
+    hold_scene_graph_fn: Any = None,
     kinematics: PandaKinematics | None = None,
     options: Mapping[str, Any] | None = None,
 ) -> ForgeTreePolicy:
@@ -80,7 +81,7 @@ def make_policy(
     For ``"mctd_no_scene_graph"`` the guidance weights of a ``meta_actions`` grid are set to 0 (as
     many children as ``"mctd"`` gets from the same options, none guided). With the option
     ``hold_when_satisfied`` or ``commit_to_goal`` every variant gets ``scene_graph_fn`` (they judge
-    the goal relations only).
+    the goal relations only); ``hold_scene_graph_fn``, where given, is the graph the hold judges with.
     """
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
@@ -105,6 +106,7 @@ def make_policy(
         action_frame=str(ckpt.get("action_frame", "absolute")),
         variant=policy_variant,
         scene_graph_fn=scene_graph_fn if reads_scene else None,
+        hold_scene_graph_fn=hold_scene_graph_fn,
         kinematics=kinematics,
         **options,
     )

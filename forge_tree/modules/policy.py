@@ -223,7 +223,11 @@ class ForgeTreePolicy(KeyedModule):
             turned between its fingers measures wider than the cube, which ``released`` reads as
             let go. A head trained on demos that end at the goal keeps moving after it and can undo
             the success (StackCube: it re-grasps the stacked cube, docs/results.md). Needs
-            ``scene_graph_fn``, for any variant. Defaults to ``False``.
+            ``scene_graph_fn`` (or ``hold_scene_graph_fn``), for any variant. Defaults to ``False``.
+        hold_scene_graph_fn (callable, optional): the graph ``hold_when_satisfied`` judges the goal
+            relations with, called as ``scene_graph_fn``; e.g. the task's success tolerances
+            (:meth:`~forge_tree.envs.scenes.SceneAdapter.success_graph`) while the planner aims
+            with tighter ones. ``None``: ``scene_graph_fn``. Defaults to ``None``.
         hold_target (str, optional): the arm joint targets a hold sends. ``"observed"``: the arm's
             joint positions observed at the hold's first step (the first 7 observation entries, as
             for relative tokens), so the arm stops where it is; ``"last_action"``: the last targets
@@ -327,6 +331,7 @@ class ForgeTreePolicy(KeyedModule):
         goal_progress: float = 0.01,
         hold_when_satisfied: bool = False,
         hold_target: str = "observed",
+        hold_scene_graph_fn: SceneGraphFn | None = None,
         warm_start_level: int = 600,
         num_inference_steps: int = 32,
         stride: int = 2,
@@ -365,7 +370,7 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError("variant 'df' with guidance != 0 needs a scene_graph_fn for the potential.")
         if commit_to_goal is not None and scene_graph_fn is None:
             raise ValueError("commit_to_goal needs a scene_graph_fn to judge the plan's goal relations with.")
-        if hold_when_satisfied and scene_graph_fn is None:
+        if hold_when_satisfied and scene_graph_fn is None and hold_scene_graph_fn is None:
             raise ValueError("hold_when_satisfied needs a scene_graph_fn to judge the goal relations with.")
         if hold_target not in HOLD_TARGETS:
             raise ValueError(f"unknown hold_target {hold_target!r}; choose one of {list(HOLD_TARGETS)}.")
@@ -411,6 +416,7 @@ class ForgeTreePolicy(KeyedModule):
         self.goal_progress = float(goal_progress)
         self.hold_when_satisfied = bool(hold_when_satisfied)
         self.hold_target = hold_target
+        self.hold_scene_graph_fn = hold_scene_graph_fn
         self.warm_start_level = int(warm_start_level)
         self.gripper_threshold = float(gripper_threshold)
         if isinstance(objective_weights, Mapping):
@@ -786,7 +792,7 @@ class ForgeTreePolicy(KeyedModule):
             if state.last_action is None:
                 out.append(False)
                 continue
-            graph = self.scene_graph_fn(scenes[i], instructions[i])
+            graph = (self.hold_scene_graph_fn or self.scene_graph_fn)(scenes[i], instructions[i])
             violations = graph.violations()
             if not (violations.numel() and bool((violations <= 0).all())):
                 out.append(False)

@@ -56,6 +56,8 @@ policy:                   # ForgeTreePolicy options shared by all variants
 predicates:               # overrides of the task's planner tolerances (PredicateOptions; add others: +predicates.<name>=...)
   attach_rotation: true   # held objects turn with the plan's wrist (false: they only translate, as in sessions 1-9)
 weights: {}               # overrides of the plan score's ScoreWeights, e.g. +weights.path=1.0
+hold_tolerances: planner  # what policy.hold_when_satisfied judges the goal with: the planner's tolerances
+                          # (predicates) or the task's success ones (success: ManiSkill's own geometry)
 success_hold_steps: 10
 reseed_policy_each_episode: true  # the policy's generator restarts at every episode from its seed + policy.seed:
                           # runs that differ in one option are paired episode by episode, and a run split

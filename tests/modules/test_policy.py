@@ -15,6 +15,7 @@ from forge_tree.modules.meta_actions import MetaAction, MetaActionSpace
 from forge_tree.modules.plan_window import PlanWindow, predicted_boundaries, shift_window
 from forge_tree.modules.policy import VARIANTS, ForgeTreePolicy
 from forge_tree.modules.scene_graph import Relation, SceneGraph
+from forge_tree.modules.scene_options import PredicateOptions
 from forge_tree.modules.schedules import CosineSchedule
 
 D_OBS, L, N_EXEC, STEPS = 10, 32, 4, 8
@@ -690,6 +691,29 @@ def test_hold_when_satisfied_without_a_scene_graph_or_scene_is_refused():
     del td["scene"]
     with pytest.raises(KeyError, match="hold_when_satisfied .* no 'scene' entry"):
         policy(td)
+
+
+def test_hold_scene_graph_fn_judges_the_hold_while_the_planner_keeps_its_own_graph():
+    def loose(scene_td: TensorDict, instruction: str) -> SceneGraph:  # near within 5 cm, not 2.5
+        return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal")],
+                                     predicates=PredicateOptions(near_radius=0.05))
+
+    td = observation_td((1,))
+    first_off_goal = _with_cube_at_goal(td, False)
+    near = _with_cube_at_goal(td, True)
+    near["scene", "cube", "position"] = near["scene", "goal_position"] + torch.tensor([0.035, 0.0, 0.0])
+    assert pick_scene_graph(near["scene"][0], "").violations().item() > 0  # the planner's graph: not there
+    assert loose(near["scene"][0], "").violations().item() <= 0
+    for hold_fn, planned in ((None, True), (loose, False)):
+        policy = make_policy("mctd", hold_when_satisfied=True, hold_scene_graph_fn=hold_fn)
+        policy(first_off_goal)
+        policy(near)
+        assert policy.stats()[0]["held_steps"] == (0 if planned else 1)
+        assert policy.scene_graph_fn is pick_scene_graph
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True, scene_graph_fn=None, hold_scene_graph_fn=loose)
+    policy(first_off_goal)
+    policy(near)
+    assert policy.stats()[0]["held_steps"] == 1  # a baseline without a planner graph holds by the loose one
 
 
 def test_hold_opens_the_gripper_where_the_goal_asks_for_a_release():

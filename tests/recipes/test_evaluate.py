@@ -137,7 +137,24 @@ def test_unknown_predicate_option_or_weight_fails_before_any_episode(tmp_path):
     result = _evaluate("+weights.pathh=1.0", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
     assert "weights: unknown option(s) ['pathh']; ScoreWeights has" in result.stderr
+    result = _evaluate("hold_tolerances=loose", f"out_dir={tmp_path}", timeout=120)
+    assert result.returncode != 0
+    assert "unknown hold_tolerances 'loose'; choose one of ['planner', 'success']" in result.stderr
     assert not (tmp_path / "summary.json").exists()
+
+
+def test_hold_tolerances_success_holds_by_maniskill_s_geometry_and_is_recorded(tmp_path):
+    out = tmp_path / "eval"
+    result = _evaluate("env_id=StackCube-v1", "episodes=1", "max_steps=4", "variants=[diffusion_policy]",
+                       "hold_tolerances=success", f"out_dir={out}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    row = json.loads((out / "summary.json").read_text())[0]
+    assert row["options"]["hold_tolerances"] == "success"
+    default = _evaluate("env_id=StackCube-v1", "episodes=1", "max_steps=4", "variants=[diffusion_policy]",
+                        f"out_dir={tmp_path / 'default'}")
+    assert default.returncode == 0, default.stderr[-3000:]
+    # the default leaves the options as runs before the option wrote them, so they pool
+    assert "hold_tolerances" not in json.loads((tmp_path / "default" / "summary.json").read_text())[0]["options"]
 
 
 def test_missing_checkpoint_fails_before_any_episode(tmp_path):
