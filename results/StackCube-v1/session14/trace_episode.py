@@ -6,7 +6,7 @@ the new plan's predicted A relative to B (x/y, mm) at its release token (the fir
 gripper command opens) and the token index. Session 14 (docs/results.md):
 
     .venv/bin/python results/StackCube-v1/session14/trace_episode.py 50002 --refine 15 --rate 0.02 --mode normalized
-    # and with --on-top-tolerance 0.005 (the planner's on_top horizontal tolerance), --overlap 10
+    # and with --on-top-tolerance 0.005 (the planner's on_top horizontal tolerance), --overlap 10, --settle 10
 
 Not the evaluation's episode: the policy seed and scene rebuild differ from recipes/evaluate.py's.
 """
@@ -28,11 +28,12 @@ p = argparse.ArgumentParser()
 p.add_argument("seed", type=int); p.add_argument("--refine", type=int, default=0); p.add_argument("--rate", type=float, default=0.1)
 p.add_argument("--mode", default="smoothed"); p.add_argument("--variant", default="mctd"); p.add_argument("--steps", type=int, default=200)
 p.add_argument("--on-top-tolerance", type=float, default=None); p.add_argument("--overlap", type=float, default=0.0)
+p.add_argument("--settle", type=float, default=0.0)
 a = p.parse_args()
 torch.set_num_threads(1); logging.getLogger("mani_skill").setLevel(logging.ERROR)
 env = ManiSkillEnv(ENV_ID, max_episode_steps=a.steps, terminate_on_success=False, reward_mode="sparse")
 options = {} if a.on_top_tolerance is None else {"predicates": PredicateOptions(on_top_horizontal_tolerance=a.on_top_tolerance)}
-scene_fn = scene_graph_for(ENV_ID, weights=ScoreWeights(overlap=a.overlap), **options)
+scene_fn = scene_graph_for(ENV_ID, weights=ScoreWeights(overlap=a.overlap, settle=a.settle), **options)
 base = OmegaConf.to_container(OmegaConf.load(str(ROOT / "recipes" / "config" / "evaluate.yaml")).policy)
 base.update(refine_steps=a.refine, refine_rate=a.rate, refine_mode=a.mode, num_simulations=16)
 pol = make_policy(a.variant, str(ROOT / "checkpoints" / ENV_ID / "dp_full_sequence.pt"), env_id=ENV_ID, options=base,
