@@ -49,6 +49,7 @@ def scene_state(env: Any, spec: TaskSpec) -> dict[str, Any]:
     out["tcp_position"] = tcp.p
     out["tcp_orientation"] = tcp.q
     out["gripper_opening"] = qpos[:, 7:9].sum(-1, keepdim=True)
+    out["arm_joints"] = qpos[:, :7]
     if spec.goal is not None:
         out["goal_position"] = spec.goal(env)
     return out
@@ -61,8 +62,8 @@ class ManiSkillEnv(EnvBase):
 
     - ``observation``: ManiSkill's flat state observation ``[N, d_obs]``;
     - ``scene``: the privileged scene state (per object ``position``, ``orientation`` (wxyz),
-      ``half_size``; ``tcp_position``, ``tcp_orientation``, ``gripper_opening``; ``goal_position``
-      where the task has one);
+      ``half_size``; ``tcp_position``, ``tcp_orientation``, ``gripper_opening``, ``arm_joints``
+      (the 7 arm joint positions); ``goal_position`` where the task has one);
     - ``success``: ManiSkill's success flag ``[N, 1]``;
     - ``instruction``: the task's language instruction (non-tensor);
     - ``reward``, ``done``, ``terminated``, ``truncated``.

@@ -2,7 +2,10 @@
 
 A plan is joint tokens ``[*S, *B, L, 8]`` (de-normalized ``pd_joint_pos`` targets). Forward kinematics
 gives the TCP path and the link capsules; the attach model (:mod:`forge_tree.modules.attach`) gives the
-object positions per token, so relations are judged on the plan's final state.
+object positions per token, so relations are judged on the plan's final state. With
+``PredicateOptions.tracking_gain < 1`` the arm joints are first passed through the controller's lag
+(:func:`tracked_joints`): the rollout, the collisions and every term but ``roughness`` (which judges
+the commands) see where the arm will be, not where it is sent.
 
 Unweighted terms (:func:`score_terms`), each ``[*S, *B]``:
 
@@ -206,13 +209,42 @@ def rollout(
     )
 
 
+def tracked_joints(graph: SceneGraph, joints: Tensor) -> Tensor:
+    """Where the arm will be at each token of plans ``joints [*S, *B, L, 8]``, by the controller model.
+
+    ``q_t = q_{t-1} + g (a_t - q_{t-1})`` for the 7 arm joints, with ``g`` the graph's
+    ``PredicateOptions.tracking_gain`` and ``q_{-1}`` the scene's observed ``arm_joints``; the
+    gripper command is kept. Linear in the plan (a lower-triangular filter over tokens), so
+    gradients pass. ``g = 1`` returns ``joints`` itself.
+
+    Raises:
+        KeyError: ``g < 1`` and the scene has no ``arm_joints`` to start from.
+    """
+    gain = float(graph.predicate_options.tracking_gain)
+    if gain == 1.0:
+        return joints
+    if "arm_joints" not in graph.gripper.keys():
+        raise KeyError(
+            f"tracking_gain={gain} starts the arm at the scene's observed joints, but the scene has no "
+            "'arm_joints' entry (ManiSkillEnv writes it; recorded scenes from before session 14 lack it)"
+        )
+    length = joints.shape[-2]
+    steps = torch.arange(length, device=joints.device, dtype=joints.dtype)
+    lag = (steps[:, None] - steps[None, :]).clamp(min=0)
+    kernel = gain * (1.0 - gain) ** lag * (steps[:, None] >= steps[None, :])  # [L, L]: a_s into q_t
+    start_weight = (1.0 - gain) ** (steps + 1)  # [L]: q_{-1} into q_t
+    start = graph.align(graph.gripper["arm_joints"].to(joints.dtype), joints.dim() - 2).unsqueeze(-2)
+    arm = kernel @ joints[..., :7] + start_weight[:, None] * start
+    return torch.cat([arm, joints[..., 7:]], dim=-1)
+
+
 def token_violations(graph: SceneGraph, joints: Tensor) -> Tensor:
     """``phi_r [*S, *B, L, R]`` of every goal relation at every token of plans ``joints [*S, *B, L, 8]``.
 
     Each token's state is the plan's TCP there, its gripper command as a finger gap and the objects
     where the attach model (:func:`rollout`) has them: where along a plan the goal is nearest.
     """
-    plan = rollout(graph, joints)
+    plan = rollout(graph, tracked_joints(graph, joints))
     return graph.violations(plan.states(_finger_gap(joints[..., 7])))
 
 
@@ -419,6 +451,7 @@ def score_terms(
         ``collision`` and ``roughness`` (``path``, ``wall``, ``approach``, ``retreat``, ``overlap`` and
         ``settle`` are zero, not computed, where their weight is).
     """
+    commands, joints = joints, tracked_joints(graph, joints)
     tcp, tcp_rotation, capsules = _forward_kinematics(graph, joints)
     plan = rollout(graph, joints, tcp_position=tcp, tcp_rotation=tcp_rotation)
     violation = graph.violations(plan.final)
@@ -459,7 +492,7 @@ def score_terms(
             "settle": settle,
             "satisfaction": satisfied,
             "collision": _collision(graph, joints, plan, capsules),
-            "roughness": _roughness(joints, boundaries),
+            "roughness": _roughness(commands, boundaries),
         },
         batch_size=batch,
     )

@@ -225,7 +225,8 @@ class SceneGraph:
         """Build the graph from a ``scene`` TensorDict (format in ``docs/interfaces.md``).
 
         Every sub-TensorDict of ``scene`` is an object; ``tcp_position``, ``tcp_orientation`` and
-        ``gripper_opening`` make the gripper node; ``goal_position`` (optional) the goal node. The
+        ``gripper_opening`` (and, optionally, the arm's ``arm_joints [7]``) make the gripper node;
+        ``goal_position`` (optional) the goal node. The
         keyword arguments are those of :class:`SceneGraph`.
 
         Raises:
@@ -273,6 +274,12 @@ class SceneGraph:
             _check_finite(GRIPPER, key, value)
             gripper_entries[key] = value
         gripper_entries["opening"] = gripper_entries["opening"][..., 0]
+        if "arm_joints" in scene.keys():  # optional: only a tracking rollout reads it
+            value = scene.get("arm_joints").to(dtype)
+            if value.shape[-1:] != torch.Size([7]):
+                raise ValueError(f"scene arm_joints has shape {tuple(value.shape)}, expected [..., 7]")
+            _check_finite(GRIPPER, "arm_joints", value)
+            gripper_entries["arm_joints"] = value
         gripper_entries["orientation"] = _normalized_quaternion(GRIPPER, gripper_entries["orientation"])
         gripper = TensorDict(gripper_entries, batch_size=scene.batch_size)
 

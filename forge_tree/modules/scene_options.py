@@ -41,6 +41,11 @@ class PredicateOptions:
         attach_rotation: the attach model moves a held object rigidly with the plan's TCP pose, so
             turning the wrist turns it (and swings a peg held near its end); ``False``: held
             objects only translate with the TCP and keep their orientation (sessions 1-9).
+        tracking_gain: the joint controller as the plan rollout sees it: each token's arm joints
+            move ``g`` of the way from the last ones to the token's targets, from the scene's
+            observed ``arm_joints`` (``q_t = q_{t-1} + g (a_t - q_{t-1})``). ManiSkill's Panda under
+            ``pd_joint_pos`` follows that with ``g`` about 0.4 (about 1.5 steps behind a ramp;
+            tests/envs/test_joint_tracking.py). ``1.0``: the arm reaches every target at once.
 
     Examples:
         >>> PredicateOptions(on_top_horizontal_tolerance=0.01).gamma
@@ -63,6 +68,11 @@ class PredicateOptions:
     inserted_slack: float = 0.001
     approach_standoff: float = 0.01
     attach_rotation: bool = True
+    tracking_gain: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < float(self.tracking_gain) <= 1.0:
+            raise ValueError(f"PredicateOptions.tracking_gain must be in (0, 1], got {self.tracking_gain}")
 
 
 @dataclass(frozen=True)

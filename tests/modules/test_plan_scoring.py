@@ -8,7 +8,8 @@ from tensordict import TensorDict
 
 from forge_tree.modules.kinematics import PandaKinematics
 from forge_tree.modules.scene_graph import Relation, SceneGraph
-from forge_tree.modules.scene_options import CollisionOptions, ScoreWeights
+from forge_tree.modules.plan_scoring import tracked_joints
+from forge_tree.modules.scene_options import CollisionOptions, PredicateOptions, ScoreWeights
 
 OPEN, CLOSED = 1.0, -1.0  # pd_joint_pos gripper commands
 REST = (0.0, math.pi / 8, 0.0, -5 * math.pi / 8, 0.0, 3 * math.pi / 4, math.pi / 4)
@@ -614,6 +615,65 @@ class TestSettle:
     def test_an_empty_window_is_refused(self):
         with pytest.raises(ValueError, match="settle_tokens"):
             ScoreWeights(settle=1.0, settle_tokens=0)
+
+
+class TestTrackedJoints:
+    """The controller model ``q_t = q_{t-1} + g (a_t - q_{t-1})`` from the observed arm joints."""
+
+    @staticmethod
+    def _graph(gain, arm_joints=(0.1, 0.0, 0.15, 0.0, 0.0, 0.0, 0.0), **weights):
+        import dataclasses
+
+        scene = _scene(cubeA=A, cubeB=B)
+        if arm_joints is not None:
+            scene["arm_joints"] = torch.tensor(arm_joints, dtype=torch.float64)
+        return SceneGraph.from_scene(
+            scene, [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
+            predicates=PredicateOptions(tracking_gain=gain), weights=dataclasses.replace(ScoreWeights(), **weights),
+        )
+
+    def test_each_token_moves_the_gain_of_the_way_from_the_observed_joints(self):
+        graph = self._graph(0.4)
+        plans = torch.randn(3, 6, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        tracked = tracked_joints(graph, plans)
+        q = graph.gripper["arm_joints"].expand(3, 7)
+        for t in range(6):  # the recursion by hand
+            q = q + 0.4 * (plans[:, t, :7] - q)
+            torch.testing.assert_close(tracked[:, t, :7], q)
+        assert torch.equal(tracked[..., 7], plans[..., 7])  # the gripper command is the command
+        assert tracked_joints(self._graph(1.0), plans) is plans
+
+    def test_gradients_pass(self):
+        graph = self._graph(0.3)
+        plan = torch.randn(1, 4, 8, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda p: tracked_joints(graph, p), (plan,))
+
+    def test_a_plan_at_rest_on_its_targets_is_where_it_is_sent(self):
+        graph = self._graph(0.4)
+        start = graph.gripper["arm_joints"]
+        resting = torch.cat([start, torch.tensor([OPEN], dtype=torch.float64)]).expand(5, 8)
+        torch.testing.assert_close(tracked_joints(graph, resting), resting)
+
+    def test_scores_see_the_lag_and_roughness_the_commands(self):
+        plan = _plan((0.1, 0.0, 0.15), ((0.1, 0.15, 0.15), OPEN, 4))  # a 15 cm move in 4 tokens
+        lagged, reached = self._graph(0.4).score_terms(plan), self._graph(1.0).score_terms(plan)
+        assert lagged["roughness"] == reached["roughness"]
+        # the point TCP ends short of the move's end: y = 0.015, 0.039, 0.0684, 0.10104 by hand
+        final_goal = torch.tensor([0.1, 0.15, 0.15], dtype=torch.float64)
+        lagged = self._graph(0.4).score_terms(plan, final_goal=final_goal)
+        assert lagged["terminal"].item() == pytest.approx((0.15 - 0.10104) ** 2, rel=1e-9)
+        assert self._graph(1.0).score_terms(plan, final_goal=final_goal)["terminal"].item() == pytest.approx(0.0)
+
+    def test_a_scene_without_arm_joints_or_a_bad_gain_is_refused(self):
+        plan = _plan((0.1, 0.0, 0.15), ((0.1, 0.15, 0.15), OPEN, 4))
+        with pytest.raises(KeyError, match="no 'arm_joints' entry"):
+            self._graph(0.4, arm_joints=None).score_terms(plan)
+        assert self._graph(1.0, arm_joints=None).score_terms(plan)["relation"].shape == ()
+        for gain in (0.0, 1.5):
+            with pytest.raises(ValueError, match="tracking_gain must be in"):
+                PredicateOptions(tracking_gain=gain)
+        with pytest.raises(ValueError, match="arm_joints has shape"):
+            self._graph(0.4, arm_joints=(0.0,) * 9)
 
 
 class TestHeldObjectsTurnWithTheWrist:
