@@ -17,10 +17,23 @@ outcome the candidate decides and what picking by one simulator play-out would r
     .venv/bin/python benchmarks/bench_return_ranking.py PickCube-v1 --seeds 10 --candidates 8
     .venv/bin/python benchmarks/bench_return_ranking.py StackCube-v1 --seeds 10 --commit-to-release 4 --dp-eta 1
     .venv/bin/python benchmarks/bench_return_ranking.py PickCube-v1 --load rows.pt  # a saved run
+
+``--guided`` makes every other candidate as MCTD's guided children are (guidance 1 on the policy's
+potential, refined with ``--refine-steps`` / ``--refine-rate`` / ``--refine-mode``). ``--rescore
+NAME:KEY=VALUE,...`` ranks the same candidates again by the plan return ``R`` of a scene graph with
+those ``PredicateOptions`` / ``ScoreWeights`` fields (``NAME:`` alone: the task's own), e.g.
+``--rescore plain: --rescore tracking:tracking_gain=0.4 --rescore overlap:overlap=10``: which
+return ranks candidates the way the simulator does, without a play-out per option (session 14):
+
+    .venv/bin/python benchmarks/bench_return_ranking.py StackCube-v1 --seeds 10 --commit-to-release 4 --dp-eta 1 \
+        --guided --refine-steps 15 --refine-rate 0.02 --refine-mode normalized --save rows.pt
+    .venv/bin/python benchmarks/bench_return_ranking.py StackCube-v1 --load rows.pt --rescore plain: \
+        --rescore tracking:tracking_gain=0.4
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -34,6 +47,7 @@ from forge_tree.envs.scenes import scene_graph_for, task_progress  # noqa: E402
 from forge_tree.envs.task_specs import get_task_spec  # noqa: E402
 from forge_tree.evaluation.factory import make_policy  # noqa: E402
 from forge_tree.modules.meta_actions import MetaAction  # noqa: E402
+from forge_tree.modules.scene_options import PredicateOptions, ScoreWeights  # noqa: E402
 from forge_tree.modules.plan_objectives import plan_typicality  # noqa: E402
 from forge_tree.modules.plan_window import PlanWindow, fresh_window  # noqa: E402
 
@@ -71,6 +85,8 @@ def rank_states(
     repeats: int = 1,
     commit_to_release: int | None = None,
     dp_eta: float = 0.0,
+    guided: bool = False,
+    refine: dict | None = None,
 ) -> list[dict]:
     spec = get_task_spec(env_id)
     horizon_steps = spec.max_episode_steps
@@ -81,7 +97,7 @@ def rank_states(
     dp = make_policy("diffusion_policy", checkpoint, env_id=env_id, observation_dim=obs_dim,
                      options={**common, "diffusion_policy_eta": dp_eta})
     mctd = make_policy("mctd", checkpoint, env_id=env_id, observation_dim=obs_dim, scene_graph_fn=scene_fn,
-                       options={**common, "eta": 1.0})
+                       options={**common, "eta": 1.0, **(refine or {})})
     denoiser = mctd.replanner.planner.denoiser
     progress = task_progress(env_id)
     generator = torch.Generator().manual_seed(0)
@@ -99,9 +115,11 @@ def rank_states(
                 reference = mctd._reference(observation[0])
                 objectives = mctd._objectives(mctd.scene_graph_fn(td["scene"][0], env.instruction), reference)
                 window = fresh_window(mctd.horizon, mctd.action_dim, mctd.schedule.num_timesteps, generator=generator)
-                actions = [MetaAction(0, mctd.horizon, 4)] * candidates
+                actions = [MetaAction(0, mctd.horizon, 4, guidance=float(guided and k % 2))
+                           for k in range(candidates)]
                 with torch.no_grad():
-                    out = denoiser(window.x, window.t, context, actions, generator=generator)
+                    out = denoiser(window.x, window.t, context, actions, generator=generator,
+                                   potential_fn=objectives.potential_fn if guided else None)
                     ret = objectives.reward_fn(out.x)
                 ret = (ret[0] if isinstance(ret, tuple) else ret).double().cpu().numpy()
                 typicality = plan_typicality(denoiser.eps_fn, denoiser.schedule, context, out.x).numpy()
@@ -183,6 +201,41 @@ def diagnostics(rows: list[dict], env_id: str, n_exec: int) -> dict[str, float]:
     return stats
 
 
+def _option_overrides(spec: str) -> tuple[str, dict, dict]:
+    """``NAME:KEY=VALUE,...`` into the name and its PredicateOptions and ScoreWeights overrides."""
+    name, _, body = spec.partition(":")
+    fields = {"predicates": {f.name: f for f in dataclasses.fields(PredicateOptions)},
+              "weights": {f.name: f for f in dataclasses.fields(ScoreWeights)}}
+    overrides = {"predicates": {}, "weights": {}}
+    for item in filter(None, body.split(",")):
+        key, _, value = item.partition("=")
+        group = next((g for g, known in fields.items() if key in known), None)
+        if group is None:
+            raise SystemExit(f"--rescore {spec!r}: {key!r} is neither a PredicateOptions nor a ScoreWeights field")
+        kind = fields[group][key].type
+        overrides[group][key] = (value.lower() == "true") if kind in (bool, "bool") else float(value)
+    return name or spec, overrides["predicates"], overrides["weights"]
+
+
+def rescored(rows: list[dict], env_id: str, specs: list[str]) -> list[dict]:
+    """Per ``--rescore`` spec: the concordance and the top candidate's success of its plan return."""
+    task = scene_graph_for(env_id)
+    table = []
+    for spec in specs:
+        name, predicates, weights = _option_overrides(spec)
+        adapter = scene_graph_for(env_id, predicates=dataclasses.replace(task.predicates, **predicates),
+                                  weights=dataclasses.replace(task.weights, **weights))
+        key = f"R[{name}]"
+        for r in rows:
+            graph = adapter(r["scene"], r["instruction"])
+            with torch.no_grad():
+                r[key] = graph.plan_return(r["plans"].to(graph.objects["position"].dtype)).numpy()
+        top = np.mean([r["success"][int(np.argmax(r[key]))] for r in rows])
+        table.append({"return": name, "options": spec.partition(":")[2] or "-",
+                      "concordance": concordance(rows, key), "top by it": float(top)})
+    return table
+
+
 def _table(stats: dict) -> str:
     return "\n".join([
         "| " + " | ".join(stats) + " |",
@@ -202,6 +255,13 @@ def main() -> None:
     parser.add_argument("--commit-to-release", type=int, default=None,
                         help="N: execute a candidate through its planned release + N (ForgeTreePolicy's option)")
     parser.add_argument("--dp-eta", type=float, default=0.0, help="DDIM eta of the Diffusion Policy play-out")
+    parser.add_argument("--guided", action="store_true",
+                        help="every other candidate guided (weight 1) and refined, as MCTD's guided children")
+    parser.add_argument("--refine-steps", type=int, default=0)
+    parser.add_argument("--refine-rate", type=float, default=0.1)
+    parser.add_argument("--refine-mode", default="smoothed")
+    parser.add_argument("--rescore", action="append", default=[], metavar="NAME:KEY=VALUE,...",
+                        help="also rank by the plan return with these PredicateOptions/ScoreWeights fields")
     parser.add_argument("--save", default=None, help="torch.save the per-state rows (plans, scene, outcomes) here")
     parser.add_argument("--load", default=None, help="summarize rows saved by --save instead of running")
     args = parser.parse_args()
@@ -215,7 +275,9 @@ def main() -> None:
     else:
         rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, candidates=args.candidates,
                            n_exec=args.n_exec, repeats=args.repeats,
-                           commit_to_release=args.commit_to_release, dp_eta=args.dp_eta)
+                           commit_to_release=args.commit_to_release, dp_eta=args.dp_eta, guided=args.guided,
+                           refine={"refine_steps": args.refine_steps, "refine_rate": args.refine_rate,
+                                   "refine_mode": args.refine_mode})
     if args.save:
         torch.save(rows, args.save)
     seeds = sorted({r["seed"] for r in rows})
@@ -224,6 +286,13 @@ def main() -> None:
     print(_table(summarize(rows)))
     print()
     print(_table(diagnostics(rows, args.env_id, args.n_exec)))
+    table = rescored(rows, args.env_id, args.rescore)
+    if table:
+        print()
+        print("| " + " | ".join(table[0]) + " |")
+        print("|" + "---|" * len(table[0]))
+        for row in table:
+            print("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in row.values()) + " |")
 
 
 if __name__ == "__main__":
