@@ -80,6 +80,7 @@ def rank_states(
     checkpoint: str,
     *,
     seeds: int,
+    first_seed: int = TUNING_SEED,
     candidates: int,
     n_exec: int,
     repeats: int = 1,
@@ -103,7 +104,7 @@ def rank_states(
     generator = torch.Generator().manual_seed(0)
     rows = []
     for s in range(seeds):
-        env.set_seed(TUNING_SEED + s)
+        env.set_seed(first_seed + s)
         td = env.reset()
         dp.reset()
         for step in range(horizon_steps):
@@ -140,7 +141,7 @@ def rank_states(
                 success = trials.mean(1)
                 error = np.array([np.mean([o[1] for o in rep]) for rep in outcomes])
                 plans = mctd.clip(mctd.denormalize(out.x, reference))
-                rows.append({"seed": TUNING_SEED + s, "step": step, "ret": ret, "typicality": typicality,
+                rows.append({"seed": first_seed + s, "step": step, "ret": ret, "typicality": typicality,
                              "success": success, "trials": trials, "error": error, "plans": plans.cpu(),
                              "executed": np.array(executed),
                              "scene": td["scene"][0].cpu(), "instruction": env.instruction})
@@ -263,17 +264,23 @@ def main() -> None:
     parser.add_argument("--rescore", action="append", default=[], metavar="NAME:KEY=VALUE,...",
                         help="also rank by the plan return with these PredicateOptions/ScoreWeights fields")
     parser.add_argument("--save", default=None, help="torch.save the per-state rows (plans, scene, outcomes) here")
-    parser.add_argument("--load", default=None, help="summarize rows saved by --save instead of running")
+    parser.add_argument("--first-seed", type=int, default=TUNING_SEED,
+                        help=f"first tuning seed (default {TUNING_SEED}; evaluation seeds start at 100000)")
+    parser.add_argument("--load", nargs="+", default=None,
+                        help="summarize rows saved by --save (one or more files, pooled) instead of running")
     args = parser.parse_args()
     checkpoint = args.checkpoint or f"checkpoints/{args.env_id}/dp_full_sequence.pt"
     torch.set_num_threads(1)
     if args.load:
-        rows = torch.load(args.load, weights_only=False)
+        rows = [row for path in args.load for row in torch.load(path, weights_only=False)]
     elif not Path(checkpoint).is_file():
         print(f"skipped: no checkpoint {checkpoint}")
         return
     else:
-        rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, candidates=args.candidates,
+        if args.first_seed >= 100000:
+            raise SystemExit(f"--first-seed {args.first_seed} is an evaluation seed; rank on tuning seeds")
+        rows = rank_states(args.env_id, checkpoint, seeds=args.seeds, first_seed=args.first_seed,
+                           candidates=args.candidates,
                            n_exec=args.n_exec, repeats=args.repeats,
                            commit_to_release=args.commit_to_release, dp_eta=args.dp_eta, guided=args.guided,
                            refine={"refine_steps": args.refine_steps, "refine_rate": args.refine_rate,
