@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -521,18 +522,20 @@ class TestRetreat:
         assert free.insertion_depth().shape == (0,)
 
 
+def _stack_graph(*, scene=None, predicates=None, collisions=None, **weights):
+    """A graph of StackCube's goal, ``on_top(cubeA, cubeB)``, with these score weight overrides."""
+    return SceneGraph.from_scene(
+        _scene(cubeA=A, cubeB=B) if scene is None else scene, [Relation("on_top", "cubeA", "cubeB")],
+        kinematics=PointKinematics(), predicates=predicates, collisions=collisions,
+        weights=dataclasses.replace(ScoreWeights(), **weights),
+    )
+
+
 class TestOverlap:
     """StackCube's pick and place, once as planned (A set down resting on B) and once pressing A
     7 mm into B, where a simulated cube cannot go and the arm then drags it across B's top."""
 
-    @staticmethod
-    def _graph(**weights):
-        import dataclasses
-
-        return SceneGraph.from_scene(
-            _scene(cubeA=A, cubeB=B), [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
-            weights=dataclasses.replace(ScoreWeights(), **weights),
-        )
+    _graph = staticmethod(_stack_graph)
 
     @staticmethod
     def _plans():
@@ -560,14 +563,7 @@ class TestOverlap:
         assert gradient[8, 2] > 0 and (gradient.abs() > 0).sum() == 2 and gradient[..., :2].abs().max() == 0
 
     def test_open_objects_never_overlap(self):
-        import dataclasses
-
-        from forge_tree.modules.scene_options import CollisionOptions
-
-        graph = SceneGraph.from_scene(
-            _scene(cubeA=A, cubeB=B), [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
-            weights=dataclasses.replace(ScoreWeights(), overlap=1.0), collisions=CollisionOptions(open_objects=("cubeB",)),
-        )
+        graph = _stack_graph(overlap=1.0, collisions=CollisionOptions(open_objects=("cubeB",)))
         assert graph.score_terms(self._plans()[1])["overlap"] == 0.0
 
 
@@ -575,14 +571,7 @@ class TestSettle:
     """StackCube's pick and place opens the gripper on the token after A arrives over B, at the end
     of a 9 cm descent in 8 equal steps; a settled plan holds A there 4 more tokens first."""
 
-    @staticmethod
-    def _graph(**weights):
-        import dataclasses
-
-        return SceneGraph.from_scene(
-            _scene(cubeA=A, cubeB=B), [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
-            weights=dataclasses.replace(ScoreWeights(), **weights),
-        )
+    _graph = staticmethod(_stack_graph)
 
     @staticmethod
     def _plans():
@@ -604,9 +593,7 @@ class TestSettle:
         torch.testing.assert_close(off.plan_return(plans) - on.plan_return(plans), 2.0 * terms["settle"])
 
     def test_an_object_already_held_and_never_released_costs_nothing(self):
-        scene = _scene(tcp=(0.1, 0.0, 0.03), opening=0.04, cubeA=A, cubeB=B)
-        graph = SceneGraph.from_scene(scene, [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
-                                      weights=ScoreWeights(settle=1.0))
+        graph = _stack_graph(scene=_scene(tcp=(0.1, 0.0, 0.03), opening=0.04, cubeA=A, cubeB=B), settle=1.0)
         carry = _plan((0.1, 0.0, 0.03), ((0.1, 0.15, 0.15), CLOSED, 8))
         assert graph.score_terms(carry)["settle"] == 0.0
         drop = _plan((0.1, 0.0, 0.03), ((0.1, 0.15, 0.15), CLOSED, 8), ((0.1, 0.15, 0.15), OPEN, 1))
@@ -622,15 +609,10 @@ class TestTrackedJoints:
 
     @staticmethod
     def _graph(gain, arm_joints=(0.1, 0.0, 0.15, 0.0, 0.0, 0.0, 0.0), **weights):
-        import dataclasses
-
         scene = _scene(cubeA=A, cubeB=B)
         if arm_joints is not None:
             scene["arm_joints"] = torch.tensor(arm_joints, dtype=torch.float64)
-        return SceneGraph.from_scene(
-            scene, [Relation("on_top", "cubeA", "cubeB")], kinematics=PointKinematics(),
-            predicates=PredicateOptions(tracking_gain=gain), weights=dataclasses.replace(ScoreWeights(), **weights),
-        )
+        return _stack_graph(scene=scene, predicates=PredicateOptions(tracking_gain=gain), **weights)
 
     def test_each_token_moves_the_gain_of_the_way_from_the_observed_joints(self):
         graph = self._graph(0.4)
