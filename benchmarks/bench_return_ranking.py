@@ -237,11 +237,14 @@ def rescored(rows: list[dict], env_id: str, specs: list[str]) -> list[dict]:
     return table
 
 
-def _table(stats: dict) -> str:
+def _table(rows: dict | list[dict]) -> str:
+    """A markdown table of one row (a dict) or several with the same keys."""
+    rows = [rows] if isinstance(rows, dict) else rows
     return "\n".join([
-        "| " + " | ".join(stats) + " |",
-        "|" + "---|" * len(stats),
-        "| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in stats.values()) + " |",
+        "| " + " | ".join(rows[0]) + " |",
+        "|" + "---|" * len(rows[0]),
+        *("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in row.values()) + " |"
+          for row in rows),
     ])
 
 
@@ -296,10 +299,7 @@ def main() -> None:
     table = rescored(rows, args.env_id, args.rescore)
     if table:
         print()
-        print("| " + " | ".join(table[0]) + " |")
-        print("|" + "---|" * len(table[0]))
-        for row in table:
-            print("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in row.values()) + " |")
+        print(_table(table))
 
 
 if __name__ == "__main__":

@@ -76,7 +76,7 @@ def main(cfg: DictConfig) -> None:
     observation_dim = probe.observation_spec["observation"].shape[-1]
     probe.close()
     scene_fn = _scene_adapter(cfg)  # fail before any episode: unknown predicate options or score weights
-    _hold_graph_fn(cfg, scene_fn)  # and an unknown hold_tolerances
+    hold_graph_fn = _hold_graph_fn(cfg, scene_fn)  # and an unknown hold_tolerances
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints
         load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
     out_dir = Path(to_absolute_path(cfg.out_dir))
@@ -88,7 +88,7 @@ def main(cfg: DictConfig) -> None:
         if budget is not None:
             options["num_simulations"] = budget
         policy = make_policy(variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
-                             scene_graph_fn=scene_fn, hold_scene_graph_fn=_hold_graph_fn(cfg, scene_fn),
+                             scene_graph_fn=scene_fn, hold_scene_graph_fn=hold_graph_fn,
                              options=options)
         identity = {
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,

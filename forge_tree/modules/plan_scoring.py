@@ -54,6 +54,7 @@ from typing import TYPE_CHECKING, NamedTuple, Sequence
 import torch
 from tensordict import TensorDict
 from torch import Tensor
+from torch.nn import functional as F
 
 from forge_tree.modules.attach import attach_rollout, gripper_closed
 from forge_tree.modules.collision import (
@@ -423,9 +424,8 @@ def _settle(graph: SceneGraph, plan: PlanRollout) -> Tensor:
     path = torch.cat([start.expand_as(plan.object_position[..., :1, :, :]), plan.object_position], dim=-3)
     step = safe_norm(path[..., 1:, :, :] - path[..., :-1, :, :])  # [..., L, N]: moved during token t
     total = torch.cumsum(step, dim=-2)
-    window = int(graph.weights.settle_tokens)
-    earlier = torch.cat([torch.zeros_like(total[..., :window, :]), total[..., :-window, :]], dim=-2)
-    moved = total - earlier[..., : total.shape[-2], :]  # over tokens t - w + 1 .. t
+    earlier = F.pad(total, (0, 0, int(graph.weights.settle_tokens), 0))[..., : total.shape[-2], :]
+    moved = total - earlier  # over tokens t - w + 1 .. t
     return (released * moved).sum((-1, -2))
 
 
