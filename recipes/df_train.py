@@ -12,6 +12,7 @@ curve an uninterrupted run would have had.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 from dataclasses import asdict, dataclass
@@ -367,6 +368,10 @@ def train(cfg: DictConfig) -> dict[str, float]:
                 dist.barrier()
     bar.close()
     if info.world_size > 1:
+        # Free DDP (its reducer holds the process group) while the group is alive: left to train's
+        # return, after destroy_process_group, one rank hung at exit in about 1 of 15 two-process runs.
+        del step_fn, forward_module
+        gc.collect()
         dist.destroy_process_group()
     return metrics
 

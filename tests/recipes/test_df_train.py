@@ -58,11 +58,19 @@ def _cfg(*overrides: str):
         return compose(config_name="df_train", overrides=[*TINY, *overrides])
 
 
-def _run(args: list[str], **kw) -> subprocess.CompletedProcess:
+def _run(args: list[str], timeout: float = 240) -> subprocess.CompletedProcess:
+    """Run a recipe; past ``timeout`` kill its whole process group (torchrun's workers too) and fail."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    return subprocess.run(
-        args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240, **kw
-    )
+    with subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          start_new_session=True) as proc:
+        try:
+            stdout, stderr = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            stdout, stderr = proc.communicate()
+            pytest.fail(f"{' '.join(map(str, args[1:6]))} ... ran past {timeout} s (killed with its workers); "
+                        f"its output ends:\n{stdout[-2000:]}\n{stderr[-2000:]}")
+    return subprocess.CompletedProcess(args, proc.returncode, stdout, stderr)
 
 
 def _params(path: Path) -> dict[str, torch.Tensor]:
