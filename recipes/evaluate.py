@@ -77,6 +77,7 @@ def main(cfg: DictConfig) -> None:
     probe.close()
     scene_fn = _scene_adapter(cfg)  # fail before any episode: unknown predicate options or score weights
     hold_graph_fn = _hold_graph_fn(cfg, scene_fn)  # and an unknown hold_tolerances
+    ranking_graph_fn = _ranking_graph_fn(cfg)  # and unknown ranking options
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints
         load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
     out_dir = Path(to_absolute_path(cfg.out_dir))
@@ -89,11 +90,11 @@ def main(cfg: DictConfig) -> None:
             options["num_simulations"] = budget
         policy = make_policy(variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
                              scene_graph_fn=scene_fn, hold_scene_graph_fn=hold_graph_fn,
-                             options=options)
+                             ranking_scene_graph_fn=ranking_graph_fn, options=options)
         identity = {
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
         }
-        run_options = _run_options(cfg, options, max_steps)
+        run_options = _run_options(cfg, options, max_steps, ranks=policy.ranking_scene_graph_fn is not None)
         episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
             **identity, "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": run_options,
         })
@@ -168,23 +169,44 @@ def _resumed(episode_log: EpisodeLog, cfg: DictConfig) -> list[dict]:
     return episodes
 
 
-def _overrides(cfg: DictConfig, group: str, options: type) -> dict:
+def _overrides(cfg: DictConfig, group: str, options: type, *, prefix: str = "") -> dict:
     overrides = dict(OmegaConf.to_container(cfg[group], resolve=True)) if cfg.get(group) else {}
     known = {field.name for field in dataclasses.fields(options)}
     unknown = sorted(set(overrides) - known)
     if unknown:
-        raise ValueError(f"{group}: unknown option(s) {unknown}; {options.__name__} has {sorted(known)}")
+        raise ValueError(f"{prefix}{group}: unknown option(s) {unknown}; {options.__name__} has {sorted(known)}")
     return overrides
 
 
-def _scene_adapter(cfg: DictConfig):
-    """The task's scene adapter, its planner tolerances and score weights overridden by the config."""
-    task = scene_graph_for(cfg.env_id)
+def _ranking_overrides(cfg: DictConfig) -> dict:
+    """``ranking.predicates`` / ``ranking.weights``, the non-empty ones only."""
+    ranking = cfg.get("ranking") or OmegaConf.create({})
+    unknown = sorted(set(ranking) - {"predicates", "weights"})
+    if unknown:
+        raise ValueError(f"ranking: unknown group(s) {unknown}; it takes 'predicates' and 'weights'")
+    groups = {"predicates": _overrides(ranking, "predicates", PredicateOptions, prefix="ranking."),
+              "weights": _overrides(ranking, "weights", ScoreWeights, prefix="ranking.")}
+    return {group: values for group, values in groups.items() if values}
+
+
+def _scene_adapter(cfg: DictConfig, extra: dict | None = None):
+    """The task's scene adapter, its planner tolerances and score weights overridden by the config
+    (and then by ``extra``'s ``predicates`` / ``weights``)."""
+    task, extra = scene_graph_for(cfg.env_id), extra or {}
+    predicates = {**_overrides(cfg, "predicates", PredicateOptions), **extra.get("predicates", {})}
+    weights = {**_overrides(cfg, "weights", ScoreWeights), **extra.get("weights", {})}
     return scene_graph_for(
         cfg.env_id,
-        predicates=dataclasses.replace(task.predicates, **_overrides(cfg, "predicates", PredicateOptions)),
-        weights=dataclasses.replace(task.weights, **_overrides(cfg, "weights", ScoreWeights)),
+        predicates=dataclasses.replace(task.predicates, **predicates),
+        weights=dataclasses.replace(task.weights, **weights),
     )
+
+
+def _ranking_graph_fn(cfg: DictConfig):
+    """The graph that ranks MCTD's candidates: the planner's with ``ranking``'s overrides, or ``None``
+    (no overrides: the planner's graph ranks as it guides)."""
+    overrides = _ranking_overrides(cfg)
+    return _scene_adapter(cfg, overrides) if overrides else None
 
 
 def _hold_graph_fn(cfg: DictConfig, scene_fn):
@@ -195,15 +217,17 @@ def _hold_graph_fn(cfg: DictConfig, scene_fn):
     return scene_fn.success_graph if choice == "success" else None
 
 
-def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int) -> dict:
-    """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json)."""
+def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int, *, ranks: bool = False) -> dict:
+    """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json);
+    ``ranks``: the run's policy ranks by ``ranking``'s graph."""
     return {"policy": policy_options, "predicates": _overrides(cfg, "predicates", PredicateOptions),
             "weights": _overrides(cfg, "weights", ScoreWeights), "max_steps": max_steps,
             "success_hold_steps": int(cfg.success_hold_steps),
             "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode),
             "reconfigure_each_episode": bool(cfg.reconfigure_each_episode),
             # only where not the default, so runs from before the option pool with runs after it
-            **({"hold_tolerances": cfg.hold_tolerances} if cfg.get("hold_tolerances", "planner") != "planner" else {})}
+            **({"hold_tolerances": cfg.hold_tolerances} if cfg.get("hold_tolerances", "planner") != "planner" else {}),
+            **({"ranking": _ranking_overrides(cfg)} if ranks else {})}
 
 
 def _write_video(path: Path, frames) -> None:

@@ -73,6 +73,7 @@ def make_policy(
     observation_dim: int,
     scene_graph_fn: Any = None,
     hold_scene_graph_fn: Any = None,
+    ranking_scene_graph_fn: Any = None,
     kinematics: PandaKinematics | None = None,
     options: Mapping[str, Any] | None = None,
 ) -> ForgeTreePolicy:
@@ -81,7 +82,9 @@ def make_policy(
     For ``"mctd_no_scene_graph"`` the guidance weights of a ``meta_actions`` grid are set to 0 (as
     many children as ``"mctd"`` gets from the same options, none guided). With the option
     ``hold_when_satisfied`` or ``commit_to_goal`` every variant gets ``scene_graph_fn`` (they judge
-    the goal relations only); ``hold_scene_graph_fn``, where given, is the graph the hold judges with.
+    the goal relations only); ``hold_scene_graph_fn``, where given, is the graph the hold judges with;
+    ``ranking_scene_graph_fn``, where given, ranks the candidates of the variants that search with a
+    scene graph (``"mctd"``, ``"mctd_no_stage"``) and is ignored by the others.
     """
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
@@ -107,6 +110,7 @@ def make_policy(
         variant=policy_variant,
         scene_graph_fn=scene_graph_fn if reads_scene else None,
         hold_scene_graph_fn=hold_scene_graph_fn,
+        ranking_scene_graph_fn=ranking_scene_graph_fn if policy_variant == "mctd" else None,
         kinematics=kinematics,
         **options,
     )

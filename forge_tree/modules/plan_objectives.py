@@ -237,6 +237,7 @@ def scene_graph_objectives(
     *,
     weights: ObjectiveWeights | None = None,
     breakdown: bool = False,
+    ranking_graph: SceneGraph | None = None,
 ) -> PlanObjectives:
     """Objectives from a scene graph: ``R``, ``U``, boundary/progress prior, collision-aware fast reward.
 
@@ -248,6 +249,10 @@ def scene_graph_objectives(
     Keyword Args:
         weights (ObjectiveWeights, optional): prior and fast-reward weights.
         breakdown (bool, optional): return ``(R, score_terms)`` for decision traces. Defaults to ``False``.
+        ranking_graph (SceneGraph, optional): the same scene under other predicate options or score
+            weights, whose ``plan_return`` ranks the plans (``R``) while ``graph`` gives the
+            potential ``U`` that guides and refines them and the prior. ``None``: ``graph``.
+            Defaults to ``None``.
 
     Examples:
         >>> import torch
@@ -265,11 +270,12 @@ def scene_graph_objectives(
     """
     weights = weights or ObjectiveWeights()
     scorer = _SegmentScorer(graph, denormalize, boundaries_fn, weights)
+    ranking = graph if ranking_graph is None else ranking_graph
 
     def reward_fn(x0_hat: torch.Tensor):
         joints = denormalize(x0_hat)
-        ret = graph.plan_return(joints)
-        return (ret, graph.score_terms(joints)) if breakdown else ret
+        ret = ranking.plan_return(joints)
+        return (ret, ranking.score_terms(joints)) if breakdown else ret
 
     return PlanObjectives(
         reward_fn=reward_fn,

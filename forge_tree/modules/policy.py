@@ -195,6 +195,11 @@ class ForgeTreePolicy(KeyedModule):
         observation_normalizer (Normalizer, optional): applied to observations before the encoder.
         scene_graph_fn (callable, optional): ``scene_graph_fn(scene, instruction) -> SceneGraph``
             for one env's ``scene`` TensorDict (batch ``[]``); needed by ``"mctd"`` and guided ``"df"``.
+        ranking_scene_graph_fn (callable, optional): ``"mctd"`` only: the graph whose plan return
+            ranks the candidates (the search's values and the plan it keeps), called as
+            ``scene_graph_fn``, e.g. the same scene with another tracking model or tolerance, while
+            ``scene_graph_fn``'s potential still guides and refines them. ``None``:
+            ``scene_graph_fn`` does both. Defaults to ``None``.
         use_instruction (bool, optional): pass instructions to the encoder. Defaults to ``False``.
         schedule (CosineSchedule, optional): noise schedule. Defaults to ``CosineSchedule()``.
         kinematics (PandaKinematics, optional): joint limits for clipping. Defaults to a new one.
@@ -321,6 +326,7 @@ class ForgeTreePolicy(KeyedModule):
         action_frame: str = "absolute",
         observation_normalizer: Normalizer | None = None,
         scene_graph_fn: SceneGraphFn | None = None,
+        ranking_scene_graph_fn: SceneGraphFn | None = None,
         use_instruction: bool = False,
         schedule: CosineSchedule | None = None,
         kinematics: PandaKinematics | None = None,
@@ -368,6 +374,11 @@ class ForgeTreePolicy(KeyedModule):
             raise ValueError("variant 'mctd' needs a scene_graph_fn; use 'mctd_no_scene_graph' without a scene.")
         if variant == "df" and guidance != 0 and scene_graph_fn is None:
             raise ValueError("variant 'df' with guidance != 0 needs a scene_graph_fn for the potential.")
+        if ranking_scene_graph_fn is not None and variant != "mctd":
+            raise ValueError(
+                f"ranking_scene_graph_fn ranks MCTD's candidates by their scene-graph return; variant {variant!r} "
+                "ranks none (use variant 'mctd')."
+            )
         if commit_to_goal is not None and scene_graph_fn is None:
             raise ValueError("commit_to_goal needs a scene_graph_fn to judge the plan's goal relations with.")
         if hold_when_satisfied and scene_graph_fn is None and hold_scene_graph_fn is None:
@@ -402,6 +413,7 @@ class ForgeTreePolicy(KeyedModule):
         self.action_normalizer = action_normalizer
         self.observation_normalizer = observation_normalizer
         self.scene_graph_fn = scene_graph_fn
+        self.ranking_scene_graph_fn = ranking_scene_graph_fn
         self.use_instruction = use_instruction
         self.action_dim = action_normalizer.dim
         self.n_exec = int(n_exec)
@@ -663,6 +675,7 @@ class ForgeTreePolicy(KeyedModule):
         graph: SceneGraph | None,
         reference: torch.Tensor | None,
         context: torch.Tensor | None = None,
+        ranking_graph: SceneGraph | None = None,
     ) -> PlanObjectives | None:
         def denormalize(tokens: torch.Tensor) -> torch.Tensor:
             return self.denormalize(tokens, reference)
@@ -673,7 +686,8 @@ class ForgeTreePolicy(KeyedModule):
             return None
         else:
             objectives = scene_graph_objectives(
-                graph, denormalize, self.boundaries, weights=self.objective_weights, breakdown=self.trace
+                graph, denormalize, self.boundaries, weights=self.objective_weights, breakdown=self.trace,
+                ranking_graph=ranking_graph,
             )
         weight = self.objective_weights.typicality
         if weight != 0 and context is not None:
@@ -765,7 +779,10 @@ class ForgeTreePolicy(KeyedModule):
             window = self._next_window(state, reference, generator)
             # one graph per replan serves the planner's objectives and the goal commit
             graph = None if scenes is None else self.scene_graph_fn(scenes[i], instructions[i])
-            objectives = self._objectives(graph, reference, context[row])
+            ranking_graph = None
+            if self.ranking_scene_graph_fn is not None and scenes is not None:
+                ranking_graph = self.ranking_scene_graph_fn(scenes[i], instructions[i])
+            objectives = self._objectives(graph, reference, context[row], ranking_graph)
             result = self.replanner.replan(
                 window, context[row], objectives, self.boundaries,
                 n_exec=self.n_exec, generator=generator, trace=self.trace,

@@ -56,6 +56,9 @@ policy:                   # ForgeTreePolicy options shared by all variants
 predicates:               # overrides of the task's planner tolerances (PredicateOptions; add others: +predicates.<name>=...)
   attach_rotation: true   # held objects turn with the plan's wrist (false: they only translate, as in sessions 1-9)
 weights: {}               # overrides of the plan score's ScoreWeights, e.g. +weights.path=1.0
+ranking:                  # what ranks MCTD's candidates (mctd, mctd_no_stage): the graph above with these
+  predicates: {}          # overrides on top, e.g. +ranking.predicates.tracking_gain=0.4; its potential
+  weights: {}             # still guides and refines. Both empty: the planner's graph ranks as it guides
 hold_tolerances: planner  # what policy.hold_when_satisfied judges the goal with: the planner's tolerances
                           # (predicates) or the task's success ones (success: ManiSkill's own geometry)
 success_hold_steps: 10

@@ -15,7 +15,7 @@ from forge_tree.modules.meta_actions import MetaAction, MetaActionSpace
 from forge_tree.modules.plan_window import PlanWindow, predicted_boundaries, shift_window
 from forge_tree.modules.policy import VARIANTS, ForgeTreePolicy
 from forge_tree.modules.scene_graph import Relation, SceneGraph
-from forge_tree.modules.scene_options import PredicateOptions
+from forge_tree.modules.scene_options import PredicateOptions, ScoreWeights
 from forge_tree.modules.schedules import CosineSchedule
 
 D_OBS, L, N_EXEC, STEPS = 10, 32, 4, 8
@@ -740,3 +740,51 @@ def test_refine_options_reach_the_guided_samplers_only():
     assert make_policy("diffusion_policy", refine_steps=3).replanner.denoiser.refine_steps == 0  # no potential
     with pytest.raises(ValueError, match="refine_steps"):
         make_policy("mctd", refine_steps=-1)
+
+
+def _reach_only_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
+    """The pick graph without its collision and roughness terms: another return over the same plans."""
+    return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal")],
+                                 weights=ScoreWeights(collision=0.0, roughness=0.0))
+
+
+def test_scene_graph_objectives_rank_by_the_ranking_graph_and_guide_by_their_own():
+    from forge_tree.modules.plan_objectives import scene_graph_objectives
+
+    scene_td = scene(1)[0]
+    graph, ranking = pick_scene_graph(scene_td, ""), _reach_only_graph(scene_td, "")
+    plans = torch.randn(3, L, 8, generator=torch.Generator().manual_seed(0)) * 0.3 + torch.tensor(HOME)
+    same = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2])
+    ranked = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2], ranking_graph=ranking)
+    assert torch.equal(ranked.reward_fn(plans), ranking.plan_return(plans))
+    assert torch.equal(same.reward_fn(plans), graph.plan_return(plans))
+    assert not torch.allclose(ranked.reward_fn(plans), same.reward_fn(plans))
+    assert torch.equal(ranked.potential_fn(plans), same.potential_fn(plans))  # guidance: the planner's graph
+    traced = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2], ranking_graph=ranking, breakdown=True)
+    returns, terms = traced.reward_fn(plans)
+    assert torch.equal(returns, ranking.plan_return(plans)) and terms.keys() == ranking.score_terms(plans).keys()
+
+
+def test_ranking_scene_graph_fn_changes_the_kept_plan_and_the_planner_graph_as_ranking_changes_nothing():
+    calls = []
+
+    def counted(fn):
+        def wrapped(scene_td, instruction):
+            calls.append(instruction)
+            return fn(scene_td, instruction)
+        return wrapped
+
+    td = observation_td((1,))
+    options = dict(num_simulations=4, meta_actions=MetaActionSpace(lengths=(L,), strides=(4,), guidance=(0.0, 1.0),
+                                                                     temperatures=(1.0, 0.5), start_window=0))
+    default = make_policy("mctd", **options)(td.clone())["action"]
+    same = make_policy("mctd", ranking_scene_graph_fn=counted(pick_scene_graph), **options)(td.clone())["action"]
+    assert torch.equal(same, default) and len(calls) == 1  # one ranking graph per replan
+    other = make_policy("mctd", ranking_scene_graph_fn=_reach_only_graph, **options)(td.clone())["action"]
+    assert not torch.equal(other, default)
+
+
+@pytest.mark.parametrize("variant", ["diffusion_policy", "df", "mctd_no_scene_graph"])
+def test_ranking_scene_graph_fn_outside_mctd_is_refused(variant):
+    with pytest.raises(ValueError, match=f"ranking_scene_graph_fn .* variant '{variant}' ranks none"):
+        make_policy(variant, ranking_scene_graph_fn=pick_scene_graph)

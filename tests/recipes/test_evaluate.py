@@ -140,7 +140,22 @@ def test_unknown_predicate_option_or_weight_fails_before_any_episode(tmp_path):
     result = _evaluate("hold_tolerances=loose", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
     assert "unknown hold_tolerances 'loose'; choose one of ['planner', 'success']" in result.stderr
+    result = _evaluate("+ranking.predicates.traking_gain=0.4", f"out_dir={tmp_path}", timeout=120)
+    assert result.returncode != 0
+    assert "ranking.predicates: unknown option(s) ['traking_gain']; PredicateOptions has" in result.stderr
     assert not (tmp_path / "summary.json").exists()
+
+
+def test_ranking_options_reach_the_searching_variants_only_and_are_recorded_there(tmp_path):
+    out = tmp_path / "eval"
+    result = _evaluate("env_id=StackCube-v1", "episodes=1", "max_steps=4", "budgets=[1]",
+                       "variants=[diffusion_policy,mctd]", "policy.max_children=2",
+                       "+ranking.predicates.tracking_gain=0.4", "+ranking.weights.settle=10.0", f"out_dir={out}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    dp, mctd = json.loads((out / "summary.json").read_text())
+    assert "ranking" not in dp["options"]  # the baseline ranks nothing: it pools with runs without the option
+    assert mctd["options"]["ranking"] == {"predicates": {"tracking_gain": 0.4}, "weights": {"settle": 10.0}}
+    assert mctd["options"]["predicates"] == {"attach_rotation": True}  # the planner's own graph is untouched
 
 
 def test_hold_tolerances_success_holds_by_maniskill_s_geometry_and_is_recorded(tmp_path):
