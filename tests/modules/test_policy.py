@@ -782,6 +782,10 @@ def test_ranking_scene_graph_fn_changes_the_kept_plan_and_the_planner_graph_as_r
     assert torch.equal(same, default) and len(calls) == 1  # one ranking graph per replan
     other = make_policy("mctd", ranking_scene_graph_fn=_reach_only_graph, **options)(td.clone())["action"]
     assert not torch.equal(other, default)
+    # budget 1 keeps the best child by r_fast, which reads the planner's graph: the ranking cannot act
+    options["num_simulations"] = 1
+    greedy = make_policy("mctd", **options)(td.clone())["action"]
+    assert torch.equal(make_policy("mctd", ranking_scene_graph_fn=_reach_only_graph, **options)(td.clone())["action"], greedy)
 
 
 @pytest.mark.parametrize("variant", ["diffusion_policy", "df", "mctd_no_scene_graph"])
