@@ -224,8 +224,7 @@ def rescored(rows: list[dict], env_id: str, specs: list[str]) -> list[dict]:
     table = []
     for spec in specs:
         name, predicates, weights = _option_overrides(spec)
-        adapter = scene_graph_for(env_id, predicates=dataclasses.replace(task.predicates, **predicates),
-                                  weights=dataclasses.replace(task.weights, **weights))
+        adapter = task.with_options(predicates=predicates, weights=weights)
         key = f"R[{name}]"
         for r in rows:
             graph = adapter(r["scene"], r["instruction"])

@@ -77,7 +77,7 @@ def main(cfg: DictConfig) -> None:
     probe.close()
     scene_fn = _scene_adapter(cfg)  # fail before any episode: unknown predicate options or score weights
     hold_graph_fn = _hold_graph_fn(cfg, scene_fn)  # and an unknown hold_tolerances
-    ranking_graph_fn = _ranking_graph_fn(cfg)  # and unknown ranking options
+    ranking_graph_fn = _ranking_graph_fn(cfg, scene_fn)  # and unknown ranking options
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints
         load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
     out_dir = Path(to_absolute_path(cfg.out_dir))
@@ -189,24 +189,18 @@ def _ranking_overrides(cfg: DictConfig) -> dict:
     return {group: values for group, values in groups.items() if values}
 
 
-def _scene_adapter(cfg: DictConfig, extra: dict | None = None):
-    """The task's scene adapter, its planner tolerances and score weights overridden by the config
-    (and then by ``extra``'s ``predicates`` / ``weights``)."""
-    task, extra = scene_graph_for(cfg.env_id), extra or {}
-    predicates = {**_overrides(cfg, "predicates", PredicateOptions), **extra.get("predicates", {})}
-    weights = {**_overrides(cfg, "weights", ScoreWeights), **extra.get("weights", {})}
-    return scene_graph_for(
-        cfg.env_id,
-        predicates=dataclasses.replace(task.predicates, **predicates),
-        weights=dataclasses.replace(task.weights, **weights),
+def _scene_adapter(cfg: DictConfig):
+    """The task's scene adapter, its planner tolerances and score weights overridden by the config."""
+    return scene_graph_for(cfg.env_id).with_options(
+        predicates=_overrides(cfg, "predicates", PredicateOptions), weights=_overrides(cfg, "weights", ScoreWeights)
     )
 
 
-def _ranking_graph_fn(cfg: DictConfig):
+def _ranking_graph_fn(cfg: DictConfig, scene_fn):
     """The graph that ranks MCTD's candidates: the planner's with ``ranking``'s overrides, or ``None``
     (no overrides: the planner's graph ranks as it guides)."""
     overrides = _ranking_overrides(cfg)
-    return _scene_adapter(cfg, overrides) if overrides else None
+    return scene_fn.with_options(**overrides) if overrides else None
 
 
 def _hold_graph_fn(cfg: DictConfig, scene_fn):

@@ -169,6 +169,29 @@ class SceneAdapter:
         self.weights = weights or ScoreWeights()
         self._parsed: dict[str, list[Relation]] = {}
 
+    def with_options(
+        self, *, predicates: dict[str, Any] | None = None, weights: dict[str, Any] | None = None
+    ) -> SceneAdapter:
+        """A copy whose planner tolerances and score weights have these fields replaced (on top of
+        this adapter's); it shares the parser, robot model and success tolerances.
+
+        Examples:
+            >>> adapter = scene_graph_for("StackCube-v1").with_options(predicates={"tracking_gain": 0.4})
+            >>> adapter.predicates.tracking_gain, adapter.weights == scene_graph_for("StackCube-v1").weights
+            (0.4, True)
+        """
+        adapter = SceneAdapter(
+            self.task,
+            parser=self.parser,
+            kinematics=self.kinematics,
+            predicates=dataclasses.replace(self.predicates, **(predicates or {})),
+            success_predicates=self.success_predicates,
+            collisions=self.collisions,
+            weights=dataclasses.replace(self.weights, **(weights or {})),
+        )
+        adapter._parsed = self._parsed  # same parser, same relations
+        return adapter
+
     def relations(self, instruction: str | NonTensorData | None = None) -> list[Relation]:
         """Goal relations of ``instruction`` (default: the task's own) over the task's nodes.
 

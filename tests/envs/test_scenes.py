@@ -368,3 +368,14 @@ def test_every_insertion_relation_holds_at_the_goal_pose(env_id, subject):
     assert short.violations()[inserted].min() > 0.005
     assert graph.insertion_depth() - short.insertion_depth() == pytest.approx(0.03, abs=1e-3)
     assert graph.insertion_depth().item() > 0.01  # in, past the face
+
+
+def test_with_options_layers_fields_on_the_adapter_and_leaves_it_unchanged():
+    base = scene_graph_for("StackCube-v1").with_options(predicates={"attach_rotation": False}, weights={"path": 1.0})
+    ranked = base.with_options(predicates={"tracking_gain": 0.4}, weights={"settle": 10.0})
+    assert (ranked.predicates.tracking_gain, ranked.predicates.attach_rotation) == (0.4, False)
+    assert (ranked.weights.settle, ranked.weights.path) == (10.0, 1.0)
+    assert base.predicates.tracking_gain == 1.0 and base.weights.settle == 0.0
+    assert ranked.relations() == base.relations() and ranked.kinematics is base.kinematics
+    with pytest.raises(TypeError, match="traking_gain"):
+        base.with_options(predicates={"traking_gain": 0.4})
