@@ -27,7 +27,7 @@ from forge_tree.envs.scenes import scene_graph_for, task_progress
 from forge_tree.evaluation.episode_log import EpisodeLog
 from forge_tree.evaluation.factory import EVALUATION_VARIANTS, HEAD_FOR_VARIANT, load_head, make_policy
 from forge_tree.evaluation.metrics import summarize_episodes
-from forge_tree.evaluation.report import markdown_table, plot_success, write_run
+from forge_tree.evaluation.report import plot_success, summary_markdown, write_run
 from forge_tree.evaluation.runner import run_episodes
 from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.modules.scene_options import PredicateOptions, ScoreWeights
@@ -138,14 +138,14 @@ def main(cfg: DictConfig) -> None:
         log.info("%s: success %.0f%% over %d episodes", name, 100 * summary["success"], summary["episodes"])
     for episode_log in finished_logs:  # kept until every run is written: a killed command skips the finished ones
         episode_log.remove()
-    table = markdown_table(rows)
+    table = summary_markdown(rows)
     plot_success(rows, out_dir / "success.png")
     print(table)
     print(f"\nwrote {out_dir}/summary.md, summary.json, success.png and one json/csv per run")
 
 
 def _write_summary(out_dir: Path, rows: list[dict]) -> None:
-    for name, text in (("summary.md", markdown_table(rows) + "\n"), ("summary.json", json.dumps(rows, indent=1))):
+    for name, text in (("summary.md", summary_markdown(rows) + "\n"), ("summary.json", json.dumps(rows, indent=1))):
         tmp = out_dir / f"{name}.tmp"
         tmp.write_text(text)
         os.replace(tmp, out_dir / name)

@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from forge_tree.evaluation.metrics import summarize_episodes
-from forge_tree.evaluation.report import markdown_table, plot_success, write_run
+from forge_tree.evaluation.report import plot_success, summary_markdown, write_run
 
 _RUN_KEYS = ("task", "variant", "budget", "checkpoint", "options")  # options: absent before session 6
 # policy options that only some variants read: runs of another variant may differ in them
@@ -92,7 +92,7 @@ def main() -> None:
         write_run(args.out, name, summary, episodes)
         rows.append(summary)
     rows.sort(key=lambda r: (r["task"], r["budget"] is not None, r["budget"] or 0, r["variant"]))
-    table = markdown_table(rows)
+    table = summary_markdown(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text(table + "\n")
     (args.out / "summary.json").write_text(json.dumps(rows, indent=1))

@@ -341,7 +341,8 @@ class TaskProgress:
     holds), ``terminal_error`` (m, the manipulated object to where the task wants it), ``lift_height``
     (m, that object's bottom above the table), ``insertion_depth`` (m, a bar's end past its hole's
     face; NaN for a task without an insertion), ``collision`` (a link penetrates an object or the
-    table), ``collision_penalty`` (m^2) and ``sat_<relation name>``.
+    table), ``collision_penalty`` (m^2), ``sat_<relation name>`` and ``held_<relation name>`` (that
+    relation's ``phi_r <= tolerance``: which goal relations an episode reached, one by one).
 
     Args:
         adapter: the task's :class:`SceneAdapter`.
@@ -401,6 +402,8 @@ class TaskProgress:
             columns["collision_penalty"] = progress["collision"].tolist()
         for name, sat in progress["relation_sat"].items():
             columns[f"sat_{name}"] = sat.tolist()
+        for name, phi in progress["violation"].items():
+            columns[f"held_{name}"] = (phi <= self.tolerance).tolist()
         return [dict(zip(columns, row)) for row in zip(*columns.values())]
 
     def __repr__(self) -> str:

@@ -46,7 +46,7 @@ def _share_at_least(values: Sequence[float], threshold: float) -> float:
     return float((known >= threshold).mean()) if known.size else float("nan")
 
 
-def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Aggregate per-episode records into the metrics of one (task, variant) run.
 
     Each record holds ``success_any`` and ``success_end`` (bools), ``steps``, ``plan_times`` (seconds
@@ -56,7 +56,9 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float
     episode), ``max_lift_height`` (m) and ``max_insertion_depth`` (m, insertion tasks). ``lifted`` is
     the share of episodes whose object rose :data:`LIFTED_HEIGHT_M` or more above the table, among
     those that report a height; ``entered`` the share whose bar went :data:`ENTERED_DEPTH_M` or more
-    past the hole's face, among those that report a depth (NaN for other tasks).
+    past the hole's face, among those that report a depth (NaN for other tasks). Where records hold
+    ``relations_end`` / ``relations_any`` (``{relation name: bool}``), the summary's entries of those
+    names give each relation's share of the episodes that report it.
     """
     n = len(episodes)
     if n == 0:
@@ -68,7 +70,7 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float
     times = times if times.size else np.zeros(1)
     actions = sum(int(e["actions"]) for e in episodes)
     nfe = sum(int(e["nfe"]) for e in episodes)
-    return {
+    summary = {
         "episodes": n,
         "success": any_ok / n,
         "success_ci_low": lo,
@@ -86,3 +88,13 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, float
         "entered": _share_at_least([e.get("max_insertion_depth", math.nan) for e in episodes], ENTERED_DEPTH_M),
         "steps_mean": float(np.mean([e["steps"] for e in episodes])),
     }
+    for key in ("relations_end", "relations_any"):
+        shares = _relation_shares([e[key] for e in episodes if key in e])
+        if shares:
+            summary[key] = shares
+    return summary
+
+
+def _relation_shares(flags: Sequence[Mapping[str, bool]]) -> dict[str, float]:
+    names = list(dict.fromkeys(name for f in flags for name in f))
+    return {name: float(np.mean([bool(f[name]) for f in flags if name in f])) for name in names}

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-__all__ = ["markdown_table", "write_run", "plot_success"]
+__all__ = ["markdown_table", "relations_table", "summary_markdown", "write_run", "plot_success"]
 
 _COLUMNS = (
     ("task", "task", "{}"),
@@ -60,6 +60,59 @@ def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join([head, sep, *body])
 
 
+def relations_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Each goal relation's share of episodes in which it held at the end / at some step, one line per run.
+
+    Rows are summaries with ``relations_end`` and ``relations_any`` (:func:`summarize_episodes`); rows
+    without them are left out, and the result is empty where no row has them. A relation a run's task
+    lacks reads ``-``.
+
+    Examples:
+        >>> row = {"task": "StackCube-v1", "variant": "mctd", "budget": 16, "episodes": 4,
+        ...        "relations_end": {"on_top_cubeA_cubeB": 0.25}, "relations_any": {"on_top_cubeA_cubeB": 0.5}}
+        >>> print(relations_table([row]))
+        | task | variant | budget | N | on_top_cubeA_cubeB (end / any) |
+        |---|---|---|---|---|
+        | StackCube-v1 | mctd | 16 | 4 | 25% / 50% |
+    """
+    rows = [r for r in rows if r.get("relations_end") is not None and r.get("relations_any") is not None]
+    names = list(dict.fromkeys(name for r in rows for name in (*r["relations_end"], *r["relations_any"])))
+    if not names:
+        return ""
+
+    def cell(row: Mapping[str, Any], name: str) -> str:
+        end, any_step = row["relations_end"].get(name), row["relations_any"].get(name)
+        return "-" if end is None or any_step is None else f"{end:.0%} / {any_step:.0%}"
+
+    head = "| task | variant | budget | N | " + " | ".join(f"{n} (end / any)" for n in names) + " |"
+    sep = "|" + "|".join("---" for _ in range(4 + len(names))) + "|"
+    body = [
+        f"| {r['task']} | {r['variant']} | {r.get('budget') or '-'} | {r['episodes']} | "
+        + " | ".join(cell(r, n) for n in names) + " |"
+        for r in rows
+    ]
+    return "\n".join([head, sep, *body])
+
+
+def summary_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+    """:func:`markdown_table`, then :func:`relations_table` where some row reports relations."""
+    relations = relations_table(rows)
+    if not relations:
+        return markdown_table(rows)
+    return f"{markdown_table(rows)}\n\nGoal relations held, share of episodes: at the last step / at some step\n\n{relations}"
+
+
+def _flat(record: Mapping[str, Any]) -> dict[str, Any]:
+    """One CSV row: nested dicts (the relation flags) become ``key.name`` columns."""
+    row: dict[str, Any] = {}
+    for key, value in record.items():
+        if isinstance(value, Mapping):
+            row.update({f"{key}.{name}": v for name, v in value.items()})
+        else:
+            row[key] = value
+    return row
+
+
 def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
@@ -72,14 +125,15 @@ def write_run(out_dir: str | os.PathLike, name: str, summary: Mapping[str, Any],
     out.mkdir(parents=True, exist_ok=True)
     clean = [{k: v for k, v in e.items() if k != "frames"} for e in episodes]
     _atomic_write(out / f"{name}.json", json.dumps({"summary": summary, "episodes": clean}, indent=1))
-    keys = [k for k in clean[0] if k != "plan_times"] if clean else []
+    flat = [_flat(e) for e in clean]
+    keys = [k for k in dict.fromkeys(k for row in flat for k in row) if k != "plan_times"]
     tmp = out / f"{name}.csv.tmp"
     with tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys + ["plan_time_mean_s"])
         writer.writeheader()
-        for e in clean:
+        for e, row in zip(clean, flat):
             times = e.get("plan_times") or []
-            writer.writerow({**{k: e[k] for k in keys}, "plan_time_mean_s": sum(times) / len(times) if times else ""})
+            writer.writerow({**{k: row.get(k, "") for k in keys}, "plan_time_mean_s": sum(times) / len(times) if times else ""})
     os.replace(tmp, out / f"{name}.csv")
 
 

@@ -17,8 +17,10 @@ logger = logging.getLogger(__name__)
 
 # metrics_fn(tensordict of one step's "next" state, flattened to [N]) -> per env dict of
 # {"collision": bool, "relation_sat": float, "terminal_error": float, "lift_height": float,
-#  "insertion_depth": float (NaN or absent without an insertion)}
+#  "insertion_depth": float (NaN or absent without an insertion),
+#  "held_<relation name>": bool, one per goal relation (optional)}
 MetricsFn = Callable[[TensorDictBase], Sequence[dict[str, float]]]
+_HELD = "held_"
 
 
 class EvaluationPolicy(Protocol):
@@ -72,8 +74,10 @@ def run_episodes(
     ``metrics_fn``), ``terminal_error`` and ``relation_sat`` (at the last step), the partial progress
     over the episode (``best_terminal_error``, the smallest terminal error at any step, and
     ``max_lift_height``, how high the manipulated object's bottom rose above the table, and
-    ``max_insertion_depth``, how far a bar's end went past its hole's face; NaN where not reported), ``wall_s`` and,
-    with ``record_frames``, ``frames``.
+    ``max_insertion_depth``, how far a bar's end went past its hole's face; NaN where not reported), ``wall_s``,
+    where ``metrics_fn`` reports ``held_<relation name>`` flags, ``relations_end`` and ``relations_any``
+    (``{relation name: bool}``: the relation held at the last step, at some step) and, with
+    ``record_frames``, ``frames``.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -131,6 +135,7 @@ def _run_round(
     best_error = np.full(n, np.inf)
     max_lift = np.full(n, -np.inf)
     max_depth = np.full(n, -np.inf)
+    relations_any: list[dict[str, bool]] = [{} for _ in range(n)]
     frames: list[np.ndarray] = []
     for step in range(max_steps):
         with torch.no_grad():
@@ -156,6 +161,8 @@ def _run_round(
                     depth = m.get("insertion_depth", math.nan)
                     if math.isfinite(depth):
                         max_depth[i] = max(max_depth[i], depth)
+                    for name, held in _held_relations(m).items():
+                        relations_any[i][name] = relations_any[i].get(name, False) or held
         if record_frames:
             frames.append(_frame(env))
         finished |= hold >= success_hold_steps
@@ -185,10 +192,17 @@ def _run_round(
             "max_insertion_depth": float(max_depth[i]) if np.isfinite(max_depth[i]) else math.nan,
             "wall_s": wall,
         }
+        if relations_any[i]:
+            rec["relations_end"] = _held_relations(last_metrics[i])
+            rec["relations_any"] = dict(relations_any[i])
         if record_frames:
             rec["frames"] = frames
         out.append(rec)
     return out
+
+
+def _held_relations(metrics: dict[str, Any]) -> dict[str, bool]:
+    return {key[len(_HELD):]: bool(value) for key, value in metrics.items() if key.startswith(_HELD)}
 
 
 def _frame(env: EnvBase) -> np.ndarray:

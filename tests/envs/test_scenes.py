@@ -182,6 +182,10 @@ class TestAdapter:
         if has_insertion:
             assert metrics["insertion_depth"] < 0  # at reset every bar is outside its hole
         assert 0.0 < metrics["relation_sat"] <= 1.0
+        held = {k[len("held_"):]: v for k, v in metrics.items() if k.startswith("held_")}
+        assert set(held) == set(progress["violation"].keys())  # one flag per goal relation
+        assert held == {n: bool(progress["violation", n].item() <= 0) for n in held}
+        assert all(held.values()) == metrics["satisfied"] and not all(held.values())
 
 
 @pytest.fixture(scope="module")

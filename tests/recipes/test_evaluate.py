@@ -10,7 +10,7 @@ import torch
 
 from forge_tree.evaluation.factory import CheckpointError, load_head, make_policy
 from forge_tree.evaluation.metrics import summarize_episodes, wilson_interval
-from forge_tree.evaluation.report import markdown_table
+from forge_tree.evaluation.report import markdown_table, relations_table, write_run
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints" / "StackCube-v1"
@@ -45,7 +45,11 @@ def test_evaluate_smoke_run(tmp_path):
     assert all(e["steps"] == 8 for e in episodes)
     for e in episodes:  # partial progress: the best step is no worse than the last, the cube starts on the table
         assert e["best_terminal_error"] <= e["terminal_error"] and e["max_lift_height"] > -0.01
-    assert (out / "summary.md").read_text().startswith("| task |")
+    for e in episodes:  # each goal relation, held at the last step and at some step
+        assert set(e["relations_end"]) == set(e["relations_any"]) == {"on_top_cubeA_cubeB", "released_cubeA"}
+        assert all(e["relations_any"][n] for n, held in e["relations_end"].items() if held)
+    summary_md = (out / "summary.md").read_text()
+    assert summary_md.startswith("| task |") and "| on_top_cubeA_cubeB (end / any) |" in summary_md
     assert (out / "success.png").stat().st_size > 0
 
 
@@ -218,6 +222,34 @@ def test_entered_counts_bars_a_centimetre_past_the_face_and_the_table_shows_it_o
     assert "| entered | max depth (m) |" in markdown_table([row, stack])
     assert "| 33% | 0.007 |" in markdown_table([row]) and "| - | - |" in markdown_table([row, stack])
     assert "entered" not in markdown_table([stack])
+
+
+def test_relation_shares_count_the_episodes_that_report_each_relation(tmp_path):
+    rec = dict(success_any=False, success_end=False, steps=4, plan_times=[0.5], nfe=8, actions=4,
+               collisions=0, terminal_error=0.1, relation_sat=0.5)
+    flags = [({"near": True, "released": True}, {"near": True, "released": True}),
+             ({"near": False, "released": True}, {"near": True, "released": True}),
+             ({"near": False}, {"near": False})]  # the third reports no `released`
+    episodes = [{**rec, "relations_end": end, "relations_any": any_} for end, any_ in flags]
+    episodes.append(rec)  # a record from before the flags (a resumed log): counted nowhere
+    s = summarize_episodes(episodes)
+    assert s["relations_end"] == {"near": pytest.approx(1 / 3), "released": 1.0}
+    assert s["relations_any"] == {"near": pytest.approx(2 / 3), "released": 1.0}
+    assert "relations_end" not in summarize_episodes([rec])
+    row = {**s, "task": "StackPyramid-v1", "variant": "diffusion_policy", "budget": None}
+    other = {"task": "PickCube-v1", "variant": "mctd", "budget": 16, "episodes": 2,
+             "relations_end": {"grasped": 0.5}, "relations_any": {"grasped": 1.0}}
+    table = relations_table([row, other, {**rec, "task": "x"}]).splitlines()
+    assert table[0] == "| task | variant | budget | N | near (end / any) | released (end / any) | grasped (end / any) |"
+    assert table[2] == "| StackPyramid-v1 | diffusion_policy | - | 4 | 33% / 67% | 100% / 100% | - |"
+    assert table[3] == "| PickCube-v1 | mctd | 16 | 2 | - | - | 50% / 100% |" and len(table) == 4
+    assert relations_table([{**rec, "task": "x"}]) == ""
+    write_run(tmp_path, "run", s, episodes)  # the CSV: one column per relation flag, blank where absent
+    lines = (tmp_path / "run.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    assert {"relations_end.near", "relations_end.released", "relations_any.near"} <= set(header)
+    assert lines[-1].split(",")[header.index("relations_end.near")] == ""
+    assert json.loads((tmp_path / "run.json").read_text())["episodes"][0]["relations_end"] == flags[0][0]
 
 
 @pytest.mark.parametrize("name", ["df_stage.pt", "dp_full_sequence.pt"])
