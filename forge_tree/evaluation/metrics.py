@@ -58,7 +58,8 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     those that report a height; ``entered`` the share whose bar went :data:`ENTERED_DEPTH_M` or more
     past the hole's face, among those that report a depth (NaN for other tasks). Where records hold
     ``relations_end`` / ``relations_any`` (``{relation name: bool}``), the summary's entries of those
-    names give each relation's share of the episodes that report it.
+    names give each relation's share of the episodes that report it, and ``relations_episodes`` how
+    many episodes report relations (a resumed log's older episodes do not).
     """
     n = len(episodes)
     if n == 0:
@@ -92,6 +93,8 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         shares = _relation_shares([e[key] for e in episodes if key in e])
         if shares:
             summary[key] = shares
+    if "relations_end" in summary:
+        summary["relations_episodes"] = sum("relations_end" in e for e in episodes)
     return summary
 
 

@@ -64,8 +64,8 @@ def relations_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """Each goal relation's share of episodes in which it held at the end / at some step, one line per run.
 
     Rows are summaries with ``relations_end`` and ``relations_any`` (:func:`summarize_episodes`); rows
-    without them are left out, and the result is empty where no row has them. A relation a run's task
-    lacks reads ``-``.
+    without them are left out, and the result is empty where no row has them. ``N`` counts the
+    episodes that report relations (``relations_episodes``). A relation a run's task lacks reads ``-``.
 
     Examples:
         >>> row = {"task": "StackCube-v1", "variant": "mctd", "budget": 16, "episodes": 4,
@@ -87,7 +87,7 @@ def relations_table(rows: Sequence[Mapping[str, Any]]) -> str:
     head = "| task | variant | budget | N | " + " | ".join(f"{n} (end / any)" for n in names) + " |"
     sep = "|" + "|".join("---" for _ in range(4 + len(names))) + "|"
     body = [
-        f"| {r['task']} | {r['variant']} | {r.get('budget') or '-'} | {r['episodes']} | "
+        f"| {r['task']} | {r['variant']} | {r.get('budget') or '-'} | {r.get('relations_episodes', r['episodes'])} | "
         + " | ".join(cell(r, n) for n in names) + " |"
         for r in rows
     ]

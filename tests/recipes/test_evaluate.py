@@ -235,13 +235,14 @@ def test_relation_shares_count_the_episodes_that_report_each_relation(tmp_path):
     s = summarize_episodes(episodes)
     assert s["relations_end"] == {"near": pytest.approx(1 / 3), "released": 1.0}
     assert s["relations_any"] == {"near": pytest.approx(2 / 3), "released": 1.0}
-    assert "relations_end" not in summarize_episodes([rec])
+    assert s["relations_episodes"] == 3 and s["episodes"] == 4
+    assert "relations_end" not in summarize_episodes([rec]) and "relations_episodes" not in summarize_episodes([rec])
     row = {**s, "task": "StackPyramid-v1", "variant": "diffusion_policy", "budget": None}
     other = {"task": "PickCube-v1", "variant": "mctd", "budget": 16, "episodes": 2,
              "relations_end": {"grasped": 0.5}, "relations_any": {"grasped": 1.0}}
     table = relations_table([row, other, {**rec, "task": "x"}]).splitlines()
     assert table[0] == "| task | variant | budget | N | near (end / any) | released (end / any) | grasped (end / any) |"
-    assert table[2] == "| StackPyramid-v1 | diffusion_policy | - | 4 | 33% / 67% | 100% / 100% | - |"
+    assert table[2] == "| StackPyramid-v1 | diffusion_policy | - | 3 | 33% / 67% | 100% / 100% | - |"
     assert table[3] == "| PickCube-v1 | mctd | 16 | 2 | - | - | 50% / 100% |" and len(table) == 4
     assert relations_table([{**rec, "task": "x"}]) == ""
     write_run(tmp_path, "run", s, episodes)  # the CSV: one column per relation flag, blank where absent
