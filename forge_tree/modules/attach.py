@@ -13,7 +13,13 @@ rule, applied token by token:
   wrist turns the object and swings a long one held near its end; without them it sits at
   ``tcp + offset`` and keeps its orientation;
 - on an opening token it is released and stays where it was let go (no drop to a support: the
-  vertical tolerance of ``on_top`` absorbs a low release).
+  vertical tolerance of ``on_top`` absorbs a low release);
+- with ``drag_height > 0``, a gripper that is closed and holds nothing *drags* an object it presses
+  on: while the TCP is within ``drag_radius`` of the object's centre horizontally and less than
+  ``drag_height`` above it, the object's centre follows the TCP horizontally with the offset frozen
+  when the press began, its height and orientation kept. It is let go when the TCP lifts or the
+  gripper opens. ManiSkill's StackPyramid solution moves cubeA next to cubeB that way, with the
+  closed fingers on the cube's top (the TCP 2.9 cm above its centre in the demonstrations).
 
 Poses of attached objects are differentiable functions of the TCP poses (through the offset and the
 current TCP); the attach decisions themselves are discrete.
@@ -38,11 +44,14 @@ class AttachRollout(NamedTuple):
         held: ``[..., L, N]`` bool, True while an object is attached.
         object_rotation: ``[..., L, N, 3, 3]`` object orientations after each token; ``None`` when
             the rollout was given no TCP orientations (objects keep theirs).
+        dragged: ``[..., L, N]`` bool, True while a closed, empty gripper drags an object (``None``
+            when dragging is off).
     """
 
     object_position: Tensor
     held: Tensor
     object_rotation: Tensor | None = None
+    dragged: Tensor | None = None
 
 
 def gripper_closed(gripper: Tensor, *, threshold: float = 0.0) -> Tensor:
@@ -90,6 +99,8 @@ def attach_rollout(
     tcp_rotation: Tensor | None = None,
     object_rotation: Tensor | None = None,
     tcp_rotation_start: Tensor | None = None,
+    drag_radius: float = 0.02,
+    drag_height: float = 0.0,
 ) -> AttachRollout:
     """Roll the attach model along a plan.
 
@@ -113,6 +124,9 @@ def attach_rollout(
         object_rotation: ``[..., N, 3, 3]`` object orientations before the first token.
         tcp_rotation_start: ``[..., 3, 3]`` TCP orientation before the first token; required with
             ``tcp_rotation`` and ``held``.
+        drag_radius: a closed, empty gripper drags an object whose centre is this close to the TCP
+            horizontally (m).
+        drag_height: ... and less than this below the TCP (m); ``0`` turns dragging off.
 
     Returns:
         An :class:`AttachRollout`.
@@ -131,6 +145,11 @@ def attach_rollout(
         ...     object_rotation=torch.eye(3).expand(1, 3, 3))
         >>> turned.object_position[-1, 0]  # swung round to +y of the last TCP position
         tensor([0.1000, 0.0500, 0.2000])
+        >>> press = torch.tensor([[0.0, 0.0, 0.05], [0.1, 0.0, 0.05], [0.1, 0.0, 0.2], [0.3, 0.0, 0.2]])
+        >>> dragged = attach_rollout(press, torch.ones(4, dtype=torch.bool), cube, was_closed=True,
+        ...     drag_height=0.04)
+        >>> dragged.object_position[-1, 0]  # slid 10 cm with the closed fingers, left when they lifted
+        tensor([0.1000, 0.0000, 0.0200])
     """
     batch = torch.broadcast_shapes(tcp_position.shape[:-2], closed.shape[:-1], object_position.shape[:-2])
     length = tcp_position.shape[-2]
@@ -152,9 +171,14 @@ def attach_rollout(
         previous_closed = attached.any(-1)
     else:
         previous_closed = torch.as_tensor(was_closed, device=closed.device).expand(batch)
+    if drag_height < 0.0 or drag_radius <= 0.0:
+        raise ValueError(
+            f"attach_rollout: drag_height must be >= 0 and drag_radius > 0, got {drag_height} and {drag_radius}"
+        )
+    drag = _Drag(drag_radius, drag_height, position) if drag_height > 0.0 else None
     if tcp_rotation is None:
         return _translate_rollout(
-            tcp_position, closed, position, attached, offset, previous_closed, grasp_radius, grasp_axis
+            tcp_position, closed, position, attached, offset, previous_closed, grasp_radius, grasp_axis, drag
         )
     if object_rotation is None:
         raise ValueError("attach_rollout: `tcp_rotation` needs `object_rotation`, the objects' orientations")
@@ -181,12 +205,17 @@ def attach_rollout(
         attached = attached | caught
         position = torch.where(attached.unsqueeze(-1), tcp.unsqueeze(-2) + _from_frame(frame, local), position)
         rotation = torch.where(attached[..., None, None], frame @ relative, rotation)
+        if drag is not None:
+            position = drag.step(position, tcp, now_closed & ~attached.any(-1))
         positions.append(position)
         rotations.append(rotation)
         helds.append(attached)
         previous_closed = now_closed
     return AttachRollout(
-        torch.stack(positions, dim=-3), torch.stack(helds, dim=-2), torch.stack(rotations, dim=-4)
+        torch.stack(positions, dim=-3),
+        torch.stack(helds, dim=-2),
+        torch.stack(rotations, dim=-4),
+        None if drag is None else drag.history(),
     )
 
 
@@ -215,6 +244,38 @@ def _catch(
         )
 
 
+class _Drag:
+    """Per-token state of the drag rule: which object a closed, empty gripper drags, at what offset."""
+
+    def __init__(self, radius: float, height: float, position: Tensor) -> None:
+        self.radius, self.height = radius, height
+        self.dragged = torch.zeros(position.shape[:-1], dtype=torch.bool, device=position.device)
+        self.offset = torch.zeros_like(position[..., :2])
+        self.steps: list[Tensor] = []
+
+    def step(self, position: Tensor, tcp: Tensor, free: Tensor) -> Tensor:
+        """Objects after one token, ``free`` ``[...]`` where the gripper is closed on nothing."""
+        tcp = tcp.unsqueeze(-2)
+        with torch.no_grad():
+            horizontal = (position[..., :2] - tcp[..., :2]).norm(dim=-1)
+            pressed = free.unsqueeze(-1) & (tcp[..., 2] - position[..., 2] < self.height)
+            keep = self.dragged & pressed
+            reachable = pressed & (horizontal < self.radius) & ~keep.any(-1, keepdim=True)
+            nearest = torch.where(reachable, horizontal, torch.full_like(horizontal, float("inf"))).argmin(-1)
+            start = reachable & (
+                torch.arange(position.shape[-2], device=position.device) == nearest.unsqueeze(-1)
+            )
+        self.offset = torch.where(start.unsqueeze(-1), position[..., :2] - tcp[..., :2], self.offset)
+        self.dragged = keep | start
+        moved = torch.cat([tcp[..., :2].expand_as(self.offset) + self.offset, position[..., 2:]], dim=-1)
+        self.steps.append(self.dragged)
+        return torch.where(self.dragged.unsqueeze(-1), moved, position)
+
+    def history(self) -> Tensor:
+        """``[..., L, N]`` the dragged flags of every token so far."""
+        return torch.stack(self.steps, dim=-2)
+
+
 def _translate_rollout(
     tcp_position: Tensor,
     closed: Tensor,
@@ -224,6 +285,7 @@ def _translate_rollout(
     previous_closed: Tensor,
     grasp_radius: float,
     grasp_axis: Tensor | None,
+    drag: _Drag | None,
 ) -> AttachRollout:
     """The rollout without TCP orientations: held objects translate with the TCP."""
     positions, helds = [], []
@@ -235,7 +297,11 @@ def _translate_rollout(
         offset = torch.where(caught.unsqueeze(-1), position - tcp.unsqueeze(-2), offset)
         attached = attached | caught
         position = torch.where(attached.unsqueeze(-1), tcp.unsqueeze(-2) + offset, position)
+        if drag is not None:
+            position = drag.step(position, tcp, now_closed & ~attached.any(-1))
         positions.append(position)
         helds.append(attached)
         previous_closed = now_closed
-    return AttachRollout(torch.stack(positions, dim=-3), torch.stack(helds, dim=-2))
+    return AttachRollout(
+        torch.stack(positions, dim=-3), torch.stack(helds, dim=-2), None, None if drag is None else drag.history()
+    )

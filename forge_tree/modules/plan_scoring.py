@@ -196,6 +196,8 @@ def rollout(
         tcp_rotation=tcp_rotation,
         object_rotation=None if tcp_rotation is None else graph.align(graph.object_rotation, ndim),
         tcp_rotation_start=None if tcp_rotation is None else graph.align(graph.tcp_rotation, ndim),
+        drag_radius=graph.predicate_options.drag_radius,
+        drag_height=graph.predicate_options.drag_height,
     )
     opening = _finger_gap(gripper)
     final = SceneState(

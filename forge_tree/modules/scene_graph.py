@@ -366,18 +366,24 @@ class SceneGraph:
         return SceneState(self.objects["position"], self.gripper["position"], self.gripper["opening"])
 
     def held_objects(self, state: SceneState | None = None) -> Tensor:
-        """``[..., N]`` bool: the one object (at most) that ``grasped`` holds in ``state``."""
+        """``[..., N]`` bool: the one object (at most) that ``grasped`` holds in ``state``.
+
+        With the attach model's drag on (``PredicateOptions.drag_height > 0``) an object also needs
+        the finger gap wider than half its thinnest width: fingers closed past it press on it, empty,
+        and drag it rather than hold it.
+        """
         state = self.state() if state is None else state
         ndim = state.tcp_position.dim() - 1
         tcp = state.tcp_position.unsqueeze(-2)
         reach_point = P.grasp_point(state.object_position, self.align(self.grasp_axis, ndim), tcp)
+        closed_width = self.align(self.closed_width, ndim)
+        opening = state.gripper_opening.unsqueeze(-1)
         phi = P.grasped_violation(
-            reach_point,
-            tcp,
-            state.gripper_opening.unsqueeze(-1),
-            self.align(self.closed_width, ndim),
-            radius=self.predicate_options.grasp_radius,
+            reach_point, tcp, opening, closed_width, radius=self.predicate_options.grasp_radius
         )
+        if self.predicate_options.drag_height > 0.0:
+            empty = opening <= (closed_width - self.predicate_options.grasp_slack) / 2.0
+            phi = torch.where(empty, torch.full_like(phi, float("inf")), phi)
         distance = (reach_point - tcp).norm(dim=-1)
         candidate = torch.where(phi <= 0, distance, torch.full_like(distance, float("inf")))
         nearest = candidate.argmin(-1, keepdim=True)

@@ -46,6 +46,10 @@ class PredicateOptions:
             observed ``arm_joints`` (``q_t = q_{t-1} + g (a_t - q_{t-1})``). ManiSkill's Panda under
             ``pd_joint_pos`` follows that with ``g`` about 0.4 (about 1.5 steps behind a ramp;
             tests/envs/test_joint_tracking.py). ``1.0``: the arm reaches every target at once.
+        drag_radius: the attach model's drag (:func:`~forge_tree.modules.attach.attach_rollout`):
+            a closed gripper holding nothing drags an object whose centre is this close to the TCP
+            horizontally (m).
+        drag_height: ... and less than this below the TCP (m); ``0`` (the default): no dragging.
 
     Examples:
         >>> PredicateOptions(on_top_horizontal_tolerance=0.01).gamma
@@ -69,10 +73,17 @@ class PredicateOptions:
     approach_standoff: float = 0.01
     attach_rotation: bool = True
     tracking_gain: float = 1.0
+    drag_radius: float = 0.02
+    drag_height: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 < float(self.tracking_gain) <= 1.0:
             raise ValueError(f"PredicateOptions.tracking_gain must be in (0, 1], got {self.tracking_gain}")
+        if float(self.drag_height) < 0.0 or float(self.drag_radius) <= 0.0:
+            raise ValueError(
+                "PredicateOptions.drag_height must be >= 0 and drag_radius > 0, "
+                f"got {self.drag_height} and {self.drag_radius}"
+            )
 
 
 @dataclass(frozen=True)

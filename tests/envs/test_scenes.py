@@ -383,3 +383,40 @@ def test_with_options_layers_fields_on_the_adapter_and_leaves_it_unchanged():
     assert ranked.relations() == base.relations() and ranked.kinematics is base.kinematics
     with pytest.raises(TypeError, match="traking_gain"):
         base.with_options(predicates={"traking_gain": 0.4})
+
+
+@pytest.fixture(scope="module")
+def pyramid_episode(tmp_path_factory):
+    from forge_tree.data.trajectories import read_trajectories
+    from forge_tree.envs.demos import DemoConfig, generate_demos
+
+    out = tmp_path_factory.mktemp("pyramid") / "StackPyramid-v1"
+    # seed 2: the first seed the motion planner solves, which pushes cubeA 7.8 cm
+    generate_demos(DemoConfig("StackPyramid-v1", str(out), num_episodes=1, start_seed=2, episodes_per_shard=1))
+    return read_trajectories(out)[0]
+
+
+def test_the_drag_puts_cubea_where_the_motion_planners_push_leaves_it(pyramid_episode):
+    """ManiSkill's StackPyramid solution presses the closed fingers on cubeA and slides it next to
+    cubeB. Rolling the demo's own joint targets from its first frame through the attach model, the
+    drag (on while the commanded TCP is under 3 cm above the cube's centre, the height of the fingers
+    on its top) ends cubeA within 1 cm of where ManiSkill has it; without the drag the model leaves
+    it where it was, the whole push off. The empty closed gripper never counts as holding cubeA."""
+    from forge_tree.modules.plan_scoring import rollout
+
+    scene = episode_scene(pyramid_episode)
+    truth = scene["cubeA", "position"]
+    pushed = float((truth[-1, :2] - truth[0, :2]).norm())
+    plan = torch.as_tensor(pyramid_episode.actions).to(truth)
+    errors = {}
+    for height in (0.0, 0.03):
+        adapter = scene_graph_for("StackPyramid-v1").with_options(predicates={"drag_height": height})
+        graph = adapter(scene[0])
+        cube = graph.index("cubeA")
+        end = rollout(graph, plan).object_position[-1, cube, :2]
+        errors[height] = float((end - truth[-1, :2]).norm())
+    assert pushed > 0.05
+    assert errors[0.0] == pytest.approx(pushed, abs=1e-3)
+    assert errors[0.03] < 0.01, errors
+    dragging = scene_graph_for("StackPyramid-v1").with_options(predicates={"drag_height": 0.03})(scene)
+    assert not dragging.held_objects()[:, dragging.index("cubeA")].any()

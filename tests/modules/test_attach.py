@@ -190,3 +190,79 @@ class TestRigidAttach:
         tcp = self.tcp.clone().requires_grad_()
         angle = torch.tensor([0.4, 0.9], dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(held_pose, (tcp, angle))
+
+
+class TestDrag:
+    """A closed gripper holding nothing drags the object it presses on (StackPyramid's push)."""
+
+    # closed from the start; pressed on cube 0 (1 cm above its centre), slid 5 cm in x then 3 cm in
+    # y, lifted, then swept back low over where the cube was
+    tcp = _path(
+        [0.005, 0.0, 0.03], [0.055, 0.0, 0.03], [0.055, 0.03, 0.03], [0.055, 0.03, 0.10], [0.0, 0.0, 0.03]
+    )
+    closed = torch.ones(5, dtype=torch.bool)
+
+    def test_off_by_default(self):
+        out = attach_rollout(self.tcp, self.closed, CUBES, was_closed=True)
+        assert out.dragged is None
+        assert torch.equal(out.object_position, CUBES.expand(5, 2, 3))
+
+    def test_the_cube_follows_the_tcp_horizontally_with_the_press_offset_and_stays_when_it_lifts(self):
+        out = attach_rollout(self.tcp, self.closed, CUBES, was_closed=True, drag_height=0.03)
+        assert torch.equal(out.dragged[:, 0], torch.tensor([True, True, True, False, False]))
+        assert not out.dragged[:, 1].any() and not out.held.any()
+        # offset frozen on the first token: the cube's centre 5 mm behind the TCP in x
+        expected = _path([0.0, 0.0, 0.02], [0.05, 0.0, 0.02], [0.05, 0.03, 0.02], [0.05, 0.03, 0.02], [0.05, 0.03, 0.02])
+        torch.testing.assert_close(out.object_position[:, 0], expected)
+        assert torch.equal(out.object_position[:, 1], CUBES[1].expand(5, 3))
+
+    def test_a_tcp_out_of_the_radius_or_too_high_drags_nothing(self):
+        beside = self.tcp + torch.tensor([0.0, 0.025, 0.0], dtype=torch.float64)
+        assert not attach_rollout(beside, self.closed, CUBES, was_closed=True, drag_height=0.03).dragged.any()
+        above = self.tcp + torch.tensor([0.0, 0.0, 0.02], dtype=torch.float64)
+        assert not attach_rollout(above, self.closed, CUBES, was_closed=True, drag_height=0.03).dragged.any()
+
+    def test_an_open_or_holding_gripper_drags_nothing(self):
+        opened = attach_rollout(self.tcp, ~self.closed, CUBES, drag_height=0.03)
+        assert not opened.dragged.any()
+        holding = attach_rollout(
+            self.tcp, self.closed, CUBES, held=torch.tensor([False, True]), tcp_start=_path(0.2, 0.0, 0.03),
+            drag_height=0.03,
+        )
+        assert not holding.dragged.any() and holding.held[:, 1].all()
+
+    def test_opening_lets_go(self):
+        closed = torch.tensor([True, True, False, False, False])
+        out = attach_rollout(self.tcp, closed, CUBES, was_closed=True, drag_height=0.03)
+        assert torch.equal(out.dragged[:, 0], torch.tensor([True, True, False, False, False]))
+        torch.testing.assert_close(out.object_position[-1, 0], _path(0.05, 0.0, 0.02))
+
+    def test_the_rigid_rollout_drags_as_the_translating_one_does(self):
+        eye = torch.eye(3, dtype=torch.float64)
+        rigid = attach_rollout(
+            self.tcp, self.closed, CUBES, was_closed=True, drag_height=0.03,
+            tcp_rotation=eye.expand(5, 3, 3), object_rotation=eye.expand(2, 3, 3),
+        )
+        plain = attach_rollout(self.tcp, self.closed, CUBES, was_closed=True, drag_height=0.03)
+        torch.testing.assert_close(rigid.object_position, plain.object_position)
+        assert torch.equal(rigid.dragged, plain.dragged)
+        torch.testing.assert_close(rigid.object_rotation, eye.expand(5, 2, 3, 3))
+
+    def test_gradients_reach_the_tcp_path(self):
+        tcp = self.tcp.clone().requires_grad_(True)
+        out = attach_rollout(tcp, self.closed, CUBES, was_closed=True, drag_height=0.03)
+        out.object_position[-1, 0, 0].backward()
+        # the cube's final x: the TCP's x on the last dragged token (2) plus the offset frozen on token 0
+        expected = torch.zeros_like(tcp)
+        expected[2, 0], expected[0, 0] = 1.0, -1.0
+        torch.testing.assert_close(tcp.grad, expected)
+
+    def test_a_batch_drags_independently(self):
+        tcp = torch.stack([self.tcp, self.tcp + torch.tensor([0.0, 0.0, 0.05], dtype=torch.float64)])
+        out = attach_rollout(tcp, self.closed, CUBES, was_closed=True, drag_height=0.03)
+        assert out.dragged[0, :3, 0].all() and not out.dragged[1].any()
+
+    @pytest.mark.parametrize("options", [{"drag_height": -0.01}, {"drag_height": 0.03, "drag_radius": 0.0}])
+    def test_bad_drag_options_are_refused(self, options):
+        with pytest.raises(ValueError, match="drag"):
+            attach_rollout(self.tcp, self.closed, CUBES, **options)

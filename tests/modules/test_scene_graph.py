@@ -175,3 +175,20 @@ class TestRelationsOnTheScene:
     def test_repr_lists_objects_and_relations(self):
         graph = SceneGraph.from_scene(_scene(cube=(0.1, 0.0, 0.02)), [Relation("grasped", "cube")])
         assert "grasped(cube)" in repr(graph) and "'cube'" in repr(graph)
+
+
+@pytest.mark.parametrize(("opening", "held_without_drag", "held_with_drag"), [(0.04, True, True), (0.0, True, False)])
+def test_an_empty_closed_gripper_on_a_cube_holds_it_only_without_the_drag(opening, held_without_drag, held_with_drag):
+    """StackPyramid's push: the closed fingers on cubeA's top, the TCP 2.9 cm above its centre (within
+    the 3 cm grasp radius). With the drag on, fingers closed past half the cube's width hold nothing."""
+    scene = _scene(tcp=(0.0, 0.0, 0.049), opening=opening, cubeA=(0.0, 0.0, 0.02))
+    plain = SceneGraph.from_scene(scene, [])
+    dragging = SceneGraph.from_scene(scene, [], predicates=PredicateOptions(drag_height=0.03))
+    assert bool(plain.held_objects()[0]) is held_without_drag
+    assert bool(dragging.held_objects()[0]) is held_with_drag
+
+
+@pytest.mark.parametrize("options", [{"drag_height": -0.01}, {"drag_radius": 0.0}])
+def test_bad_drag_options_name_the_field(options):
+    with pytest.raises(ValueError, match="drag_height must be >= 0 and drag_radius > 0"):
+        PredicateOptions(**options)
