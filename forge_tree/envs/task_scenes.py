@@ -113,14 +113,17 @@ TASK_SCENES: dict[str, TaskScene] = {
             ),
         ),
         # A next to B: |xy| <= |2 half_size_xy| + 0.005; C on A and on B: same xy and |dz| > 0.02;
-        # A and C not grasped (and static). The planner's tolerances let C sit across A and B.
+        # A and C not grasped (and static). The planner's tolerances let C sit across A and B; its
+        # attach model drags a cube the closed fingers press on (TCP under 3 cm above the centre),
+        # as ManiSkill's solution pushes A to B (benchmarks/drag_agreement.py)
         TaskScene(
             "StackPyramid-v1",
             subject="cubeC",
             target=_on_top_of_both("cubeA", "cubeB", "cubeC"),
             aliases={"red": "cubeA", "green": "cubeB", "blue": "cubeC"},
             predicates=PredicateOptions(
-                near_radius=0.05, on_top_horizontal_tolerance=0.035, on_top_vertical_tolerance=0.01
+                near_radius=0.05, on_top_horizontal_tolerance=0.035, on_top_vertical_tolerance=0.01,
+                drag_height=0.03,
             ),
             success_predicates=PredicateOptions(
                 near_radius=2 * _CUBE_XY + 0.005,

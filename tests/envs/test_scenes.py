@@ -418,5 +418,7 @@ def test_the_drag_puts_cubea_where_the_motion_planners_push_leaves_it(pyramid_ep
     assert pushed > 0.05
     assert errors[0.0] == pytest.approx(pushed, abs=1e-3)
     assert errors[0.03] < 0.01, errors
-    dragging = scene_graph_for("StackPyramid-v1").with_options(predicates={"drag_height": 0.03})(scene)
+    dragging = scene_graph_for("StackPyramid-v1")(scene)  # the task's planner drags by default
+    assert dragging.predicate_options.drag_height == 0.03
     assert not dragging.held_objects()[:, dragging.index("cubeA")].any()
+    assert scene_graph_for("StackPyramid-v1").success_graph(scene[0]).predicate_options.drag_height == 0.0
