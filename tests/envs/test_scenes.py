@@ -224,15 +224,19 @@ class TestAgreementWithManiSkillSuccess:
         assert on_top_only.false_positives > with_release.false_positives
 
 
-@pytest.fixture(scope="module")
-def peg_episode(tmp_path_factory):
+def _one_demo(tmp_path_factory, env_id: str, seed: int):
     from forge_tree.data.trajectories import read_trajectories
     from forge_tree.envs.demos import DemoConfig, generate_demos
 
-    out = tmp_path_factory.mktemp("peg") / "PegInsertionSide-v1"
-    # seed 2: the first seed the motion planner solves (0 and 1 fail), so one attempt is enough
-    generate_demos(DemoConfig("PegInsertionSide-v1", str(out), num_episodes=1, start_seed=2, episodes_per_shard=1))
+    out = tmp_path_factory.mktemp(env_id) / env_id
+    generate_demos(DemoConfig(env_id, str(out), num_episodes=1, start_seed=seed, episodes_per_shard=1))
     return read_trajectories(out)[0]
+
+
+@pytest.fixture(scope="module")
+def peg_episode(tmp_path_factory):
+    # seed 2: the first seed the motion planner solves (0 and 1 fail), so one attempt is enough
+    return _one_demo(tmp_path_factory, "PegInsertionSide-v1", 2)
 
 
 def test_a_peg_held_near_its_end_is_held_and_no_obstacle(peg_episode):
@@ -387,13 +391,8 @@ def test_with_options_layers_fields_on_the_adapter_and_leaves_it_unchanged():
 
 @pytest.fixture(scope="module")
 def pyramid_episode(tmp_path_factory):
-    from forge_tree.data.trajectories import read_trajectories
-    from forge_tree.envs.demos import DemoConfig, generate_demos
-
-    out = tmp_path_factory.mktemp("pyramid") / "StackPyramid-v1"
-    # seed 2: the first seed the motion planner solves, which pushes cubeA 7.8 cm
-    generate_demos(DemoConfig("StackPyramid-v1", str(out), num_episodes=1, start_seed=2, episodes_per_shard=1))
-    return read_trajectories(out)[0]
+    # seed 2: the first seed the motion planner solves; it pushes cubeA 7.8 cm
+    return _one_demo(tmp_path_factory, "StackPyramid-v1", 2)
 
 
 def test_the_drag_puts_cubea_where_the_motion_planners_push_leaves_it(pyramid_episode):
