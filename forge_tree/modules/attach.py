@@ -233,15 +233,16 @@ def _catch(
     position: Tensor, tcp: Tensor, closing: Tensor, grasp_radius: float, grasp_axis: Tensor | None
 ) -> Tensor:
     """``[..., N]`` one-hot: the nearest object within reach on a closing token."""
-    num_objects = position.shape[-2]
     with torch.no_grad():
         reach_point = position if grasp_axis is None else grasp_point(position, grasp_axis, tcp.unsqueeze(-2))
         distance = (reach_point - tcp.unsqueeze(-2)).norm(dim=-1)
-        reachable = closing.unsqueeze(-1) & (distance < grasp_radius)
-        nearest = torch.where(reachable, distance, torch.full_like(distance, float("inf"))).argmin(-1)
-        return reachable.any(-1, keepdim=True) & (
-            torch.arange(num_objects, device=position.device) == nearest.unsqueeze(-1)
-        )
+        return _nearest(distance, closing.unsqueeze(-1) & (distance < grasp_radius))
+
+
+def _nearest(distance: Tensor, reachable: Tensor) -> Tensor:
+    """``[..., N]`` one-hot of the least ``distance`` among the ``reachable`` objects (none: all False)."""
+    nearest = torch.where(reachable, distance, torch.full_like(distance, float("inf"))).argmin(-1)
+    return reachable & (torch.arange(distance.shape[-1], device=distance.device) == nearest.unsqueeze(-1))
 
 
 class _Drag:
@@ -260,11 +261,7 @@ class _Drag:
             horizontal = (position[..., :2] - tcp[..., :2]).norm(dim=-1)
             pressed = free.unsqueeze(-1) & (tcp[..., 2] - position[..., 2] < self.height)
             keep = self.dragged & pressed
-            reachable = pressed & (horizontal < self.radius) & ~keep.any(-1, keepdim=True)
-            nearest = torch.where(reachable, horizontal, torch.full_like(horizontal, float("inf"))).argmin(-1)
-            start = reachable & (
-                torch.arange(position.shape[-2], device=position.device) == nearest.unsqueeze(-1)
-            )
+            start = _nearest(horizontal, pressed & (horizontal < self.radius) & ~keep.any(-1, keepdim=True))
         self.offset = torch.where(start.unsqueeze(-1), position[..., :2] - tcp[..., :2], self.offset)
         self.dragged = keep | start
         moved = torch.cat([tcp[..., :2].expand_as(self.offset) + self.offset, position[..., 2:]], dim=-1)
