@@ -1,6 +1,7 @@
 """Does the attach model's drag put cubeA where StackPyramid's push leaves it? (recorded demos)
 
     .venv/bin/python benchmarks/drag_agreement.py [--episodes 30] [--heights 0 0.025 0.03 0.035]
+    .venv/bin/python benchmarks/drag_agreement.py --trace 0   # one demo, step by step
 
 ManiSkill's StackPyramid solution presses the closed gripper on cubeA and slides it next to cubeB.
 For each recorded demonstration, the plan rollout (:func:`~forge_tree.modules.plan_scoring.rollout`)
@@ -8,7 +9,9 @@ runs from the episode's first frame along the demo's own joint *targets* (the ac
 holds) with the gripper commands, once per ``drag_height``, through the controller model of each
 ``tracking_gain``; the table gives the horizontal error of cubeA's final position against
 ManiSkill's. ``drag_height`` 0 is the model without the drag: its error is how far the push moved
-the cube.
+the cube. ``--trace K`` prints demo K instead, every other step of its push: cubeA's horizontal
+speed, and the height above cubeA's centre of the measured TCP and of the commanded one (forward
+kinematics of the action).
 """
 from __future__ import annotations
 
@@ -30,10 +33,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--heights", type=float, nargs="+", default=[0.0, 0.025, 0.03, 0.035])
     parser.add_argument("--gains", type=float, nargs="+", default=[1.0, 0.4])
+    parser.add_argument("--trace", type=int, default=None, metavar="K")
     args = parser.parse_args()
     reason = missing_demos(ENV_ID)
     if reason is not None:
         print(reason)
+        return
+    if args.trace is not None:
+        trace(read_trajectories(f"data/demos/{ENV_ID}")[args.trace])
         return
     episodes = read_trajectories(f"data/demos/{ENV_ID}")[: args.episodes]
     adapter = scene_graph_for(ENV_ID)
@@ -58,6 +65,23 @@ def main() -> None:
         v = torch.tensor(values)
         print(f"| {gain} | {height} | {v.median():.3f} | {v.mean():.3f} | {v.max():.3f} | "
               f"{int((v < 0.01).sum())}/{len(v)} |")
+
+
+def trace(episode) -> None:
+    """Every other step while cubeA moves or the TCP is within 6 cm above it."""
+    scene = episode_scene(episode)
+    graph = scene_graph_for(ENV_ID)(scene[0])
+    cube = scene["cubeA", "position"][1:]
+    measured = torch.as_tensor(episode.observations[1:, :7]).to(cube)
+    commanded = torch.as_tensor(episode.actions[:, :7]).to(cube)
+    measured_z = graph.kinematics.tcp_position(measured)[:, 2] - cube[:, 2]
+    commanded_z = graph.kinematics.tcp_position(commanded)[:, 2] - cube[:, 2]
+    speed = torch.cat([(cube[1:, :2] - cube[:-1, :2]).norm(dim=-1), cube.new_zeros(1)])
+    print("| step | cubeA moves (m/step) | measured TCP above cubeA (m) | commanded TCP above cubeA (m) |")
+    print("|---|---|---|---|")
+    for t in range(0, len(cube), 2):
+        if speed[t] > 1e-4 or measured_z[t] < 0.06:
+            print(f"| {t} | {speed[t]:.4f} | {measured_z[t]:.3f} | {commanded_z[t]:.3f} |")
 
 
 if __name__ == "__main__":
