@@ -8,9 +8,9 @@ import torch
 from tensordict import TensorDictBase
 
 from forge_tree.data.windows import WindowDataset
-from forge_tree.modules.meta_actions import MetaAction
-from forge_tree.modules.schedules import CosineSchedule
-from forge_tree.modules.segment_sampler import PartialDenoise
+from forge_tree.modules.planning.meta_actions import MetaAction
+from forge_tree.modules.diffusion.schedules import CosineSchedule
+from forge_tree.modules.planning.partial_denoise import PartialDenoise
 
 
 @lru_cache(maxsize=None)

@@ -18,7 +18,8 @@ import torch
 
 from forge_tree.envs.maniskill import ManiSkillEnv, default_reward_mode
 from forge_tree.envs.scenes import task_progress
-from forge_tree.modules.plan_scoring import observed_gripper_command
+from forge_tree.modules.scene.scoring import observed_gripper_command
+from forge_tree.modules.scene import scoring
 
 TASKS = ["PickCube-v1", "StackCube-v1", "StackPyramid-v1", "PegInsertionSide-v1"]
 
@@ -48,9 +49,9 @@ def _two_pass_collision(adapter, td) -> tuple[torch.Tensor, torch.Tensor]:
     graph = adapter.success_graph(scene)
     arm = td["observation"][..., :7].to(graph.objects["position"])
     token = torch.cat([arm, observed_gripper_command(graph).reshape(1, 1)], dim=-1).unsqueeze(-2)
-    penalty = graph.score_terms(token)["collision"]
+    penalty = scoring.score_terms(graph, token)["collision"]
     touching = dataclasses.replace(adapter.collisions, link_margin=0.0, object_margin=0.0)
-    contact = adapter.success_graph(scene, collisions=touching).score_terms(token)["collision"] > 0
+    contact = scoring.score_terms(adapter.success_graph(scene, collisions=touching), token)["collision"] > 0
     adapter.success_graph(scene).violations()  # the relation metrics both paths compute
     return penalty, contact
 

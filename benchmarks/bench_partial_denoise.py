@@ -17,7 +17,7 @@ import argparse
 import torch
 from _demo_windows import demo_windows, denoise_segment, missing_demos, shipped_checkpoints
 
-from forge_tree.modules.schedules import CosineSchedule
+from forge_tree.modules.diffusion.schedules import CosineSchedule
 from forge_tree.training.checkpoint import load_diffusion_head
 
 CASES = ((600, "clean"), (1000, "clean"), (600, "at 600"), (1000, "at T"))

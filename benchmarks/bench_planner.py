@@ -1,6 +1,6 @@
 """MCTD planner speed: wall time and network evaluations per replan, and the search's overhead.
 
-The eps-model is an untrained :class:`~forge_tree.modules.diffusion_head.DiffusionHead` of the
+The eps-model is an untrained :class:`~forge_tree.modules.diffusion.transformer.DiffusionHead` of the
 default size (width 128, depth 4, 4 heads, L = 64, d_a = 8): speed does not depend on the weights.
 The overhead ratio is ``replan wall time / (NFE x time of one batched head call)``; 1.0 means the
 search costs nothing beyond its network calls (target: < 1.5 at budget 16). The call time is
@@ -18,10 +18,10 @@ import time
 
 import torch
 
-from forge_tree.modules.diffusion_head import DiffusionHead
-from forge_tree.modules.mctd import MCTDPlanner
-from forge_tree.modules.meta_actions import MetaActionSpace
-from forge_tree.modules.segment_sampler import PartialDenoise
+from forge_tree.modules.diffusion.transformer import DiffusionHead
+from forge_tree.modules.planning.mctd import MCTDPlanner
+from forge_tree.modules.planning.meta_actions import MetaActionSpace
+from forge_tree.modules.planning.partial_denoise import PartialDenoise
 
 HORIZON, ACTION_DIM, CONTEXT_DIM, PREFIX, BOUNDARIES = 64, 8, 32, 8, (23, 47)
 

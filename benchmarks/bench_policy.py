@@ -1,6 +1,6 @@
 """ForgeTreePolicy speed: wall time per action and per replan, NFE per action, per variant and budget.
 
-The head is an untrained :class:`~forge_tree.modules.diffusion_head.DiffusionHead` of the default
+The head is an untrained :class:`~forge_tree.modules.diffusion.transformer.DiffusionHead` of the default
 size (width 128, depth 4, 4 heads, L = 64): speed does not depend on the weights. Observations are
 synthetic (PickCube-sized, d_obs = 42) and so is the scene (one cube, a goal, ``near(cube, goal)``).
 Each configuration runs ``--steps`` actions of one env (a replan every ``n_exec = 8``); the budget
@@ -18,11 +18,11 @@ import time
 import torch
 from tensordict import TensorDict
 
-from forge_tree.data.normalizer import Normalizer
-from forge_tree.modules.diffusion_head import DiffusionHead
-from forge_tree.modules.encoders import StateEncoder
-from forge_tree.modules.policy import VARIANTS, ForgeTreePolicy
-from forge_tree.modules.scene_graph import Relation, SceneGraph
+from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.modules.diffusion.transformer import DiffusionHead
+from forge_tree.modules.diffusion.encoders import StateEncoder
+from forge_tree.modules.policy.policy import VARIANTS, ForgeTreePolicy
+from forge_tree.modules.scene.graph import Relation, SceneGraph
 
 D_OBS, HORIZON, N_EXEC = 42, 64, 8
 HOME = (0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8, 0.0)

@@ -46,10 +46,11 @@ from forge_tree.envs.maniskill import ManiSkillEnv  # noqa: E402
 from forge_tree.envs.scenes import scene_graph_for, task_progress  # noqa: E402
 from forge_tree.envs.task_specs import get_task_spec  # noqa: E402
 from forge_tree.evaluation.factory import make_policy  # noqa: E402
-from forge_tree.modules.meta_actions import MetaAction  # noqa: E402
-from forge_tree.modules.scene_options import PredicateOptions, ScoreWeights  # noqa: E402
-from forge_tree.modules.plan_objectives import plan_typicality  # noqa: E402
-from forge_tree.modules.plan_window import PlanWindow, fresh_window  # noqa: E402
+from forge_tree.modules.planning.meta_actions import MetaAction  # noqa: E402
+from forge_tree.modules.scene.options import PredicateOptions, ScoreWeights  # noqa: E402
+from forge_tree.modules.planning.objectives import plan_typicality  # noqa: E402
+from forge_tree.modules.planning.plan_window import PlanWindow, fresh_window  # noqa: E402
+from forge_tree.modules.scene import scoring
 
 TUNING_SEED = 50000  # evaluation seeds start at 100000, demo seeds at 0
 
@@ -229,7 +230,7 @@ def rescored(rows: list[dict], env_id: str, specs: list[str]) -> list[dict]:
         for r in rows:
             graph = adapter(r["scene"], r["instruction"])
             with torch.no_grad():
-                r[key] = graph.plan_return(r["plans"].to(graph.objects["position"].dtype)).numpy()
+                r[key] = scoring.plan_return(graph, r["plans"].to(graph.objects["position"].dtype)).numpy()
         top = np.mean([r["success"][int(np.argmax(r[key]))] for r in rows])
         table.append({"return": name, "options": spec.partition(":")[2] or "-",
                       "concordance": concordance(rows, key), "top by it": float(top)})

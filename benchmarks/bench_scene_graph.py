@@ -17,8 +17,9 @@ from typing import Callable
 import torch
 from tensordict import TensorDict
 
-from forge_tree.modules.kinematics import PandaKinematics
-from forge_tree.modules.scene_graph import Relation, SceneGraph
+from forge_tree.modules.robot.kinematics import PandaKinematics
+from forge_tree.modules.scene.graph import Relation, SceneGraph
+from forge_tree.modules.scene import scoring
 
 REST = (0.0, math.pi / 8, 0.0, -5 * math.pi / 8, 0.0, 3 * math.pi / 4, math.pi / 4, 0.04)
 
@@ -70,7 +71,7 @@ def main() -> None:
 
     def u_and_grad() -> torch.Tensor:
         x = joints.clone().requires_grad_()
-        (grad,) = torch.autograd.grad(graph.potential(x).sum(), x)
+        (grad,) = torch.autograd.grad(scoring.potential(graph, x).sum(), x)
         return grad
 
     def no_grad(fn: Callable[[torch.Tensor], object]) -> Callable[[], object]:
@@ -87,7 +88,7 @@ def main() -> None:
 
     def straight_line(j: torch.Tensor) -> object:
         tcp = kinematics.tcp_position(j[:, [0, -1]])
-        return graph.straight_line_collision(tcp[:, 0], tcp[:, 1])
+        return scoring.straight_line_collision(graph, tcp[:, 0], tcp[:, 1])
 
     rows = [
         ("U + grad (guidance step)", u_and_grad),

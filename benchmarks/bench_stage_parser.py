@@ -13,7 +13,7 @@ import numpy as np
 
 from forge_tree.data.stages import commanded_tcp_positions, parse_stage_ends, stage_end_agreement
 from forge_tree.data.trajectories import read_trajectories
-from forge_tree.modules.kinematics import PandaKinematics
+from forge_tree.modules.robot.kinematics import PandaKinematics
 
 
 def main() -> None:

@@ -22,11 +22,11 @@ import time
 import torch
 from torch.nn import functional as F
 
-from forge_tree.modules.df_loss import DiffusionForcingLoss
-from forge_tree.modules.diffusion_head import DiffusionHead
-from forge_tree.modules.encoders import ContextEncoderModule, StateEncoder
-from forge_tree.modules.kinematics import PandaKinematics
-from forge_tree.modules.schedules import CosineSchedule
+from forge_tree.modules.diffusion.loss import DiffusionForcingLoss
+from forge_tree.modules.diffusion.transformer import DiffusionHead
+from forge_tree.modules.diffusion.encoders import ContextEncoderModule, StateEncoder
+from forge_tree.modules.robot.kinematics import PandaKinematics
+from forge_tree.modules.diffusion.schedules import CosineSchedule
 from forge_tree.training.checkpoint import make_ema
 from forge_tree.training.optim import make_optimizer, make_scheduler
 from forge_tree.training.synthetic import synthetic_windows

@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/drag_agreement.py --trace 0   # one demo, step by step
 
 ManiSkill's StackPyramid solution presses the closed gripper on cubeA and slides it next to cubeB.
-For each recorded demonstration, the plan rollout (:func:`~forge_tree.modules.plan_scoring.rollout`)
+For each recorded demonstration, the plan rollout (:func:`~forge_tree.modules.scene.scoring.rollout`)
 runs from the episode's first frame along the demo's own joint *targets* (the actions, what a plan
 holds) with the gripper commands, once per ``drag_height``, through the controller model of each
 ``tracking_gain``; the table gives the horizontal error of cubeA's final position against
@@ -23,7 +23,7 @@ from _demo_windows import missing_demos
 from forge_tree.data.trajectories import read_trajectories
 from forge_tree.envs.agreement import episode_scene
 from forge_tree.envs.scenes import scene_graph_for
-from forge_tree.modules.plan_scoring import rollout, tracked_joints
+from forge_tree.modules.scene.scoring import rollout, tracked_joints
 
 ENV_ID = "StackPyramid-v1"
 

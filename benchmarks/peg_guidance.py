@@ -36,8 +36,9 @@ from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.envs.task_scenes import TASK_SCENES
 from forge_tree.evaluation.factory import make_policy
-from forge_tree.modules.scene_graph import Relation
-from forge_tree.modules.scene_options import ScoreWeights
+from forge_tree.modules.scene.graph import Relation
+from forge_tree.modules.scene.options import ScoreWeights
+from forge_tree.modules.scene import scoring
 
 ENV_ID = "PegInsertionSide-v1"
 ROOT = Path(__file__).resolve().parents[1]
@@ -135,7 +136,7 @@ def main() -> None:
                 child(td.clone())
             window = child.plan_window()
             joints = child.denormalize(window.x, child._envs[0].reference)
-            plan = graph.rollout(joints)
+            plan = scoring.rollout(graph, joints)
             axis = (plan.object_rotation[:, peg, :, 0] if plan.object_rotation is not None
                     else graph.object_rotation[peg][:, 0].expand(plan.tcp_position.shape))
             heads = local(plan.object_position[:, peg] + axis * half_length)  # [L, 3]
@@ -155,7 +156,7 @@ def main() -> None:
                         1000 * float((sim_heads[-1] - heads[-1]).norm()), sim_inserted,
                         1000 * float(predicted[k, 1:].norm()), 1000 * float(sim_heads[k, 1:].norm()),
                         1000 * float((sim_heads[k] - predicted[k]).norm()))
-            rows.append(row + (float(judge.score_terms(joints)["approach"]),))
+            rows.append(row + (float(scoring.score_terms(judge, joints)["approach"]),))
         mean = [statistics.mean(r[k] for r in rows) for k in range(5)]
         line = (f"| {weight:g} | {rate:g} | {mean[0]:.1f} | {mean[1]:.1f} | {mean[2]:.1f} | {mean[3]:+.3f} "
                 f"| {mean[4]:.4f} | {sum(r[5] for r in rows)}/{len(rows)} |")

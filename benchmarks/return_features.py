@@ -23,17 +23,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_return_ranking import concordance  # noqa: E402
 
 from forge_tree.envs.scenes import scene_graph_for  # noqa: E402
-from forge_tree.modules.attach import gripper_switches  # noqa: E402
+from forge_tree.modules.scene.attach import gripper_switches  # noqa: E402
+from forge_tree.modules.scene import scoring
 
 
 def features(row: dict, graph, n_exec: int) -> dict[str, np.ndarray]:
     joints = row["plans"].to(graph.objects["position"].dtype)
-    terms, weights = graph.score_terms(joints), graph.weights
+    terms, weights = scoring.score_terms(graph, joints), graph.weights
     out = {"R": np.asarray(row["ret"], float)}
     for name, sign in (("satisfaction", 1.0), ("terminal", -1.0), ("stage", -1.0), ("reach", -1.0),
                        ("collision", -1.0), ("roughness", -1.0)):
         out[f"R term: {name}"] = (sign * getattr(weights, name) * terms[name]).detach().numpy()
-    plan = graph.rollout(joints)
+    plan = scoring.rollout(graph, joints)
     tcp, closed = plan.tcp_position.detach(), plan.closed
     target = graph.objects["position"][0]  # the task's first object: the one to move
     closing = gripper_switches(joints[..., -1]) & closed  # open before the first token, as in the old rows

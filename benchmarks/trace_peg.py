@@ -31,9 +31,9 @@ from omegaconf import OmegaConf
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for, task_progress
 from forge_tree.evaluation.factory import make_policy
-from forge_tree.modules.kinematics import PandaKinematics
-from forge_tree.modules.rotations import quaternion_to_matrix
-from forge_tree.modules.scene_graph import Relation
+from forge_tree.modules.robot.kinematics import PandaKinematics
+from forge_tree.modules.robot.rotations import quaternion_to_matrix
+from forge_tree.modules.scene.graph import Relation
 
 ENV_ID = "PegInsertionSide-v1"
 ROOT = Path(__file__).resolve().parents[1]

@@ -23,7 +23,7 @@ import torch
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.evaluation.factory import make_policy
-from forge_tree.modules.kinematics import PandaKinematics
+from forge_tree.modules.robot.kinematics import PandaKinematics
 
 ENV_ID = "StackCube-v1"
 

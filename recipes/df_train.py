@@ -29,11 +29,11 @@ from torch.nn.parallel import DistributedDataParallel
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from tqdm import tqdm
 
-from forge_tree.data.normalizer import Normalizer
-from forge_tree.modules.df_loss import DiffusionForcingLoss
-from forge_tree.modules.diffusion_head import DiffusionHead
-from forge_tree.modules.encoders import ContextEncoderModule, StateEncoder
-from forge_tree.modules.kinematics import PandaKinematics
+from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.modules.diffusion.loss import DiffusionForcingLoss
+from forge_tree.modules.diffusion.transformer import DiffusionHead
+from forge_tree.modules.diffusion.encoders import ContextEncoderModule, StateEncoder
+from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.training.checkpoint import (
     capture_rng_state,
     check_config_match,

@@ -30,7 +30,7 @@ from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import plot_success, summary_markdown, write_run
 from forge_tree.evaluation.runner import run_episodes
 from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.modules.scene_options import PredicateOptions, ScoreWeights
+from forge_tree.modules.scene.options import PredicateOptions, ScoreWeights
 
 log = logging.getLogger(__name__)
 HOLD_TOLERANCES = ("planner", "success")

@@ -8,15 +8,17 @@ to rest, and the gripper opens or closes while the arm is still. A stage therefo
 
 Closing the gripper does not end a stage by itself: it ends the grasp, whose stage closes when the arm
 starts the next stroke. Stages are then named from the gripper state (reach, grasp, lift, align, place,
-release) in the vocabulary of :data:`forge_tree.data.trajectories.PHASES`.
+release) in the vocabulary of :data:`forge_tree.data.episode.PHASES`.
 """
 from __future__ import annotations
 
 from typing import Sequence
 
 import numpy as np
+import torch
 
-from forge_tree.data.trajectories import PHASES, Episode
+from forge_tree.data.episode import PHASES, Episode, episode_tcp_positions
+from forge_tree.modules.robot.kinematics import PandaKinematics
 
 __all__ = ["parse_stage_ends", "label_stages", "stage_end_agreement", "commanded_tcp_positions"]
 
@@ -77,13 +79,7 @@ def commanded_tcp_positions(episode: Episode, kinematics=None) -> np.ndarray:
     Commands, not measured states, mark where a stroke ends: the measured TCP trails its target by a
     few control steps under PD control.
     """
-    import torch
-
-    from forge_tree.data.windows import episode_tcp_positions
-
     if kinematics is None:
-        from forge_tree.modules.kinematics import PandaKinematics
-
         kinematics = PandaKinematics()
     with torch.no_grad():
         cmd = kinematics.tcp_position(torch.as_tensor(episode.actions[:, :7])).numpy()
@@ -123,8 +119,6 @@ def label_stages(episode: Episode, *, inplace: bool = False, kinematics=None, **
         >>> [s["name"] for s in ep.stages]  # doctest: +SKIP
         ['reach', 'grasp', 'lift', 'place', 'release']
     """
-    from forge_tree.data.windows import episode_tcp_positions
-
     tcp = episode_tcp_positions(episode, kinematics)
     gripper = episode.actions[:, -1]
     ends = parse_stage_ends(commanded_tcp_positions(episode, kinematics), gripper, **kwargs)

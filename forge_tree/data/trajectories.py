@@ -15,25 +15,22 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import h5py
 import numpy as np
 
+from forge_tree.data.episode import PHASES, Episode
+from forge_tree.data.stages import label_stages
+
 __all__ = [
-    "Episode",
     "MissingStageLabelsError",
     "TrajectoryFileError",
-    "PHASES",
     "read_trajectories",
     "write_trajectories",
     "trajectory_files",
 ]
-
-PHASES: tuple[str, ...] = ("reach", "grasp", "lift", "move", "align", "place", "insert", "release")
-
 
 class TrajectoryFileError(ValueError):
     """A trajectory file is missing, truncated or not in ManiSkill's format."""
@@ -41,57 +38,6 @@ class TrajectoryFileError(ValueError):
 
 class MissingStageLabelsError(TrajectoryFileError):
     """A trajectory carries no stage labels."""
-
-
-@dataclass
-class Episode:
-    """One demonstration episode.
-
-    Attributes:
-        actions: ``[T, A]`` float32 ``pd_joint_pos`` targets.
-        observations: ``[T+1, D]`` float32 state observations (the last one follows the last action).
-        success: ``[T]`` bool success flag after each action.
-        stage_id: ``[T]`` int64 stage index of each action, or None when the file has no labels.
-        phase: ``[T]`` int64 index into :data:`PHASES`, or None.
-        tcp_pose: ``[T+1, 7]`` TCP pose (position, wxyz quaternion), or None.
-        scene: nested dict of ``[T+1, ...]`` arrays (per object position / orientation / half_size,
-            ``tcp_position``, ``gripper_opening``, ``goal_position``), or None.
-        env_id: the ManiSkill task id.
-        seed: the episode's reset seed.
-        episode_id: the id in its file.
-    """
-
-    actions: np.ndarray
-    observations: np.ndarray
-    success: np.ndarray
-    stage_id: np.ndarray | None = None
-    phase: np.ndarray | None = None
-    tcp_pose: np.ndarray | None = None
-    scene: dict[str, Any] | None = None
-    env_states: dict[str, Any] | None = None
-    env_id: str = ""
-    seed: int | None = None
-    episode_id: int = 0
-    source: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.actions.shape[0])
-
-    @property
-    def stages(self) -> list[dict[str, Any]]:
-        """``[{"name", "start", "end"}]`` with ``end`` inclusive, from ``stage_id`` and ``phase``."""
-        if self.stage_id is None:
-            return []
-        out = []
-        ids = self.stage_id
-        bounds = np.flatnonzero(np.diff(ids)) + 1
-        starts = np.concatenate([[0], bounds])
-        ends = np.concatenate([bounds - 1, [len(ids) - 1]])
-        for s, e in zip(starts, ends):
-            name = PHASES[int(self.phase[s])] if self.phase is not None else f"stage_{int(ids[s])}"
-            out.append({"name": name, "start": int(s), "end": int(e)})
-        return out
 
 
 def _write_nested(group: h5py.Group, name: str, value: Any) -> None:
@@ -272,8 +218,6 @@ def read_trajectories(
             raise TrajectoryFileError(f"{h5} holds {eps[0].env_id} demonstrations, expected {env_id}")
         episodes.extend(eps)
     if label_missing:
-        from forge_tree.data.stages import label_stages
-
         for ep in episodes:
             if ep.stage_id is None:
                 label_stages(ep, inplace=True)

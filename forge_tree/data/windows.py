@@ -18,26 +18,14 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 
-from forge_tree.data.action_frames import ACTION_FRAMES, action_reference
-from forge_tree.data.normalizer import Normalizer
-from forge_tree.data.trajectories import Episode, read_trajectories, trajectory_files
+from forge_tree.modules.robot.action_frames import ACTION_FRAMES, action_reference
+from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.data.episode import Episode, episode_tcp_positions
+from forge_tree.data.trajectories import read_trajectories, trajectory_files
 
-__all__ = ["WindowDataset", "episode_tcp_positions", "load_or_compute_normalizers"]
+__all__ = ["WindowDataset", "load_or_compute_normalizers"]
 
 _STATS_FILE = "normalization.pt"
-
-
-def episode_tcp_positions(episode: Episode, kinematics=None) -> np.ndarray:
-    """TCP positions ``[T+1, 3]``: recorded ones, else FK of the observed joint angles."""
-    if episode.tcp_pose is not None:
-        return np.asarray(episode.tcp_pose[:, :3], dtype=np.float32)
-    if kinematics is None:
-        from forge_tree.modules.kinematics import PandaKinematics
-
-        kinematics = PandaKinematics()
-    with torch.no_grad():
-        qpos = torch.as_tensor(episode.observations[:, :7])
-        return kinematics.tcp_position(qpos).numpy()
 
 
 def _fingerprint(files: Sequence[Path]) -> str:

@@ -1,0 +1,25 @@
+"""Everything that knows ManiSkill: the TorchRL env, task specs and scenes, demonstrations, transforms.
+
+ManiSkill itself is imported only when an env is built or demonstrations are generated.
+"""
+
+from forge_tree.envs.demos import DemoConfig, generate_demos
+from forge_tree.envs.maniskill import ManiSkillEnv, scene_state
+from forge_tree.envs.scenes import SceneAdapter, TaskProgress, scene_graph_for, task_progress
+from forge_tree.envs.task_specs import TaskSpec, get_task_spec, supported_tasks
+from forge_tree.envs.transforms import SceneGraphReward
+
+__all__ = [
+    "DemoConfig",
+    "ManiSkillEnv",
+    "SceneAdapter",
+    "SceneGraphReward",
+    "TaskProgress",
+    "TaskSpec",
+    "generate_demos",
+    "get_task_spec",
+    "scene_graph_for",
+    "scene_state",
+    "supported_tasks",
+    "task_progress",
+]

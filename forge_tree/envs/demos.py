@@ -19,7 +19,9 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from forge_tree.data.trajectories import PHASES, Episode, write_trajectories
+from forge_tree.data.episode import PHASES, Episode
+from forge_tree.data.trajectories import write_trajectories
+from forge_tree.envs.maniskill import scene_state
 from forge_tree.envs.task_specs import get_task_spec
 
 __all__ = ["DemoConfig", "generate_demos", "record_episode", "SOLVABLE_TASKS", "label_primitives"]
@@ -80,8 +82,6 @@ class _Recorder:
         self.primitives = []
 
     def _log_state(self, obs: Any) -> None:
-        from forge_tree.envs.maniskill import scene_state
-
         u = self.env.unwrapped
         self.obs.append(np.asarray(obs.cpu()).reshape(-1).astype(np.float32))
         pose = u.agent.tcp.pose

@@ -24,7 +24,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Protocol, Sequence, runtime_checkable
 
-from forge_tree.modules.scene_graph import GOAL, Relation
+from forge_tree.modules.scene.graph import GOAL, Relation
 
 __all__ = [
     "InstructionParseError",

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
@@ -26,12 +26,10 @@ from torch import Tensor
 from forge_tree.envs.relation_parser import RelationParser, RuleBasedParser
 from forge_tree.envs.task_scenes import TASK_SCENES, TaskScene
 from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.modules.plan_scoring import collision_penalties, observed_gripper_command
-from forge_tree.modules.scene_graph import KinematicsLike, Relation, SceneGraph
-from forge_tree.modules.scene_options import CollisionOptions, PredicateOptions, ScoreWeights
-
-if TYPE_CHECKING:
-    from forge_tree.modules.kinematics import ArmGeometry
+from forge_tree.modules.robot.kinematics import ArmGeometry, PandaKinematics
+from forge_tree.modules.scene.scoring import collision_penalties, observed_gripper_command
+from forge_tree.modules.scene.graph import KinematicsLike, Relation, SceneGraph
+from forge_tree.modules.scene.options import CollisionOptions, PredicateOptions, ScoreWeights
 
 __all__ = [
     "SceneAdapter",
@@ -86,8 +84,6 @@ class _SharedPanda:
     def model(self, like: Tensor) -> torch.nn.Module:
         key = (like.dtype, like.device)
         if key not in self._models:
-            from forge_tree.modules.kinematics import PandaKinematics
-
             self._models[key] = PandaKinematics(dtype=like.dtype).to(like.device)
         return self._models[key]
 
@@ -243,7 +239,7 @@ class SceneAdapter:
         return graph.objects["position"][..., i, 2] - graph.object_half_height[..., i]
 
     def insertion_depth(self, graph: SceneGraph) -> Tensor:
-        """``[*S]`` deepest :meth:`~forge_tree.modules.scene_graph.SceneGraph.insertion_depth` (m) over
+        """``[*S]`` deepest :meth:`~forge_tree.modules.scene.graph.SceneGraph.insertion_depth` (m) over
         the graph's ``inserted`` relations: how far a bar's end is past its hole's face, negative
         before it; NaN for a task without an insertion."""
         depths = graph.insertion_depth()
@@ -270,7 +266,7 @@ class SceneAdapter:
             joints: ``[*S, >=7]`` robot joint positions, e.g. ``observation[..., :9]`` (ManiSkill's state
                 observation starts with the 7 arm and 2 finger positions). The 7 arm joints are read;
                 the gripper is the scene's, closed where it holds an object or its gap is under 7 cm
-                (:func:`~forge_tree.modules.plan_scoring.observed_gripper_command`), so a held
+                (:func:`~forge_tree.modules.scene.scoring.observed_gripper_command`), so a held
                 object is not an obstacle. Adds the collision entries.
             tolerance: a relation holds where ``phi_r <= tolerance`` (m or rad). The tolerances of the
                 relations themselves live in ``success_predicates``, so the default is exact.

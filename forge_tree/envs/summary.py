@@ -6,7 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
-from forge_tree.data.trajectories import Episode
+from forge_tree.data.episode import Episode
 
 __all__ = ["dataset_summary"]
 

@@ -20,8 +20,8 @@ import torch
 from torch import Tensor
 
 from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.modules.scene_graph import GOAL, SceneGraph
-from forge_tree.modules.scene_options import CollisionOptions, PredicateOptions
+from forge_tree.modules.scene.graph import GOAL, SceneGraph
+from forge_tree.modules.scene.options import CollisionOptions, PredicateOptions
 
 __all__ = ["TASK_SCENES", "TaskScene", "TargetFn"]
 

@@ -10,8 +10,8 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from forge_tree.envs.scenes import SceneAdapter, instruction_texts, relation_name
-from forge_tree.modules.scene_graph import Relation, SceneGraph
-from forge_tree.modules.scene_options import PredicateOptions
+from forge_tree.modules.scene.graph import Relation, SceneGraph
+from forge_tree.modules.scene.options import PredicateOptions
 
 __all__ = ["SceneGraphReward"]
 
@@ -52,7 +52,7 @@ class SceneGraphReward(Transform):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from forge_tree.modules.scene_graph import Relation
+        >>> from forge_tree.modules.scene.graph import Relation
         >>> box = lambda *p: TensorDict(position=torch.tensor([p]), orientation=torch.tensor([[1.0, 0, 0, 0]]),
         ...     half_size=torch.full((1, 3), 0.02), batch_size=[1])
         >>> scene = TensorDict(cubeA=box(0.0, 0.0, 0.06), cubeB=box(0.0, 0.0, 0.02),

@@ -1,1 +1,7 @@
-"""Evaluation of policies on ManiSkill tasks: episode runner, metrics, tables and plots."""
+"""Evaluation: the policy factory, the episode runner, metrics, episode logs and reports."""
+
+from forge_tree.evaluation.factory import EVALUATION_VARIANTS, load_head, make_policy
+from forge_tree.evaluation.metrics import summarize_episodes, wilson_interval
+from forge_tree.evaluation.runner import run_episodes
+
+__all__ = ["EVALUATION_VARIANTS", "load_head", "make_policy", "run_episodes", "summarize_episodes", "wilson_interval"]

@@ -5,12 +5,12 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
-from forge_tree.data.action_frames import ACTION_FRAMES
-from forge_tree.data.normalizer import Normalizer
+from forge_tree.modules.robot.action_frames import ACTION_FRAMES
+from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.modules.encoders import StateEncoder
-from forge_tree.modules.kinematics import PandaKinematics
-from forge_tree.modules.policy import ForgeTreePolicy
+from forge_tree.modules.diffusion.encoders import StateEncoder
+from forge_tree.modules.robot.kinematics import PandaKinematics
+from forge_tree.modules.policy.policy import ForgeTreePolicy
 from forge_tree.training.checkpoint import load_diffusion_head
 
 __all__ = ["EVALUATION_VARIANTS", "HEAD_FOR_VARIANT", "load_head", "make_policy"]

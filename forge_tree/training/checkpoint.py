@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from forge_tree.modules.diffusion_head import DiffusionHead
+from forge_tree.modules.diffusion.transformer import DiffusionHead
 
 __all__ = [
     "CHECKPOINT_VERSION",

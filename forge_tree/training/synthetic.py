@@ -13,8 +13,8 @@ import math
 import torch
 from tensordict import TensorDict
 
-from forge_tree.data.normalizer import Normalizer
-from forge_tree.modules.kinematics import PandaKinematics
+from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.modules.robot.kinematics import PandaKinematics
 
 __all__ = ["PANDA_REST", "synthetic_windows"]
 

@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from forge_tree.data.normalizer import Normalizer
-from forge_tree.data.windows import WindowDataset, episode_tcp_positions
+from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.data.episode import episode_tcp_positions
+from forge_tree.data.windows import WindowDataset
 
 
 @pytest.fixture(scope="module")

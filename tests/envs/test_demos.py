@@ -8,7 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from forge_tree.data.trajectories import PHASES, read_trajectories
+from forge_tree.data.episode import PHASES
+from forge_tree.data.trajectories import read_trajectories
 from forge_tree.envs.demos import DemoConfig, generate_demos
 
 
@@ -67,7 +68,7 @@ def test_motion_planner_constructs_in_either_import_order(first):
         f"""
         import {first}
         import mplib, mani_skill
-        from forge_tree.modules.kinematics import panda_urdf_path
+        from forge_tree.modules.robot.kinematics import panda_urdf_path
         urdf = str(panda_urdf_path())
         mplib.Planner(urdf=urdf, srdf=urdf.replace(".urdf", ".srdf"), move_group="panda_hand_tcp")
         """

@@ -8,8 +8,8 @@ import torch
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
-from forge_tree.modules.plan_scoring import tracked_joints
-from forge_tree.modules.scene_options import PredicateOptions
+from forge_tree.modules.scene.scoring import tracked_joints
+from forge_tree.modules.scene.options import PredicateOptions
 
 RAMP = torch.tensor([0.02, -0.01, 0.0, 0.01, 0.0, -0.01, 0.02])  # rad per step, away from the table
 

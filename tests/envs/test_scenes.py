@@ -16,7 +16,8 @@ from forge_tree.envs.relation_parser import (
 )
 from forge_tree.envs.scenes import TASK_SCENES, SceneAdapter, relation_name, scene_graph_for, task_progress
 from forge_tree.envs.task_specs import get_task_spec, supported_tasks
-from forge_tree.modules.scene_graph import Relation, SceneGraph
+from forge_tree.modules.scene.graph import Relation, SceneGraph
+from forge_tree.modules.scene import scoring
 
 R = Relation
 TASK_RELATIONS = {
@@ -147,7 +148,7 @@ class TestAdapter:
         joints = torch.zeros(2, 4, 8)
         model = first.kinematics.model(joints)
         assert first.kinematics.model(torch.zeros(1)) is model  # built once per dtype and device
-        assert first(scene).potential(joints).shape == (2,)
+        assert scoring.potential(first(scene), joints).shape == (2,)
 
     @pytest.mark.parametrize("env_id", supported_tasks())
     def test_graph_from_a_real_env_reset(self, env_id):
@@ -301,7 +302,7 @@ def test_the_demo_is_lined_up_before_it_pushes(peg_episode):
     the axis, then refines its pre-insertion pose onto the axis and pushes: ``approach_violation``
     is positive on that first pass and zero on the frames before the head crosses the face and
     every frame after."""
-    from forge_tree.modules.predicates import _bar_points
+    from forge_tree.modules.scene.predicates import _bar_points
 
     graph = scene_graph_for("PegInsertionSide-v1")(episode_scene(peg_episode))
     peg, hole = graph.index("peg"), graph.index("hole")
@@ -322,8 +323,8 @@ def test_the_attach_model_follows_the_simulated_peg_until_it_enters_the_hole(peg
     the motion planner turns the peg to the box's yaw."""
     import dataclasses
 
-    from forge_tree.modules.predicates import aligned_rotation_violation
-    from forge_tree.modules.rotations import quaternion_to_matrix
+    from forge_tree.modules.scene.predicates import aligned_rotation_violation
+    from forge_tree.modules.robot.rotations import quaternion_to_matrix
 
     scene = episode_scene(peg_episode)
     adapter = scene_graph_for("PegInsertionSide-v1")
@@ -335,7 +336,7 @@ def test_the_attach_model_follows_the_simulated_peg_until_it_enters_the_hole(peg
     graph.predicate_options = dataclasses.replace(graph.predicate_options, attach_rotation=attach_rotation)
     frames = slice(first + 1, inserted)
     joints = torch.as_tensor(peg_episode.observations[frames, :7]).to(graph.objects["position"])
-    plan = graph.rollout(torch.cat([joints, -torch.ones_like(joints[:, :1])], dim=-1))
+    plan = scoring.rollout(graph, torch.cat([joints, -torch.ones_like(joints[:, :1])], dim=-1))
     assert inserted - first > 50 and plan.held[:, peg].all()
     truth = scene[frames]["peg"]
     position_error = (plan.object_position[:, peg] - truth["position"]).norm(dim=-1)
@@ -401,7 +402,7 @@ def test_the_drag_puts_cubea_where_the_motion_planners_push_leaves_it(pyramid_ep
     drag (on while the commanded TCP is under 3 cm above the cube's centre, the height of the fingers
     on its top) ends cubeA within 1 cm of where ManiSkill has it; without the drag the model leaves
     it where it was, the whole push off. The empty closed gripper never counts as holding cubeA."""
-    from forge_tree.modules.plan_scoring import rollout
+    from forge_tree.modules.scene.scoring import rollout
 
     scene = episode_scene(pyramid_episode)
     truth = scene["cubeA", "position"]

@@ -9,7 +9,7 @@ from torchrl.envs.utils import check_env_specs
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.transforms import SceneGraphReward
-from forge_tree.modules.scene_graph import Relation
+from forge_tree.modules.scene.graph import Relation
 
 BREAKDOWN = ("on_top_cubeA_cubeB", "released_cubeA")
 

@@ -15,11 +15,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from forge_tree.data.trajectories import Episode, write_trajectories
-from forge_tree.modules.df_loss import DiffusionForcingLoss
-from forge_tree.modules.diffusion_head import DiffusionHead
-from forge_tree.modules.encoders import ContextEncoderModule, StateEncoder
-from forge_tree.modules.kinematics import PandaKinematics
+from forge_tree.data.episode import Episode
+from forge_tree.data.trajectories import write_trajectories
+from forge_tree.modules.diffusion.loss import DiffusionForcingLoss
+from forge_tree.modules.diffusion.transformer import DiffusionHead
+from forge_tree.modules.diffusion.encoders import ContextEncoderModule, StateEncoder
+from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.training.checkpoint import ConfigMismatchError, latest_checkpoint, load_checkpoint
 from forge_tree.training.optim import make_optimizer, make_scheduler
 from forge_tree.training.synthetic import synthetic_windows

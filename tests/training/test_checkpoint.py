@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from forge_tree.modules.diffusion_head import DiffusionHead
+from forge_tree.modules.diffusion.transformer import DiffusionHead
 from forge_tree.training.checkpoint import (
     ConfigMismatchError,
     capture_rng_state,

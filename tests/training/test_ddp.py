@@ -9,8 +9,8 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from tensordict import TensorDict
 
-from forge_tree.modules.df_loss import DiffusionForcingLoss
-from forge_tree.modules.diffusion_head import DiffusionHead
+from forge_tree.modules.diffusion.loss import DiffusionForcingLoss
+from forge_tree.modules.diffusion.transformer import DiffusionHead
 from forge_tree.training.train_step import TrainStep
 
 

@@ -1,0 +1,570 @@
+"""Scene graph: objects, gripper and table with their poses, and the goal relations between them.
+
+The graph is built from the privileged ``scene`` TensorDict (``docs/interfaces.md``) and a list of
+:class:`Relation`. It evaluates the relations on the current scene (:meth:`SceneGraph.violations`,
+:meth:`SceneGraph.satisfaction`); :mod:`forge_tree.modules.scene.scoring` scores candidate plans of
+joint tokens against it through forward kinematics (potential, return and the fast heuristics).
+
+Node names: every object sub-TensorDict of the scene is a node under its own key; ``"gripper"`` is the
+TCP (position, orientation, finger gap), ``"goal"`` the scene's ``goal_position`` where there is one,
+and ``"table"`` the plane ``z = 0``.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+
+from forge_tree.modules.scene import predicates as P
+from forge_tree.modules.robot.kinematics import PandaKinematics
+from forge_tree.modules.robot.rotations import quaternion_to_matrix
+from forge_tree.modules.scene.options import CollisionOptions, PredicateOptions, ScoreWeights
+
+__all__ = [
+    "GOAL",
+    "GRIPPER",
+    "KinematicsLike",
+    "RELATION_KINDS",
+    "Relation",
+    "SceneGraph",
+    "SceneState",
+    "TABLE",
+]
+
+GRIPPER = "gripper"
+GOAL = "goal"
+TABLE = "table"
+RELATION_KINDS = ("on_top", "in", "inserted", "left_of", "aligned_with", "grasped", "released", "near")
+
+_OBJECT = "object"
+# Which node types each relation accepts as its subject ``a`` and its reference ``b``.
+_SUBJECTS = {
+    "on_top": {_OBJECT},
+    "in": {_OBJECT},
+    "inserted": {_OBJECT},
+    "left_of": {_OBJECT, GRIPPER},
+    "aligned_with": {_OBJECT, GRIPPER},
+    "grasped": {_OBJECT},
+    "released": {_OBJECT},
+    "near": {_OBJECT, GRIPPER},
+}
+_REFERENCES = {
+    "on_top": {_OBJECT, TABLE},
+    "in": {_OBJECT},
+    "inserted": {_OBJECT},
+    "left_of": {_OBJECT, GRIPPER, GOAL},
+    "aligned_with": {_OBJECT, GRIPPER},
+    "grasped": {GRIPPER},
+    "released": {GRIPPER},
+    "near": {_OBJECT, GRIPPER, GOAL},
+}
+_ANGULAR = {"aligned_with"}
+_GRIPPER_RELATIONS = {"grasped", "released"}
+
+
+class Relation(NamedTuple):
+    """A goal relation ``kind(a, b)``: ``a`` is the subject, ``b`` the reference node.
+
+    ``grasped`` and ``released`` (its negation: the gripper has let go of ``a``) take no reference
+    (``b`` defaults to the gripper).
+
+    Examples:
+        >>> Relation("on_top", "cubeA", "cubeB")
+        Relation(kind='on_top', a='cubeA', b='cubeB')
+        >>> Relation("grasped", "cube").b is None
+        True
+    """
+
+    kind: str
+    a: str
+    b: str | None = None
+
+
+class KinematicsLike(Protocol):
+    """What the graph needs from a robot model (:class:`~forge_tree.modules.robot.kinematics.PandaKinematics`)."""
+
+    def tcp_position(self, joints: Tensor) -> Tensor: ...
+
+    def link_capsules(self, joints: Tensor) -> tuple[Tensor, Tensor, Tensor]: ...
+
+
+class SceneState(NamedTuple):
+    """The moving part of a scene: what a plan changes. Sizes stay in the graph.
+
+    Attributes:
+        object_position: ``[..., N, 3]``.
+        tcp_position: ``[..., 3]``.
+        gripper_opening: ``[...]`` finger gap (m).
+        object_rotation: ``[..., N, 3, 3]`` object orientations; ``None``: the graph's own.
+        tcp_rotation: ``[..., 3, 3]`` TCP-to-world rotation; ``None``: the graph's gripper's.
+    """
+
+    object_position: Tensor
+    tcp_position: Tensor
+    gripper_opening: Tensor
+    object_rotation: Tensor | None = None
+    tcp_rotation: Tensor | None = None
+
+
+def _check_finite(name: str, key: str, value: Tensor) -> None:
+    if not torch.isfinite(value).all():
+        raise ValueError(f"scene node {name!r} has a non-finite {key}: {value.tolist()}")
+
+
+class SceneGraph:
+    """Objects, gripper and table with poses and sizes, and the task's goal relations.
+
+    Args:
+        objects: TensorDict of batch ``[*S, N]`` with ``position [3]``, ``orientation [4]`` (wxyz)
+            and ``half_size [3]``; ``S`` is the scene batch (``[]`` for one scene).
+        gripper: TensorDict of batch ``[*S]`` with ``position [3]``, ``orientation [4]`` and
+            ``opening []`` (finger gap, m).
+        object_names: the ``N`` node names, in order.
+        relations: goal relations over these names.
+
+    Keyword Args:
+        goal_position: ``[*S, 3]``, the ``"goal"`` node.
+        kinematics: robot model for plan scoring; default
+            :class:`~forge_tree.modules.robot.kinematics.PandaKinematics` in the scene's dtype, built on first use.
+        predicates: :class:`~forge_tree.modules.scene.options.PredicateOptions`.
+        collisions: :class:`~forge_tree.modules.scene.options.CollisionOptions`.
+        weights: :class:`~forge_tree.modules.scene.options.ScoreWeights` of the potential and return.
+        closed_threshold: gripper commands below this count as closed (``pd_joint_pos``: 1 open,
+            -1 closed).
+
+    Plans are joint tokens ``[*S, *B, L, 8]``: the scene batch dims lead and the plan may add more.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> box = lambda x, y, z: TensorDict(position=torch.tensor([x, y, z]),
+        ...     orientation=torch.tensor([1.0, 0, 0, 0]), half_size=torch.full((3,), 0.02))
+        >>> scene = TensorDict(cubeA=box(0.1, 0.0, 0.02), cubeB=box(0.0, 0.1, 0.02),
+        ...     tcp_position=torch.tensor([0.0, 0.0, 0.2]), tcp_orientation=torch.tensor([0.0, 1, 0, 0]),
+        ...     gripper_opening=torch.tensor([0.08]))
+        >>> graph = SceneGraph.from_scene(scene, [Relation("on_top", "cubeA", "cubeB")])
+        >>> graph.violations()  # 14.14 cm apart (2 cm tolerated) + 4 cm too low (1 cm tolerated)
+        tensor([0.1514])
+    """
+
+    def __init__(
+        self,
+        objects: TensorDictBase,
+        gripper: TensorDictBase,
+        object_names: Sequence[str],
+        relations: Sequence[Relation],
+        *,
+        goal_position: Tensor | None = None,
+        kinematics: KinematicsLike | None = None,
+        predicates: PredicateOptions | None = None,
+        collisions: CollisionOptions | None = None,
+        weights: ScoreWeights | None = None,
+        closed_threshold: float = 0.0,
+    ) -> None:
+        self.object_names = tuple(object_names)
+        for reserved in (GRIPPER, GOAL, TABLE):
+            if reserved in self.object_names:
+                raise ValueError(f"{reserved!r} is a reserved node name and cannot name an object")
+        if objects.batch_size[-1:] != torch.Size([len(self.object_names)]):
+            raise ValueError(
+                f"objects has batch size {tuple(objects.batch_size)}, expected [*S, {len(self.object_names)}]"
+            )
+        self.batch_size = objects.batch_size[:-1]
+        self.objects = objects
+        self.gripper = gripper
+        self.goal_position = goal_position
+        self.relations = tuple(Relation(*r) for r in relations)
+        self.predicate_options = predicates or PredicateOptions()
+        self.collision_options = collisions or CollisionOptions()
+        self.weights = weights or ScoreWeights()
+        self.closed_threshold = closed_threshold
+        self._kinematics = kinematics
+        self._index = {name: i for i, name in enumerate(self.object_names)}
+        for relation in self.relations:
+            self._validate(relation)
+        self.object_rotation = quaternion_to_matrix(objects["orientation"])
+        self.tcp_rotation = quaternion_to_matrix(gripper["orientation"])
+        self.object_half_height = P.vertical_half_extent(self.object_rotation, objects["half_size"])
+        self.closed_width = 2.0 * objects["half_size"].min(-1).values + self.predicate_options.grasp_slack
+        self.grasp_axis = P.grasp_axis(self.object_rotation, objects["half_size"])
+        named = {name for r in self.relations for name in (r.a, r.b)}
+        self.related_objects = torch.tensor(
+            [name in named for name in self.object_names], dtype=torch.bool, device=objects.device
+        )
+        unknown = set(self.collision_options.open_objects) - set(self.object_names)
+        if unknown:
+            raise ValueError(
+                f"CollisionOptions.open_objects names {sorted(unknown)}, not objects of this scene: {list(self.object_names)}"
+            )
+        self.open_objects = torch.tensor(
+            [name in self.collision_options.open_objects for name in self.object_names],
+            dtype=torch.bool,
+            device=objects.device,
+        )
+
+    @classmethod
+    def from_scene(
+        cls,
+        scene: TensorDictBase,
+        relations: Sequence[Relation],
+        *,
+        kinematics: KinematicsLike | None = None,
+        predicates: PredicateOptions | None = None,
+        collisions: CollisionOptions | None = None,
+        weights: ScoreWeights | None = None,
+        closed_threshold: float = 0.0,
+    ) -> SceneGraph:
+        """Build the graph from a ``scene`` TensorDict (format in ``docs/interfaces.md``).
+
+        Every sub-TensorDict of ``scene`` is an object; ``tcp_position``, ``tcp_orientation`` and
+        ``gripper_opening`` (and, optionally, the arm's ``arm_joints [7]``) make the gripper node;
+        ``goal_position`` (optional) the goal node. The
+        keyword arguments are those of :class:`SceneGraph`.
+
+        Raises:
+            KeyError: a required entry is missing, or a relation names a node the scene lacks.
+            ValueError: a pose or size is NaN/inf, a quaternion is zero, or a relation is malformed.
+        """
+        names = [key for key in scene.keys() if isinstance(scene.get(key), TensorDictBase)]
+        if not names:
+            raise ValueError(f"scene has no object sub-TensorDict; its keys are {sorted(scene.keys())}")
+        for key in ("tcp_position", "tcp_orientation", "gripper_opening"):
+            if key not in scene.keys():
+                raise KeyError(f"scene lacks {key!r}; its keys are {sorted(scene.keys())}")
+        dtype = scene.get(names[0]).get("position").dtype
+        per_object = []
+        for name in names:
+            node = scene.get(name)
+            entries = {}
+            for key, size in (("position", 3), ("orientation", 4), ("half_size", 3)):
+                if key not in node.keys():
+                    raise KeyError(f"scene node {name!r} lacks {key!r}; it holds {sorted(node.keys())}")
+                value = node.get(key).to(dtype)
+                if value.shape[-1:] != torch.Size([size]):
+                    raise ValueError(
+                        f"scene node {name!r}: {key} has shape {tuple(value.shape)}, expected [..., {size}]"
+                    )
+                _check_finite(name, key, value)
+                entries[key] = value
+            if (entries["half_size"] < 0).any():
+                raise ValueError(
+                    f"scene node {name!r} has a negative half_size: {entries['half_size'].tolist()}"
+                )
+            entries["orientation"] = _normalized_quaternion(name, entries["orientation"])
+            per_object.append(TensorDict(entries, batch_size=scene.batch_size))
+        objects = torch.stack(per_object, dim=scene.batch_dims)
+
+        gripper_entries = {}
+        for key, scene_key, size in (
+            ("position", "tcp_position", 3),
+            ("orientation", "tcp_orientation", 4),
+            ("opening", "gripper_opening", 1),
+        ):
+            value = scene.get(scene_key).to(dtype)
+            if value.shape[-1:] != torch.Size([size]):
+                raise ValueError(f"scene {scene_key} has shape {tuple(value.shape)}, expected [..., {size}]")
+            _check_finite(GRIPPER, key, value)
+            gripper_entries[key] = value
+        gripper_entries["opening"] = gripper_entries["opening"][..., 0]
+        if "arm_joints" in scene.keys():  # optional: only a tracking rollout reads it
+            value = scene.get("arm_joints").to(dtype)
+            if value.shape[-1:] != torch.Size([7]):
+                raise ValueError(f"scene arm_joints has shape {tuple(value.shape)}, expected [..., 7]")
+            _check_finite(GRIPPER, "arm_joints", value)
+            gripper_entries["arm_joints"] = value
+        gripper_entries["orientation"] = _normalized_quaternion(GRIPPER, gripper_entries["orientation"])
+        gripper = TensorDict(gripper_entries, batch_size=scene.batch_size)
+
+        goal = None
+        if "goal_position" in scene.keys():
+            goal = scene.get("goal_position").to(dtype)
+            _check_finite(GOAL, "position", goal)
+        return cls(
+            objects,
+            gripper,
+            names,
+            relations,
+            goal_position=goal,
+            kinematics=kinematics,
+            predicates=predicates,
+            collisions=collisions,
+            weights=weights,
+            closed_threshold=closed_threshold,
+        )
+
+    # ----------------------------------------------------------------------------------- validation
+    def _node_type(self, name: str | None) -> str:
+        if name in self._index:
+            return _OBJECT
+        if name in (GRIPPER, TABLE) or (name == GOAL and self.goal_position is not None):
+            return name
+        present = list(self.object_names) + [GRIPPER, TABLE]
+        if self.goal_position is not None:
+            present.append(GOAL)
+        raise KeyError(f"relation names node {name!r}, which the scene lacks; present nodes: {present}")
+
+    def _validate(self, relation: Relation) -> None:
+        if relation.kind not in RELATION_KINDS:
+            raise ValueError(
+                f"unknown relation kind {relation.kind!r} in {relation}; known: {list(RELATION_KINDS)}"
+            )
+        reference = GRIPPER if relation.kind in _GRIPPER_RELATIONS and relation.b is None else relation.b
+        if reference is None:
+            raise ValueError(f"relation {relation} needs a reference node b")
+        for role, name, allowed in (("a", relation.a, _SUBJECTS), ("b", reference, _REFERENCES)):
+            node_type = self._node_type(name)
+            if node_type not in allowed[relation.kind]:
+                raise ValueError(
+                    f"relation {relation}: {role}={name!r} is a {node_type} node; {relation.kind} accepts "
+                    f"{sorted(allowed[relation.kind])} there"
+                )
+        if relation.a == reference:
+            raise ValueError(f"relation {relation} relates a node to itself")
+
+    # -------------------------------------------------------------------------------------- access
+    @property
+    def kinematics(self) -> KinematicsLike:
+        """The robot model (a default :class:`PandaKinematics` is built on first use)."""
+        if self._kinematics is None:
+            self._kinematics = PandaKinematics(dtype=self.objects["position"].dtype).to(
+                self.objects["position"].device
+            )
+        return self._kinematics
+
+    def index(self, name: str) -> int:
+        """Index of an object node in the ``N`` dimension."""
+        if name not in self._index:
+            raise KeyError(f"no object node {name!r}; objects: {list(self.object_names)}")
+        return self._index[name]
+
+    def align(self, tensor: Tensor, batch_ndim: int) -> Tensor:
+        """View a scene tensor ``[*S, *F]`` as ``[*S, 1, ..., 1, *F]`` with ``batch_ndim`` batch dims.
+
+        Scene batch dims lead, so ``[*S, *F]`` broadcasts against a plan batch ``[*S, *B]``.
+        """
+        scene_ndim = len(self.batch_size)
+        extra = batch_ndim - scene_ndim
+        if extra < 0:
+            raise ValueError(
+                f"a batch of {batch_ndim} dims cannot hold the scene batch {tuple(self.batch_size)}"
+            )
+        shape = tensor.shape
+        return tensor.reshape(shape[:scene_ndim] + (1,) * extra + shape[scene_ndim:])
+
+    def state(self) -> SceneState:
+        """The scene's current :class:`SceneState`."""
+        return SceneState(self.objects["position"], self.gripper["position"], self.gripper["opening"])
+
+    def held_objects(self, state: SceneState | None = None) -> Tensor:
+        """``[..., N]`` bool: the one object (at most) that ``grasped`` holds in ``state``.
+
+        With the attach model's drag on (``PredicateOptions.drag_height > 0``) an object also needs
+        the finger gap wider than half its thinnest width: fingers closed past it press on it, empty,
+        and drag it rather than hold it.
+        """
+        state = self.state() if state is None else state
+        ndim = state.tcp_position.dim() - 1
+        tcp = state.tcp_position.unsqueeze(-2)
+        reach_point = P.grasp_point(state.object_position, self.align(self.grasp_axis, ndim), tcp)
+        closed_width = self.align(self.closed_width, ndim)
+        opening = state.gripper_opening.unsqueeze(-1)
+        phi = P.grasped_violation(
+            reach_point, tcp, opening, closed_width, radius=self.predicate_options.grasp_radius
+        )
+        if self.predicate_options.drag_height > 0.0:
+            empty = opening <= (closed_width - self.predicate_options.grasp_slack) / 2.0
+            phi = torch.where(empty, torch.full_like(phi, float("inf")), phi)
+        distance = (reach_point - tcp).norm(dim=-1)
+        candidate = torch.where(phi <= 0, distance, torch.full_like(distance, float("inf")))
+        nearest = candidate.argmin(-1, keepdim=True)
+        one_hot = torch.arange(len(self.object_names), device=phi.device) == nearest
+        return one_hot & (phi <= 0).any(-1, keepdim=True)
+
+    # ---------------------------------------------------------------------------------- relations
+    def violations(self, state: SceneState | None = None) -> Tensor:
+        """``phi_r >= 0`` of every relation, ``[..., R]`` (zero where a relation holds).
+
+        Args:
+            state: the state to judge, batch ``[*S, *B]``; default the current scene.
+        """
+        state = self.state() if state is None else state
+        if not self.relations:
+            return state.tcp_position.new_zeros(state.tcp_position.shape[:-1] + (0,))
+        return torch.stack([self._violation(relation, state) for relation in self.relations], dim=-1)
+
+    def wall_violation(self, state: SceneState | None = None) -> Tensor:
+        """``[...]`` :func:`~forge_tree.modules.scene.predicates.wall_violation` summed over ``inserted`` relations.
+
+        Zero without one; ``PredicateOptions.inserted_slack`` widens the clearance as for ``inserted``.
+        """
+        return self._inserted_bars(P.wall_violation, state)
+
+    def approach_violation(self, state: SceneState | None = None) -> Tensor:
+        """``[...]`` :func:`~forge_tree.modules.scene.predicates.approach_violation` summed over ``inserted``
+        relations, ``PredicateOptions.approach_standoff`` before each hole's face.
+
+        Zero without one; ``PredicateOptions.inserted_slack`` widens the clearance as for ``inserted``.
+        """
+        return self._inserted_bars(P.approach_violation, state, standoff=self.predicate_options.approach_standoff)
+
+    def insertion_depth(self, state: SceneState | None = None) -> Tensor:
+        """``[..., K]`` :func:`~forge_tree.modules.scene.predicates.insertion_depth` of each of the ``K``
+        ``inserted`` relations, in their order (``K = 0`` without one)."""
+        state = self.state() if state is None else state
+        depths = self._per_inserted_bar(P.insertion_depth, state)
+        if not depths:
+            return state.tcp_position.new_zeros(state.tcp_position.shape[:-1] + (0,))
+        return torch.stack(depths, dim=-1)
+
+    def _inserted_bars(self, predicate, state: SceneState | None, **options) -> Tensor:
+        state = self.state() if state is None else state
+        total = state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
+        for value in self._per_inserted_bar(
+            predicate, state, slack=self.predicate_options.inserted_slack, **options
+        ):
+            total = total + value
+        return total
+
+    def _per_inserted_bar(self, predicate, state: SceneState, **options) -> list[Tensor]:
+        ndim = state.tcp_position.dim() - 1
+        return [
+            predicate(
+                self._position(a, state, ndim),
+                self._rotation(a, state, ndim),
+                self._object_static(self.objects["half_size"], a, ndim),
+                self._position(b, state, ndim),
+                self._rotation(b, state, ndim),
+                self._object_static(self.objects["half_size"], b, ndim),
+                **options,
+            )
+            for _, a, b in (r for r in self.relations if r.kind == "inserted")
+        ]
+
+    def satisfaction(self, state: SceneState | None = None) -> Tensor:
+        """``sat_r = 2 sigmoid(-gamma phi_r)`` in ``(0, 1]`` of every relation, ``[..., R]``."""
+        return P.satisfaction(self.violations(state), self.gammas())
+
+    def gammas(self) -> Tensor:
+        """``[R]`` sharpness of each relation (angular ones use ``angular_gamma``)."""
+        options = self.predicate_options
+        dtype = self.objects["position"].dtype
+        return torch.tensor(
+            [options.angular_gamma if r.kind in _ANGULAR else options.gamma for r in self.relations],
+            dtype=dtype,
+            device=self.objects["position"].device,
+        )
+
+    def _position(self, name: str, state: SceneState, ndim: int) -> Tensor:
+        if name == GRIPPER:
+            return state.tcp_position
+        if name == GOAL:
+            return self.align(self.goal_position, ndim).expand(state.tcp_position.shape)
+        return state.object_position[..., self._index[name], :]
+
+    def _grasp_point(self, name: str, state: SceneState, ndim: int) -> Tensor:
+        axis = self._object_static(self.grasp_axis, name, ndim)
+        return P.grasp_point(self._position(name, state, ndim), axis, state.tcp_position)
+
+    def _object_static(self, tensor: Tensor, name: str, ndim: int) -> Tensor:
+        return self.align(tensor.select(len(self.batch_size), self._index[name]), ndim)
+
+    def _rotation(self, name: str, state: SceneState, ndim: int) -> Tensor:
+        if name == GRIPPER:
+            if state.tcp_rotation is not None:
+                return state.tcp_rotation
+            return self.align(self.tcp_rotation, ndim)
+        if state.object_rotation is not None:
+            return state.object_rotation[..., self._index[name], :, :]
+        return self._object_static(self.object_rotation, name, ndim)
+
+    def _half_height(self, name: str, state: SceneState, ndim: int) -> Tensor:
+        if state.object_rotation is None:
+            return self._object_static(self.object_half_height, name, ndim)
+        half_size = self._object_static(self.objects["half_size"], name, ndim)
+        return P.vertical_half_extent(self._rotation(name, state, ndim), half_size)
+
+    def _violation(self, relation: Relation, state: SceneState) -> Tensor:
+        options = self.predicate_options
+        ndim = state.tcp_position.dim() - 1
+        kind, a, b = relation
+        if kind == "grasped":
+            return P.grasped_violation(
+                self._grasp_point(a, state, ndim),
+                state.tcp_position,
+                state.gripper_opening,
+                self._object_static(self.closed_width, a, ndim),
+                radius=options.grasp_radius,
+            )
+        if kind == "released":
+            return P.released_violation(
+                self._grasp_point(a, state, ndim),
+                state.tcp_position,
+                state.gripper_opening,
+                self._object_static(self.closed_width, a, ndim),
+                radius=options.grasp_radius,
+            )
+        if kind == "aligned_with":
+            return P.aligned_rotation_violation(
+                self._rotation(a, state, ndim),
+                self._rotation(b, state, ndim),
+                axis=options.aligned_axis,
+                symmetric=options.aligned_symmetric,
+                tolerance=options.aligned_tolerance,
+            ).expand(state.tcp_position.shape[:-1])
+        position_a = self._position(a, state, ndim)
+        if kind == "on_top":
+            half_a = self._half_height(a, state, ndim)
+            if b == TABLE:
+                # The table is unbounded in x and y: only the height above z = 0 counts.
+                position_b = torch.cat([position_a[..., :2], torch.zeros_like(position_a[..., 2:])], dim=-1)
+                half_b = torch.zeros_like(half_a)
+            else:
+                position_b = self._position(b, state, ndim)
+                half_b = self._half_height(b, state, ndim)
+            return P.on_top_violation(
+                position_a,
+                half_a,
+                position_b,
+                half_b,
+                horizontal_tolerance=options.on_top_horizontal_tolerance,
+                vertical_tolerance=options.on_top_vertical_tolerance,
+            )
+        position_b = self._position(b, state, ndim)
+        if kind == "in":
+            return P.in_violation(
+                position_a,
+                position_b,
+                self._rotation(b, state, ndim),
+                self._object_static(self.objects["half_size"], b, ndim),
+                margin=options.in_margin,
+            )
+        if kind == "inserted":
+            return P.inserted_violation(
+                position_a,
+                self._rotation(a, state, ndim),
+                self._object_static(self.objects["half_size"], a, ndim),
+                position_b,
+                self._rotation(b, state, ndim),
+                self._object_static(self.objects["half_size"], b, ndim),
+                depth=options.inserted_depth,
+                slack=options.inserted_slack,
+            )
+        if kind == "left_of":
+            return P.left_of_violation(position_a, position_b, margin=options.left_of_margin)
+        return P.near_violation(position_a, position_b, radius=options.near_radius)
+
+    def __repr__(self) -> str:
+        relations = ", ".join(f"{r.kind}({r.a}{', ' + r.b if r.b else ''})" for r in self.relations)
+        return (
+            f"SceneGraph(objects={list(self.object_names)}, relations=[{relations}], "
+            f"batch_size={tuple(self.batch_size)})"
+        )
+
+
+def _normalized_quaternion(name: str, quaternion: Tensor) -> Tensor:
+    norm = quaternion.norm(dim=-1, keepdim=True)
+    if (norm < 1e-8).any():
+        raise ValueError(f"scene node {name!r} has a zero orientation quaternion")
+    return quaternion / norm

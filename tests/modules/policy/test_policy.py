@@ -1,0 +1,796 @@
+from __future__ import annotations
+
+import logging
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.modules.diffusion.transformer import DiffusionHead
+from forge_tree.modules.diffusion.encoders import StateEncoder
+from forge_tree.modules.planning.meta_actions import MetaAction, MetaActionSpace
+from forge_tree.modules.planning.plan_window import PlanWindow, predicted_boundaries, shift_window
+from forge_tree.modules.policy.policy import VARIANTS, ForgeTreePolicy
+from forge_tree.modules.scene.graph import Relation, SceneGraph
+from forge_tree.modules.scene.options import PredicateOptions, ScoreWeights
+from forge_tree.modules.diffusion.schedules import CosineSchedule
+from forge_tree.modules.scene import scoring
+
+D_OBS, L, N_EXEC, STEPS = 10, 32, 4, 8
+HOME = (0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8, 0.0)
+
+
+def tiny_head(seed: int = 0, context_dim: int = D_OBS) -> DiffusionHead:
+    torch.manual_seed(seed)
+    return DiffusionHead(context_dim=context_dim, horizon=L, width=32, depth=1, num_heads=2).eval()
+
+
+def normalizer(std: float = 0.2) -> Normalizer:
+    return Normalizer(torch.tensor(HOME), torch.tensor([std] * 7 + [1.0]))
+
+
+def scene(n: int) -> TensorDict:
+    def rows(*values: float) -> torch.Tensor:
+        return torch.tensor(values).expand(n, len(values))
+
+    cube = TensorDict(position=rows(0.05, 0.0, 0.02), orientation=rows(1.0, 0, 0, 0), half_size=rows(0.02, 0.02, 0.02),
+                      batch_size=[n])
+    return TensorDict(cube=cube, tcp_position=rows(0.0, 0.0, 0.2), tcp_orientation=rows(0.0, 1, 0, 0),
+                      gripper_opening=rows(0.08), goal_position=rows(0.0, 0.1, 0.2), batch_size=[n])
+
+
+def pick_scene_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
+    return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal")])
+
+
+def make_policy(variant: str = "df", *, head: nn.Module | None = None, **overrides) -> ForgeTreePolicy:
+    options = dict(
+        variant=variant, scene_graph_fn=pick_scene_graph, n_exec=N_EXEC, num_inference_steps=STEPS, stride=2,
+        num_simulations=2, max_children=4, seed=0,
+        meta_actions=MetaActionSpace(lengths=(8,), strides=(4,), guidance=(0.0, 1.0), start_window=8),
+    )
+    if variant == "mctd_no_scene_graph":
+        options["meta_actions"] = MetaActionSpace(lengths=(8,), strides=(4,), guidance=(0.0,), start_window=8)
+    options.update(overrides)
+    normalizer_ = options.pop("normalizer", normalizer())
+    return ForgeTreePolicy(head if head is not None else tiny_head(), StateEncoder(D_OBS), normalizer_, **options)
+
+
+def observation_td(batch: tuple[int, ...], seed: int = 0) -> TensorDict:
+    n = math.prod(batch)
+    obs = torch.randn(*batch, D_OBS, generator=torch.Generator().manual_seed(seed))
+    td = TensorDict(observation=obs, scene=scene(n).reshape(batch), batch_size=batch)
+    td.set_non_tensor("instruction", "move the cube to the goal")
+    return td
+
+
+def expected_action(policy: ForgeTreePolicy, token: torch.Tensor) -> torch.Tensor:
+    return policy.clip(policy.action_normalizer.denormalize(token))
+
+
+class CountingHead(nn.Module):
+    """The head as an eps-model that counts its network evaluations."""
+
+    def __init__(self, head: DiffusionHead) -> None:
+        super().__init__()
+        self.inner, self.config, self.calls = head, head.config, 0
+
+    def forward(self, x_t, t, context):
+        self.calls += 1
+        return self.inner(x_t, t, context)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("batch", [(3,), (2, 1)])
+def test_action_shapes_over_batch_dims(variant, batch):
+    policy = make_policy(variant)
+    td = policy(observation_td(batch))
+    assert td["action"].shape == (*batch, 8)
+    assert td["planner_nfe"].shape == (*batch, 1)
+    assert (td["planner_nfe"] > 0).all()  # every env planned on its first call
+    assert len(policy.stats()) == math.prod(batch)
+
+
+def test_unbatched_input_gives_one_action():
+    policy = make_policy("diffusion_policy")
+    td = TensorDict(observation=torch.zeros(D_OBS), batch_size=[])
+    assert policy(td)["action"].shape == (8,)
+
+
+@pytest.mark.parametrize("variant", ["df", "mctd"])
+def test_committed_tokens_do_not_change_until_the_next_replan(variant):
+    policy = make_policy(variant)
+    td = observation_td((2,))
+    first = policy(td.clone())["action"]
+    planned = [policy.plan_window(i) for i in range(2)]
+    assert all(w.committed_clean(N_EXEC) and w.pointer == 1 for w in planned)
+    torch.testing.assert_close(first, torch.stack([expected_action(policy, w.x[0]) for w in planned]))
+    for step in range(1, N_EXEC):
+        out = policy(observation_td((2,), seed=step))  # new observations do not touch a committed plan
+        assert (out["planner_nfe"] == 0).all()
+        for i, window in enumerate(planned):
+            now = policy.plan_window(i)
+            assert torch.equal(now.x, window.x) and torch.equal(now.t, window.t)
+            assert torch.equal(out["action"][i], expected_action(policy, window.x[step]))
+    out = policy(observation_td((2,), seed=99))
+    assert (out["planner_nfe"] > 0).all()
+    assert policy.stats()[0]["replans"] == 2
+
+
+def test_replan_warm_starts_from_the_remaining_tokens():
+    generator = torch.Generator().manual_seed(5)
+    policy = make_policy("df", generator=generator, seed=None, warm_start_level=600)
+    td = observation_td((1,))
+    for _ in range(N_EXEC):
+        policy(td.clone())
+    before = policy.plan_window(0)
+    rng_state = generator.get_state()
+    policy(td.clone())
+    after = policy.plan_window(0)
+    # the replan's first draw is the warm-start noise: rebuild the warm start it saw
+    expected = shift_window(
+        before, N_EXEC, CosineSchedule(), level=600, generator=torch.Generator().set_state(rng_state)
+    )
+    untouched = after.t > 0  # tokens no segment edit reached keep their warm-start value exactly
+    assert untouched[: L - N_EXEC].any() and untouched[L - N_EXEC :].all()
+    assert torch.equal(after.x[untouched], expected.x[untouched])
+    assert torch.equal(after.t[untouched], expected.t[untouched])
+    # old token N_EXEC + i is new token i: still-noisy ones carried over, clean ones re-noised to 600
+    old_t, kept = before.t[N_EXEC:], untouched[: L - N_EXEC]
+    assert torch.equal(after.x[: L - N_EXEC][kept], before.x[N_EXEC:][kept])
+    assert (expected.t[: L - N_EXEC][old_t == 0] == 600).all() and (old_t == 0).any()
+    assert (after.t[L - N_EXEC :] == 1000).all()
+
+
+def test_warm_start_level_zero_carries_the_previous_plan_over():
+    # segments of 2 * n_exec: the first replan leaves tokens n_exec..2 n_exec clean for the next one
+    policy = make_policy("df", warm_start_level=0, segment_lengths=(2 * N_EXEC, 2 * N_EXEC))
+    td = observation_td((1,))
+    for _ in range(N_EXEC):
+        policy(td.clone())
+    before = policy.plan_window(0)
+    assert before.committed_clean(2 * N_EXEC)
+    for step in range(N_EXEC):
+        out = policy(td.clone())
+        assert int(out["planner_nfe"]) == 0  # nothing left to denoise in the committed tokens
+        assert torch.equal(out["action"][0], expected_action(policy, before.x[N_EXEC + step]))
+
+
+def test_shift_window_renoises_the_clean_estimate():
+    schedule = CosineSchedule()
+    x, x0_hat = torch.randn(8, 2), torch.randn(8, 2)
+    t = torch.tensor([0, 0, 0, 0, 200, 200, 900, 900])
+    new = shift_window(PlanWindow(x, t, x0_hat), 2, schedule, level=600, generator=torch.Generator().manual_seed(1))
+    noise = torch.randn(8, 2, generator=torch.Generator().manual_seed(1))
+    source = torch.where((t == 0).unsqueeze(-1), x, x0_hat)[2:]
+    warm = schedule.q_sample(source, torch.full((6,), 600), noise[:6])
+    assert new.t.tolist() == [600, 600, 600, 600, 900, 900, 1000, 1000]
+    assert torch.equal(new.x[:4], warm[:4])
+    assert torch.equal(new.x[4:6], x[6:])  # noisier than the warm-start level: kept as they are
+    assert torch.equal(new.x[6:], noise[6:])
+
+
+def test_predicted_boundaries_are_last_tokens_before_gripper_switches():
+    assert predicted_boundaries(torch.tensor([0.9, 0.8, -0.5, -1.0, -1.0, 0.2])) == [1, 4]
+    assert predicted_boundaries(torch.full((5,), -1.0)) == []
+
+
+@pytest.mark.parametrize(
+    "variant, options",
+    [
+        ("df", dict(guidance=1e4, temperature=10.0)),
+        ("mctd", dict(meta_actions=MetaActionSpace(lengths=(8,), strides=(4,), guidance=(1e4,), temperatures=(10.0,)))),
+    ],
+)
+def test_actions_stay_inside_joint_limits_under_extreme_guidance(variant, options):
+    policy = make_policy(variant, normalizer=normalizer(std=2.0), **options)
+    low, high = policy.action_low, policy.action_high
+    raw = []
+    for step in range(2 * N_EXEC):
+        if step % N_EXEC == 0:
+            action = policy(observation_td((2,), seed=step))["action"]
+            raw += [policy.action_normalizer.denormalize(policy.plan_window(i).x[:N_EXEC]) for i in range(2)]
+        else:
+            action = policy(observation_td((2,), seed=step))["action"]
+        assert torch.isfinite(action).all()
+        assert ((action >= low) & (action <= high)).all()
+    raw = torch.cat(raw)
+    assert ((raw < low) | (raw > high)).any()  # the clip had work to do
+
+
+def test_same_seed_same_actions_other_seed_other_actions():
+    head = tiny_head()
+
+    def run(seed: int) -> torch.Tensor:
+        policy = make_policy("mctd", head=head, seed=seed)
+        return torch.stack([policy(observation_td((2,)))["action"] for _ in range(N_EXEC + 2)])
+
+    first = run(3)
+    assert torch.equal(first, run(3))
+    assert not torch.equal(first, run(4))
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_nfe_accounting_matches_network_calls(variant):
+    head = CountingHead(tiny_head())
+    policy = make_policy(variant, head=head)
+    spent = 0
+    for step in range(2 * N_EXEC):
+        spent += int(policy(observation_td((1,), seed=step))["planner_nfe"].sum())
+    stats = policy.stats()[0]
+    assert stats["replans"] == 2 and stats["actions"] == 2 * N_EXEC
+    assert sum(stats["replan_nfe"]) == spent == head.calls
+    assert stats["nfe_per_action"] == pytest.approx(head.calls / (2 * N_EXEC))
+    assert len(stats["replan_time_s"]) == 2 and min(stats["replan_time_s"]) > 0
+
+
+@pytest.mark.parametrize("stride, steps", [(1, STEPS), (2, STEPS // 2)])
+def test_diffusion_policy_spends_one_evaluation_per_ddim_step(stride, steps):
+    policy = make_policy("diffusion_policy", stride=stride)
+    for _ in range(N_EXEC + 1):
+        policy(observation_td((1,)))
+    assert policy.stats()[0]["replan_nfe"] == [steps, steps]
+
+
+def test_trace_records_every_decision():
+    policy = make_policy("mctd", trace=True)
+    policy(observation_td((1,)))
+    (trace,) = policy.stats()[0]["traces"]
+    decision = trace["decisions"][0]
+    assert trace["step"] == 0 and trace["nfe"] == policy.stats()[0]["replan_nfe"][0]
+    assert sum(child["chosen"] for child in decision["children"]) == 1
+    assert "satisfaction" in decision["children"][0]["breakdown"]
+
+
+def test_nan_observation_is_refused_naming_the_key():
+    policy = make_policy("diffusion_policy")
+    td = observation_td((2,))
+    td["observation"][1, 3] = float("nan")
+    with pytest.raises(ValueError, match="'observation'"):
+        policy(td)
+    policy.set_keys(observation="state")
+    bad = TensorDict(state=torch.full((1, D_OBS), float("nan")), batch_size=[1])
+    with pytest.raises(ValueError, match="'state'"):
+        policy(bad)
+
+
+def test_context_of_the_wrong_width_is_refused():
+    with pytest.raises(ValueError, match="context_dim=12"):
+        ForgeTreePolicy(tiny_head(context_dim=12), StateEncoder(D_OBS), normalizer(), variant="df")
+
+    class Misdeclared(nn.Module):  # declares the right width but returns another: caught at the first call
+        context_dim = D_OBS
+
+        def forward(self, observation, instruction=None):
+            return observation[:, :3]
+
+    policy = ForgeTreePolicy(tiny_head(), Misdeclared(), normalizer(), variant="df")
+    with pytest.raises(ValueError, match=r"context of shape \(1, 3\)"):
+        policy(observation_td((1,)))
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ValueError, match="budget"):
+        make_policy("mctd", num_simulations=0)
+    with pytest.raises(ValueError, match="unknown variant"):
+        make_policy("beam_search")
+    with pytest.raises(ValueError, match="scene_graph_fn"):
+        make_policy("mctd", scene_graph_fn=None)
+    with pytest.raises(ValueError, match="n_exec"):
+        make_policy("df", n_exec=L + 1)
+
+
+def test_meta_actions_from_a_config_mapping():
+    # what hydra passes: whole-window edits from the frontier, so one decision leaves the window clean
+    policy = make_policy("mctd", meta_actions={"lengths": [L], "strides": [4], "guidance": [0.0, 1.0], "start_window": 0})
+    assert policy.replanner.planner.meta_actions.lengths == (L,)
+    policy(observation_td((1,)))
+    window = policy.plan_window(0)
+    assert (window.t == 0).all() and policy.stats()[0]["replan_nfe"][0] > 0
+    with pytest.raises(ValueError, match="not MetaActionSpace options"):
+        make_policy("mctd", meta_actions={"lenghts": [8]})
+    with pytest.raises(ValueError, match="no potential"):
+        make_policy("mctd_no_scene_graph", meta_actions={"guidance": [1.0]})
+    no_graph = make_policy("mctd_no_scene_graph", meta_actions={"lengths": [8]})
+    assert no_graph.replanner.planner.meta_actions.guidance == (0.0,)
+
+
+def test_widening_through_planner_options_spends_the_budget_on_new_candidates():
+    whole_window = {"lengths": [L], "strides": [4], "guidance": [0.0], "start_window": 0}
+    nfe = {}
+    for widen in (False, True):
+        policy = make_policy("mctd", meta_actions=whole_window, num_simulations=3, planner_options={"widen": widen})
+        assert policy.replanner.planner.widen is widen
+        policy(observation_td((1,)))
+        nfe[widen] = policy.stats()[0]["replan_nfe"][0]
+    # one whole-window child (guidance 0, temperature 1): without widening the budget re-scores it,
+    # with widening each of the 3 simulations denoises a new one
+    assert nfe[True] - 1 == 3 * (nfe[False] - 1)
+
+
+def test_planner_fallback_warns_and_keeps_the_plan(caplog):
+    # the only meta-action edits tokens 16..23; once they are clean no candidate is left
+    policy = make_policy("mctd_no_scene_graph", meta_actions=[MetaAction(16, 8, 4)])
+    with caplog.at_level(logging.WARNING):
+        action = policy(observation_td((1,)))["action"]
+    assert any("no candidate" in r.getMessage() for r in caplog.records)
+    window = policy.plan_window(0)
+    assert window.committed_clean(N_EXEC) and (window.t[16:24] == 0).all()
+    assert policy.stats()[0]["fallbacks"] == 1
+    assert ((action >= policy.action_low) & (action <= policy.action_high)).all()
+
+
+def test_reset_is_init_and_step_count_start_new_episodes():
+    policy = make_policy("diffusion_policy", n_exec=8)
+    td = observation_td((2, 1))
+    policy(td.clone())
+    policy(td.clone())
+    policy.reset(env_ids=[1])
+    assert policy(td.clone())["planner_nfe"].flatten().tolist() == [0, STEPS // 2]
+    assert policy.plan_window(1).pointer == 1  # replanned from scratch
+
+    marked = td.clone()
+    marked["is_init"] = torch.tensor([[[True]], [[False]]])
+    assert policy(marked)["planner_nfe"].flatten().tolist() == [STEPS // 2, 0]
+
+    for count in (5, 6):
+        policy(td.clone().set("step_count", torch.full((2, 1, 1), count)))
+    dropped = td.clone().set("step_count", torch.tensor([[[0]], [[7]]]))
+    assert policy(dropped)["planner_nfe"].flatten().tolist() == [STEPS // 2, 0]
+
+    episodes = policy.pop_stats()
+    assert sorted((e["env"], e["actions"]) for e in episodes) == [(0, 1), (0, 3), (0, 3), (1, 2), (1, 5)]
+    assert policy.pop_stats() == []
+
+
+@pytest.fixture(scope="module")
+def pick_env():
+    from forge_tree.envs.maniskill import ManiSkillEnv
+
+    env = ManiSkillEnv("PickCube-v1")
+    yield env
+    env.close()
+
+
+def _maniskill_policy(env, **overrides) -> ForgeTreePolicy:
+    d_obs = env.observation_spec["observation"].shape[-1]
+    head = DiffusionHead(context_dim=d_obs, horizon=L, width=32, depth=1, num_heads=2)
+    options = dict(
+        variant="mctd", scene_graph_fn=pick_scene_graph, n_exec=8, num_inference_steps=STEPS, num_simulations=2,
+        max_children=4, seed=0, meta_actions=MetaActionSpace(lengths=(8, 16), strides=(4,), guidance=(0.0, 1.0)),
+    )
+    options.update(overrides)
+    return ForgeTreePolicy(head, StateEncoder(d_obs), normalizer(), **options)
+
+
+@pytest.mark.sim
+def test_policy_runs_inside_a_torchrl_collector():
+    from torchrl.collectors import Collector
+
+    from forge_tree.envs.maniskill import ManiSkillEnv
+
+    env = ManiSkillEnv("PickCube-v1")  # the collector closes its env when done
+    policy = _maniskill_policy(env)
+    # the collector adds an InitTracker, whose is_init the policy reads to detect new episodes
+    collector = Collector(env, policy, frames_per_batch=16, total_frames=16, auto_register_policy_transforms=True)
+    try:
+        (batch,) = list(collector)
+    finally:
+        collector.shutdown()
+    assert batch.numel() == 16
+    assert batch["is_init"].flatten()[0] and not batch["is_init"].flatten()[1:].any()
+    assert env.action_spec.is_in(batch["action"][..., 0, :])
+    assert torch.isfinite(batch["next", "observation"]).all()
+    (stats,) = policy.pop_stats()
+    # no dry run (the policy's spec spares it): every policy call drove the env, two replans of 8 tokens
+    assert stats["actions"] == 16 and stats["replans"] == 2
+    assert int(batch["planner_nfe"].sum()) == stats["nfe"] > 0
+
+
+def test_rollout_with_init_tracker_resets_the_plan(pick_env):
+    from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
+
+    env = TransformedEnv(pick_env, Compose(InitTracker(), StepCounter()))
+    policy = _maniskill_policy(env, variant="df")
+    td = env.reset()
+    for _ in range(3):
+        td = env.step(policy(td))["next"]
+    rollout = env.rollout(5, policy=policy)
+    assert rollout["planner_nfe"][0, 0].item() > 0  # a new episode: planned again at its first step
+    episodes = policy.pop_stats()
+    assert [e["actions"] for e in episodes] == [3, 5]
+
+
+def _small_joint_observations(seed: int) -> TensorDict:
+    td = observation_td((2,), seed=seed)
+    td["observation"] = td["observation"] * 0.05  # joint offsets well inside the limits
+    return td
+
+
+@pytest.mark.parametrize("variant", ["diffusion_policy", "df"])
+def test_relative_frame_adds_the_observed_joints_back(variant):
+    absolute = make_policy(variant)
+    relative = make_policy(variant, action_frame="relative")
+    td = _small_joint_observations(0)
+    a, r = absolute(td.clone())["action"], relative(td.clone())["action"]
+    expected = a + torch.cat([td["observation"][:, :7], torch.zeros(2, 1)], dim=-1)
+    torch.testing.assert_close(r, expected)
+
+
+def test_relative_replan_keeps_the_plan_in_joint_space():
+    # warm start at level 0 with 2 n_exec clean tokens: the replan spends no NFE, so the tokens after
+    # it are the old plan moved to the new reference, i.e. the same joint targets as before
+    policy = make_policy(
+        "df", action_frame="relative", warm_start_level=0, segment_lengths=(2 * N_EXEC, 2 * N_EXEC)
+    )
+    first = _small_joint_observations(0)
+    for _ in range(N_EXEC):
+        policy(first.clone())
+    before = [policy.plan_window(i) for i in range(2)]
+    old_ref = torch.cat([first["observation"][:, :7], torch.zeros(2, 1)], dim=-1)
+    moved = _small_joint_observations(1)  # the arm is somewhere else at the replan
+    for step in range(N_EXEC):
+        out = policy(moved.clone())
+        assert (out["planner_nfe"] == 0).all()
+        for i in range(2):
+            planned = policy.clip(policy.denormalize(before[i].x[N_EXEC + step], old_ref[i]))
+            torch.testing.assert_close(out["action"][i], planned)
+
+
+def test_unknown_action_frame_is_refused():
+    with pytest.raises(ValueError, match="action_frame"):
+        make_policy("df", action_frame="delta")
+
+
+def test_typicality_term_against_a_hand_computation():
+    from forge_tree.modules.planning.objectives import plan_typicality
+
+    schedule = CosineSchedule()
+    plans = torch.randn(3, 8, 4, generator=torch.Generator().manual_seed(1))
+    scores = plan_typicality(lambda x, t, c: x, schedule, torch.zeros(2), plans, levels=(300,), seed=5)
+    noise = torch.randn(8, 4, generator=torch.Generator().manual_seed(5))
+    abar = schedule.abar(torch.tensor(300), plans)
+    x_t = abar.sqrt() * plans + (1 - abar).sqrt() * noise
+    assert torch.allclose(scores, -(x_t - noise).square().mean((-1, -2)), atol=1e-6)
+
+
+def test_typicality_weight_reaches_the_return_and_its_breakdown():
+    head = CountingHead(tiny_head())
+    plain = make_policy("mctd", head=head, trace=True)
+    typical = make_policy("mctd", head=head, trace=True, objective_weights={"typicality": 5.0})
+    for policy in (plain, typical):
+        policy(observation_td((1,)))
+    plain_children = plain.stats()[0]["traces"][0]["decisions"][0]["children"]
+    children = typical.stats()[0]["traces"][0]["decisions"][0]["children"]
+    for base, child in zip(plain_children, children):  # same seed: same plans, return + 5 * typicality
+        score = child["breakdown"]["typicality"]
+        assert child["return"] == pytest.approx(base["return"] + 5.0 * score, abs=1e-5)
+        assert score < 0
+    with pytest.raises(ValueError, match="not ObjectiveWeights fields"):
+        make_policy("mctd", objective_weights={"typicallity": 1.0})
+
+
+class FixedPlanHead(nn.Module):
+    """An eps-model whose clean estimate is always ``plan``: DDIM at eta 0 ends exactly on it."""
+
+    def __init__(self, plan: torch.Tensor, schedule: CosineSchedule) -> None:
+        super().__init__()
+        self.plan, self.schedule, self.context_dim = plan, schedule, D_OBS
+
+    def forward(self, x_t, t, context):
+        abar = self.schedule.abar(t, x_t)
+        return (x_t - abar.sqrt() * self.plan) / (1 - abar).clamp_min(1e-8).sqrt()
+
+
+def _release_plan(*, closed_until: int, closed_from: int = 0) -> torch.Tensor:
+    plan = torch.zeros(L, 8)
+    plan[:, -1] = 1.0
+    plan[closed_from:closed_until, -1] = -1.0  # normalizer(): gripper mean 0, std 1
+    return plan
+
+
+def _calls_until_replan(policy: ForgeTreePolicy, td: TensorDict | None = None, limit: int = 3 * L) -> int:
+    td = TensorDict(observation=torch.zeros(1, D_OBS), batch_size=[1]) if td is None else td
+    assert policy(td.clone())["planner_nfe"].item() > 0
+    for call in range(1, limit):
+        if policy(td.clone())["planner_nfe"].item() > 0:
+            return call
+    raise AssertionError("the policy never replanned")
+
+
+@pytest.mark.parametrize(
+    ("commit", "closed_from", "closed_until", "expected"),
+    [
+        (None, 0, 20, N_EXEC),  # off: always n_exec
+        (2, 0, 20, 23),  # holding, release at token 20: execute tokens 0..22
+        (0, 0, 20, 21),  # through the first open token
+        (2, 0, 2, N_EXEC),  # release inside the first n_exec tokens anyway
+        (2, 5, 20, N_EXEC),  # open at the replan: a grasp ahead, not a release
+        (2, 0, L, N_EXEC),  # no release planned
+        (40, 0, 20, L),  # capped at the horizon
+    ],
+)
+def test_commit_to_release_executes_through_a_planned_release(commit, closed_from, closed_until, expected):
+    schedule = CosineSchedule()
+    head = FixedPlanHead(_release_plan(closed_until=closed_until, closed_from=closed_from), schedule)
+    policy = make_policy("diffusion_policy", head=head, schedule=schedule, horizon=L, commit_to_release=commit)
+    assert _calls_until_replan(policy) == expected
+
+
+def test_commit_to_release_stops_at_the_first_noisy_token():
+    schedule = CosineSchedule()
+    head = FixedPlanHead(_release_plan(closed_until=20), schedule)
+    policy = make_policy("diffusion_policy", head=head, schedule=schedule, horizon=L, commit_to_release=2)
+    t = torch.zeros(L, dtype=torch.long)
+    t[12:] = 500
+    window = PlanWindow(_release_plan(closed_until=20), t)
+    assert policy._commit_length(window) == 12
+
+
+def test_negative_commit_to_release_is_refused():
+    with pytest.raises(ValueError, match="commit_to_release"):
+        make_policy("diffusion_policy", commit_to_release=-1)
+
+
+_REACH_JOINTS = torch.tensor([0.4, 0.6, -0.2, -1.6, 0.1, 2.4, 0.6])  # a pose the TCP reaches ~20 cm from HOME's
+
+
+def _reach_plan(*, at: int | None) -> torch.Tensor:
+    """Arm at HOME on every token but ``at``, where it takes ``_REACH_JOINTS``; gripper open."""
+    plan = torch.zeros(L, 8)
+    plan[:, -1] = 1.0
+    if at is not None:
+        plan[at, :7] = (_REACH_JOINTS - torch.tensor(HOME[:7])) / 0.2  # normalizer(): std 0.2
+    return plan
+
+
+def _tcp_goal_graph_fn(goal: torch.Tensor):
+    def graph_fn(scene_td: TensorDict, instruction: str) -> SceneGraph:
+        scene_td = scene_td.clone()
+        scene_td["goal_position"] = goal.to(scene_td["goal_position"])
+        return SceneGraph.from_scene(scene_td, [Relation("near", "gripper", "goal")])
+
+    return graph_fn
+
+
+def _reach_goal() -> torch.Tensor:
+    from forge_tree.modules.robot.kinematics import PandaKinematics
+
+    return PandaKinematics().tcp_position(_REACH_JOINTS.unsqueeze(0))[0]
+
+
+def _goal_policy(plan: torch.Tensor, *, goal: torch.Tensor | None = None, **options) -> ForgeTreePolicy:
+    schedule = CosineSchedule()
+    return make_policy(
+        "diffusion_policy", head=FixedPlanHead(plan, schedule), schedule=schedule, horizon=L,
+        scene_graph_fn=_tcp_goal_graph_fn(_reach_goal() if goal is None else goal), **options,
+    )
+
+
+def _goal_calls_until_replan(policy: ForgeTreePolicy) -> int:
+    return _calls_until_replan(policy, observation_td((1,)))  # with a scene for the goal relations
+
+
+@pytest.mark.parametrize(
+    ("commit", "at", "expected"),
+    [
+        (None, 20, N_EXEC),  # off
+        (2, 20, 23),  # the TCP reaches the goal at token 20: execute tokens 0..22
+        (0, 20, 21),
+        (2, 2, N_EXEC),  # reached within the first n_exec tokens anyway
+        (2, None, N_EXEC),  # never nearer than at token n_exec - 1
+        (40, 20, L),  # capped at the horizon
+    ],
+)
+def test_commit_to_goal_executes_through_the_plans_nearest_approach(commit, at, expected):
+    policy = _goal_policy(_reach_plan(at=at), commit_to_goal=commit)
+    assert _goal_calls_until_replan(policy) == expected
+
+
+def test_commit_to_goal_ignores_progress_below_goal_progress():
+    goal = _reach_goal()
+    plan = _reach_plan(at=20)
+    # the drop from token n_exec - 1 (HOME) to token 20 is |tcp_home - goal| - radius, about 0.2 m
+    assert _goal_calls_until_replan(_goal_policy(plan, goal=goal, commit_to_goal=2, goal_progress=0.05)) == 23
+    assert _goal_calls_until_replan(_goal_policy(plan, goal=goal, commit_to_goal=2, goal_progress=5.0)) == N_EXEC
+
+
+def test_commit_to_goal_and_to_release_take_the_later_token():
+    plan = _reach_plan(at=10)
+    plan[:20, -1] = -1.0  # holding, released at token 20
+    policy = _goal_policy(plan, commit_to_goal=1, commit_to_release=2)
+    assert _goal_calls_until_replan(policy) == 23
+    plan = _reach_plan(at=25)
+    plan[:20, -1] = -1.0
+    assert _goal_calls_until_replan(_goal_policy(plan, commit_to_goal=1, commit_to_release=2)) == 27
+
+
+def test_commit_to_goal_is_validated():
+    with pytest.raises(ValueError, match="commit_to_goal needs a scene_graph_fn"):
+        make_policy("diffusion_policy", scene_graph_fn=None, commit_to_goal=2)
+    with pytest.raises(ValueError, match="commit_to_goal must be >= 0"):
+        make_policy("diffusion_policy", commit_to_goal=-1)
+    with pytest.raises(ValueError, match="goal_progress"):
+        make_policy("diffusion_policy", commit_to_goal=2, goal_progress=-0.1)
+    assert "scene" in make_policy("diffusion_policy", commit_to_goal=2).in_keys
+
+
+def test_diffusion_policy_eta_makes_the_baseline_stochastic():
+    def policy_with(eta: float) -> ForgeTreePolicy:
+        return make_policy("diffusion_policy", diffusion_policy_eta=eta, seed=0)
+
+    assert policy_with(0.0).replanner.denoiser.eta == 0.0  # the default baseline: deterministic DDIM
+    assert make_policy("diffusion_policy").replanner.denoiser.eta == 0.0
+    assert policy_with(1.0).replanner.denoiser.eta == 1.0
+    td = observation_td((2,))
+    deterministic, stochastic = policy_with(0.0)(td.clone())["action"], policy_with(1.0)(td.clone())["action"]
+    assert not torch.equal(deterministic, stochastic)  # same x_T, fresh noise at every DDIM step
+    assert torch.equal(stochastic, policy_with(1.0)(td.clone())["action"])  # and seeded
+
+
+def _with_cube_at_goal(td: TensorDict, at_goal: bool) -> TensorDict:
+    td = td.clone()
+    if at_goal:
+        td["scene", "cube", "position"] = td["scene", "goal_position"].clone()
+    return td
+
+
+@pytest.mark.parametrize("variant", ["diffusion_policy", "mctd"])
+def test_hold_when_satisfied_repeats_the_last_action_and_replans_when_a_relation_breaks(variant):
+    policy = make_policy(variant, hold_when_satisfied=True, hold_target="last_action")
+    assert ("scene" in policy.in_keys) and ("instruction" in policy.in_keys)
+    td = observation_td((2,))
+    first = policy(_with_cube_at_goal(td, False))
+    assert first["planner_nfe"].flatten().tolist() == [policy.stats()[0]["replan_nfe"][0]] * 2
+    held = [policy(_with_cube_at_goal(td, True)) for _ in range(3)]
+    for out in held:  # the goal holds: the last joint targets again, no planning
+        assert torch.equal(out["action"], first["action"])
+        assert out["planner_nfe"].sum() == 0
+    assert [s["held_steps"] for s in policy.stats()] == [3, 3]
+    assert all(policy.plan_window(i) is None for i in range(2))
+    resumed = policy(_with_cube_at_goal(td, False))  # the relation broke: a fresh plan, before n_exec ran out
+    assert (resumed["planner_nfe"] > 0).all()
+    assert [len(s["replan_nfe"]) for s in policy.stats()] == [2, 2]
+
+
+def test_hold_target_observed_freezes_the_arm_where_it_was_at_the_hold_start():
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
+    assert policy.hold_target == "observed"  # the default
+    td = observation_td((2,))
+    first = policy(_with_cube_at_goal(td, False))["action"]
+    start = _with_cube_at_goal(observation_td((2,), seed=1), True)
+    held = policy(start.clone())["action"]
+    expected = first.clone()
+    expected[..., :7] = start["observation"][..., :7]  # the observed arm joints; the gripper command as sent
+    assert torch.equal(held, policy.clip(expected))
+    later = _with_cube_at_goal(observation_td((2,), seed=2), True)  # the arm moved during the hold
+    assert torch.equal(policy(later)["action"], held)  # the targets of the hold's first step, not a drift
+    policy(_with_cube_at_goal(td, False))  # the relation broke: plan again
+    restart = policy(later.clone())["action"]  # a new hold starts from where the arm is now
+    expected[..., :7] = later["observation"][..., :7]
+    assert torch.equal(restart[..., :7], policy.clip(expected)[..., :7])
+
+
+def test_unknown_hold_target_is_refused():
+    with pytest.raises(ValueError, match="unknown hold_target 'current'"):
+        make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="current")
+
+
+def test_hold_when_satisfied_plans_at_an_episode_start_even_at_the_goal():
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
+    out = policy(_with_cube_at_goal(observation_td((1,)), True))  # nothing to repeat yet
+    assert (out["planner_nfe"] > 0).all() and policy.stats()[0]["held_steps"] == 0
+
+
+def test_hold_when_satisfied_without_a_scene_graph_or_scene_is_refused():
+    with pytest.raises(ValueError, match="hold_when_satisfied needs a scene_graph_fn"):
+        make_policy("diffusion_policy", hold_when_satisfied=True, scene_graph_fn=None)
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
+    td = observation_td((1,))
+    del td["scene"]
+    with pytest.raises(KeyError, match="hold_when_satisfied .* no 'scene' entry"):
+        policy(td)
+
+
+def test_hold_scene_graph_fn_judges_the_hold_while_the_planner_keeps_its_own_graph():
+    def loose(scene_td: TensorDict, instruction: str) -> SceneGraph:  # near within 5 cm, not 2.5
+        return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal")],
+                                     predicates=PredicateOptions(near_radius=0.05))
+
+    td = observation_td((1,))
+    first_off_goal = _with_cube_at_goal(td, False)
+    near = _with_cube_at_goal(td, True)
+    near["scene", "cube", "position"] = near["scene", "goal_position"] + torch.tensor([0.035, 0.0, 0.0])
+    assert pick_scene_graph(near["scene"][0], "").violations().item() > 0  # the planner's graph: not there
+    assert loose(near["scene"][0], "").violations().item() <= 0
+    for hold_fn, planned in ((None, True), (loose, False)):
+        policy = make_policy("mctd", hold_when_satisfied=True, hold_scene_graph_fn=hold_fn)
+        policy(first_off_goal)
+        policy(near)
+        assert policy.stats()[0]["held_steps"] == (0 if planned else 1)
+        assert policy.scene_graph_fn is pick_scene_graph
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True, scene_graph_fn=None, hold_scene_graph_fn=loose)
+    policy(first_off_goal)
+    policy(near)
+    assert policy.stats()[0]["held_steps"] == 1  # a baseline without a planner graph holds by the loose one
+
+
+def test_hold_opens_the_gripper_where_the_goal_asks_for_a_release():
+    def place_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
+        return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal"), Relation("released", "cube")])
+
+    policy = make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="last_action", scene_graph_fn=place_graph)
+    td = observation_td((1,))
+    first = policy(_with_cube_at_goal(td, False))["action"]
+    held = policy(_with_cube_at_goal(td, True))["action"]  # the scene's gripper is open: released holds
+    assert torch.equal(held[..., :7], first[..., :7])
+    assert held[..., 7].item() == 1.0  # the env's open command, whatever the last one was
+    no_release = make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="last_action")
+    first = no_release(_with_cube_at_goal(td, False))["action"]
+    assert torch.equal(no_release(_with_cube_at_goal(td, True))["action"], first)  # near only: gripper as it was
+
+
+def test_refine_options_reach_the_guided_samplers_only():
+    mctd = make_policy("mctd", refine_steps=3, refine_rate=0.2, refine_max_step=0.05)
+    denoiser = mctd.replanner.planner.denoiser
+    assert (denoiser.refine_steps, denoiser.refine_rate, denoiser.refine_max_step) == (3, 0.2, 0.05)
+    assert make_policy("mctd", refine_mode="normalized").replanner.planner.denoiser.refine_mode == "normalized"
+    assert make_policy("df", refine_steps=3).replanner.denoiser.refine_steps == 3
+    assert make_policy("diffusion_policy", refine_steps=3).replanner.denoiser.refine_steps == 0  # no potential
+    with pytest.raises(ValueError, match="refine_steps"):
+        make_policy("mctd", refine_steps=-1)
+
+
+def _reach_only_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
+    """The pick graph without its collision and roughness terms: another return over the same plans."""
+    return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal")],
+                                 weights=ScoreWeights(collision=0.0, roughness=0.0))
+
+
+def test_scene_graph_objectives_rank_by_the_ranking_graph_and_guide_by_their_own():
+    from forge_tree.modules.planning.objectives import scene_graph_objectives
+
+    scene_td = scene(1)[0]
+    graph, ranking = pick_scene_graph(scene_td, ""), _reach_only_graph(scene_td, "")
+    plans = torch.randn(3, L, 8, generator=torch.Generator().manual_seed(0)) * 0.3 + torch.tensor(HOME)
+    same = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2])
+    ranked = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2], ranking_graph=ranking)
+    assert torch.equal(ranked.reward_fn(plans), scoring.plan_return(ranking, plans))
+    assert torch.equal(same.reward_fn(plans), scoring.plan_return(graph, plans))
+    assert not torch.allclose(ranked.reward_fn(plans), same.reward_fn(plans))
+    assert torch.equal(ranked.potential_fn(plans), same.potential_fn(plans))  # guidance: the planner's graph
+    traced = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2], ranking_graph=ranking, breakdown=True)
+    returns, terms = traced.reward_fn(plans)
+    assert torch.equal(returns, scoring.plan_return(ranking, plans)) and terms.keys() == scoring.score_terms(ranking, plans).keys()
+
+
+def test_ranking_scene_graph_fn_changes_the_kept_plan_and_the_planner_graph_as_ranking_changes_nothing():
+    calls = []
+
+    def counted(fn):
+        def wrapped(scene_td, instruction):
+            calls.append(instruction)
+            return fn(scene_td, instruction)
+        return wrapped
+
+    td = observation_td((1,))
+    options = dict(num_simulations=4, meta_actions=MetaActionSpace(lengths=(L,), strides=(4,), guidance=(0.0, 1.0),
+                                                                     temperatures=(1.0, 0.5), start_window=0))
+    default = make_policy("mctd", **options)(td.clone())["action"]
+    same = make_policy("mctd", ranking_scene_graph_fn=counted(pick_scene_graph), **options)(td.clone())["action"]
+    assert torch.equal(same, default) and len(calls) == 1  # one ranking graph per replan
+    other = make_policy("mctd", ranking_scene_graph_fn=_reach_only_graph, **options)(td.clone())["action"]
+    assert not torch.equal(other, default)
+    # budget 1 keeps the best child by r_fast, which reads the planner's graph: the ranking cannot act
+    options["num_simulations"] = 1
+    greedy = make_policy("mctd", **options)(td.clone())["action"]
+    assert torch.equal(make_policy("mctd", ranking_scene_graph_fn=_reach_only_graph, **options)(td.clone())["action"], greedy)
+
+
+@pytest.mark.parametrize("variant", ["diffusion_policy", "df", "mctd_no_scene_graph"])
+def test_ranking_scene_graph_fn_outside_mctd_is_refused(variant):
+    with pytest.raises(ValueError, match=f"ranking_scene_graph_fn .* variant '{variant}' ranks none"):
+        make_policy(variant, ranking_scene_graph_fn=pick_scene_graph)
