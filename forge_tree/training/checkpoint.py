@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from forge_tree.modules.diffusion.transformer import DiffusionHead
+from forge_tree.modules.diffusion.heads import build_head
 
 __all__ = [
     "CHECKPOINT_VERSION",
@@ -194,7 +194,7 @@ def load_diffusion_head(
     use_ema: bool = True,
     expected_config: Mapping[str, Any] | None = None,
     map_location: str | torch.device = "cpu",
-) -> tuple[DiffusionHead, dict[str, Any]]:
+) -> tuple[nn.Module, dict[str, Any]]:
     """Rebuilds the trained head of a checkpoint, in eval mode, and returns it with the checkpoint.
 
     Args:
@@ -213,7 +213,7 @@ def load_diffusion_head(
     ckpt = load_checkpoint(path, map_location=map_location)
     if expected_config is not None:
         check_config_match(ckpt["model_config"], expected_config)
-    head = DiffusionHead.from_config(ckpt["model_config"])
+    head = build_head(ckpt["model_config"])
     if use_ema and "ema" in ckpt:
         prefix = "module."
         state = {k[len(prefix) :]: v for k, v in ckpt["ema"].items() if k.startswith(prefix)}

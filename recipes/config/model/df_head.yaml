@@ -1,4 +1,5 @@
 # DiffusionHead: Transformer + FiLM eps-predictor, CPU-sized.
+kind: transformer
 horizon: 64
 width: 128
 depth: 4

@@ -1,4 +1,5 @@
 # A very small head for tests and smoke runs.
+kind: transformer
 horizon: 16
 width: 32
 depth: 1
