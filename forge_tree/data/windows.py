@@ -70,7 +70,7 @@ def load_or_compute_normalizers(
 
 
 def _episode_windows(
-    ep: Episode, tcp: np.ndarray, *, horizon: int, min_valid: int, stride: int
+    ep: Episode, tcp: np.ndarray, *, horizon: int, min_valid: int, stride: int, history: int
 ) -> dict[str, np.ndarray]:
     if ep.stage_id is None:
         raise ValueError(
@@ -93,8 +93,12 @@ def _episode_windows(
         end_of_stage[t] = last
     final_idx = np.minimum(starts + horizon, T)  # state after the last valid action
     phase = ep.phase if ep.phase is not None else np.zeros(T, dtype=np.int64)
+    # the observations a policy has seen when it plans at `start`: the episode's first one repeats
+    # before the start (TorchRL's CatFrames pads the same way at a reset)
+    past = np.maximum(starts[:, None] + np.arange(1 - history, 1)[None, :], 0)
+    observation = ep.observations[past] if history > 1 else ep.observations[starts]
     return {
-        "observation": ep.observations[starts],
+        "observation": observation,
         "action_reference": action_reference(
             torch.as_tensor(ep.observations[starts]), ep.actions.shape[-1]
         ).numpy(),
@@ -111,7 +115,8 @@ def _episode_windows(
 class WindowDataset:
     """All windows of a set of demonstrations, normalized, as one TensorDict.
 
-    Keys of each window (see ``docs/interfaces.md``): ``observation [d_obs]`` (normalized),
+    Keys of each window (see ``docs/interfaces.md``): ``observation [d_obs]`` (normalized; ``[H, d_obs]``
+    with an ``observation_history`` of ``H > 1``, oldest first),
     ``action [L, 8]`` (normalized), ``action_reference [8]`` (raw; what a ``"relative"`` token is
     relative to, see :func:`action_reference`), ``stage_id [L]`` (stage index relative to the window's first
     token), ``phase [L]``, ``stage_end [L]``, ``stage_goal [L, 3]``, ``final_goal [3]``, ``valid [L]``.
@@ -128,6 +133,8 @@ class WindowDataset:
         action_frame: ``"absolute"`` (tokens are the recorded joint targets) or ``"relative"``
             (joint targets minus the joint positions at the window's first step, so a plan only
             has to say where to move from where the arm is; the gripper stays absolute).
+        observation_history: how many observations, up to the window's first step, each window
+            carries (``H``; the episode's first observation repeats before its start).
 
     Examples:
         >>> ds = WindowDataset.from_path("data/demos/StackCube-v1", horizon=64)  # doctest: +SKIP
@@ -147,7 +154,10 @@ class WindowDataset:
         action_normalizer: Normalizer | None = None,
         observation_normalizer: Normalizer | None = None,
         action_frame: str = "absolute",
+        observation_history: int = 1,
     ) -> None:
+        if observation_history < 1:
+            raise ValueError(f"observation_history must be >= 1, got {observation_history}")
         if action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame must be one of {list(ACTION_FRAMES)}, got {action_frame!r}")
         if not episodes:
@@ -167,7 +177,10 @@ class WindowDataset:
             action_normalizer = action_normalizer or (a if action_frame == "absolute" else None)
             observation_normalizer = observation_normalizer or o
         parts = [
-            _episode_windows(e, episode_tcp_positions(e), horizon=horizon, min_valid=min_valid, stride=stride)
+            _episode_windows(
+                e, episode_tcp_positions(e), horizon=horizon, min_valid=min_valid, stride=stride,
+                history=observation_history,
+            )
             for e in episodes
             if len(e) >= min_valid
         ]
@@ -178,6 +191,7 @@ class WindowDataset:
             if action_normalizer is None:
                 action_normalizer = Normalizer.from_data(cat["action"][cat["valid"]])
         self.horizon = horizon
+        self.observation_history = observation_history
         self.action_frame = action_frame
         self.action_normalizer = action_normalizer
         self.observation_normalizer = observation_normalizer
@@ -194,13 +208,29 @@ class WindowDataset:
 
     @classmethod
     def from_path(
-        cls, path: str | os.PathLike, *, horizon: int = 64, label_missing: bool = False, **kwargs
+        cls,
+        path: str | os.PathLike,
+        *,
+        horizon: int = 64,
+        label_missing: bool = False,
+        max_episodes: int | None = None,
+        **kwargs,
     ) -> "WindowDataset":
-        """Windows of the trajectories at ``path`` with normalization stats stored beside them."""
+        """Windows of the trajectories at ``path`` with normalization stats stored beside them.
+
+        ``max_episodes`` keeps the episodes of the lowest seeds only (their own statistics, not the
+        stored ones), so a smaller dataset is a prefix of a larger one from the same command.
+        """
         episodes = read_trajectories(path, label_missing=label_missing)
         if not episodes:
             raise ValueError(f"{path} holds no episodes")
-        a, o = load_or_compute_normalizers(episodes, cache_dir=path if Path(path).is_dir() else None)
+        cache_dir = path if Path(path).is_dir() else None
+        if max_episodes is not None:
+            if max_episodes < 1 or max_episodes > len(episodes):
+                raise ValueError(f"max_episodes={max_episodes}, but {path} holds {len(episodes)} episodes")
+            episodes = sorted(episodes, key=lambda e: (e.seed is None, e.seed))[:max_episodes]
+            cache_dir = None
+        a, o = load_or_compute_normalizers(episodes, cache_dir=cache_dir)
         if kwargs.get("action_frame", "absolute") != "absolute":
             a = None  # relative statistics depend on the horizon: computed from the windows
         return cls(episodes, horizon=horizon, action_normalizer=a, observation_normalizer=o, **kwargs)

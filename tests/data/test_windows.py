@@ -115,3 +115,45 @@ def test_relative_frame_tokens_are_targets_minus_the_first_joint_positions(datas
     assert valid_tokens[:, :7].mean(0).abs().max() < 0.1
     with pytest.raises(ValueError, match="action_frame"):
         WindowDataset.from_path(stackcube_demo_dir, horizon=64, action_frame="delta")
+
+
+def _counting_episode(length: int = 30, seed: int = 0):
+    """An episode whose observation t is t in every entry, with two stages."""
+    from forge_tree.data.episode import Episode
+
+    obs = np.repeat(np.arange(length + 1, dtype=np.float32)[:, None], 48, axis=1)
+    actions = np.zeros((length, 8), dtype=np.float32)
+    actions[:, :7] = np.linspace(0, 1, length, dtype=np.float32)[:, None]
+    actions[:, 7] = np.where(np.arange(length) < length // 2, 1.0, -1.0)
+    stage = (np.arange(length) >= length // 2).astype(np.int64)
+    tcp = np.zeros((length + 1, 7), dtype=np.float32)
+    return Episode(actions=actions, observations=obs, success=np.zeros(length, bool), stage_id=stage,
+                   phase=stage.copy(), tcp_pose=tcp, env_id="StackCube-v1", seed=seed)
+
+
+def test_observation_history_stacks_the_past_oldest_first_repeating_the_first():
+    ep = _counting_episode()
+    ds = WindowDataset([ep], horizon=8, min_valid=2, observation_history=3)
+    raw = ds.observation_normalizer.denormalize(ds.windows["observation"])  # [W, 3, 48]
+    assert raw.shape == (29, 3, 48)
+    first_entry = raw[..., 0].round()
+    assert first_entry[0].tolist() == [0, 0, 0]
+    assert first_entry[1].tolist() == [0, 0, 1]
+    assert first_entry[5].tolist() == [3, 4, 5]
+    # the newest frame is the one a history-free dataset gives; the action reference reads it
+    flat = WindowDataset([ep], horizon=8, min_valid=2)
+    torch.testing.assert_close(ds.windows["observation"][:, -1], flat.windows["observation"])
+    assert ds.observation_dim == 48 and ds.observation_history == 3
+    with pytest.raises(ValueError, match="observation_history must be >= 1"):
+        WindowDataset([ep], horizon=8, observation_history=0)
+
+
+def test_max_episodes_keeps_the_lowest_seeds(tmp_path):
+    from forge_tree.data.trajectories import write_trajectories
+
+    episodes = [_counting_episode(length=20 + s, seed=s) for s in (3, 1, 2)]
+    write_trajectories(tmp_path / "demos.h5", episodes, env_id="StackCube-v1")
+    two = WindowDataset.from_path(tmp_path, horizon=8, min_valid=2, max_episodes=2)
+    assert two.num_episodes == 2 and len(two) == (21 - 1) + (22 - 1)  # seeds 1 and 2
+    with pytest.raises(ValueError, match="max_episodes=4, but .* holds 3 episodes"):
+        WindowDataset.from_path(tmp_path, horizon=8, max_episodes=4)
