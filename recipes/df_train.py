@@ -15,7 +15,8 @@ from __future__ import annotations
 import gc
 import logging
 import os
-from dataclasses import asdict, dataclass
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,7 +32,7 @@ from tqdm import tqdm
 
 from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.diffusion.loss import DiffusionForcingLoss
-from forge_tree.modules.diffusion.transformer import DiffusionHead
+from forge_tree.modules.diffusion.heads import build_head, head_config
 from forge_tree.modules.diffusion.encoders import ContextEncoderModule, StateEncoder
 from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.training.checkpoint import (
@@ -63,6 +64,7 @@ class TrainingData:
     action_normalizer: Normalizer
     observation_normalizer: Normalizer
     action_frame: str = "absolute"
+    observation_history: int = 1
 
 
 def make_training_data(
@@ -98,6 +100,8 @@ def make_training_data(
         dataset = WindowDataset.from_path(
             path,
             horizon=horizon,
+            max_episodes=task.get("max_episodes"),
+            observation_history=int(task.get("observation_history", 1)),
             label_missing=bool(task.label_missing),
             min_valid=task.min_valid,
             stride=int(task.stride),
@@ -111,6 +115,7 @@ def make_training_data(
             action_normalizer=dataset.action_normalizer,
             observation_normalizer=dataset.observation_normalizer,
             action_frame=dataset.action_frame,
+            observation_history=dataset.observation_history,
         )
     raise ValueError(f"unknown task kind {task.kind!r} (expected 'synthetic' or 'demos').")
 
@@ -178,7 +183,7 @@ def _prune_checkpoints(directory: Path, keep: int) -> None:
 
 def _make_loss(
     lcfg: DictConfig,
-    head: DiffusionHead,
+    head: torch.nn.Module,
     data: TrainingData,
     kinematics: PandaKinematics,
     encoder: ContextEncoderModule,
@@ -234,10 +239,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
     data = make_training_data(
         cfg.task, horizon=int(cfg.model.horizon), batch_size=batch_size, kinematics=kinematics
     )
-    encoder = ContextEncoderModule(StateEncoder(data.observation_dim))
-    head = DiffusionHead(
-        context_dim=encoder.context_dim, **OmegaConf.to_container(cfg.model, resolve=True)
-    )
+    encoder = ContextEncoderModule(StateEncoder(data.observation_dim, history=data.observation_history))
+    head = build_head({**OmegaConf.to_container(cfg.model, resolve=True), "context_dim": encoder.context_dim})
     loss_module = _make_loss(cfg.loss, head, data, kinematics, encoder, device)
     ema = make_ema(head, decay=float(cfg.train.ema_decay))
     optimizer = make_optimizer(
@@ -253,14 +256,14 @@ def train(cfg: DictConfig) -> dict[str, float]:
         min_ratio=float(cfg.train.min_lr_ratio),
     )
 
-    start, exp_name = 0, None
+    start, exp_name, trained_s = 0, None, 0.0
     if cfg.resume:
         path = latest_checkpoint(ckpt_dir)
         if path is None:
             log.warning("resume=true but no checkpoint in %s: starting from scratch", ckpt_dir)
         else:
             ckpt = load_checkpoint(path, map_location=device)
-            check_config_match(ckpt["model_config"], asdict(head.config))
+            check_config_match(ckpt["model_config"], head_config(head))
             _warn_on_changed_settings(ckpt["config"], cfg)
             head.load_state_dict(ckpt["model"])
             ema.load_state_dict(ckpt["ema"])
@@ -268,6 +271,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
             scheduler.load_state_dict(ckpt["scheduler"])
             restore_rng_state(ckpt["rng"])
             start = int(ckpt["step"])
+            trained_s = float(ckpt.get("train_seconds", 0.0))
             exp_name = ckpt["logger"].get("exp_name")
             log.info("resumed from %s at step %d", path, start)
 
@@ -305,15 +309,16 @@ def train(cfg: DictConfig) -> dict[str, float]:
             device,
         )
 
-    def checkpoint(step: int) -> None:
+    def checkpoint(step: int, seconds: float) -> None:
         if not info.is_main:
             return
         save_checkpoint(
             checkpoint_path(ckpt_dir, step),
             {
                 "step": step,
+                "train_seconds": seconds,
                 "model": head.state_dict(),
-                "model_config": asdict(head.config),
+                "model_config": head_config(head),
                 "ema": ema.state_dict(),
                 "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
@@ -323,7 +328,9 @@ def train(cfg: DictConfig) -> dict[str, float]:
                     "action": data.action_normalizer.state_dict(),
                     "observation": data.observation_normalizer.state_dict(),
                 },
-                "encoder": {"kind": "state", "observation_dim": data.observation_dim, "history": 1},
+                "encoder": {
+                    "kind": "state", "observation_dim": data.observation_dim, "history": data.observation_history,
+                },
                 "config": OmegaConf.to_container(cfg, resolve=True),
                 "logger": {
                     "backend": str(cfg.logger.backend),
@@ -342,6 +349,10 @@ def train(cfg: DictConfig) -> dict[str, float]:
         disable=not (info.is_main and cfg.train.progress),
     )
     log_every, ckpt_every = int(cfg.train.log_every), int(cfg.train.checkpoint_every)
+    budget_s = None if cfg.train.get("max_minutes") is None else 60.0 * float(cfg.train.max_minutes)
+    marks_s = sorted(60.0 * float(m) for m in cfg.train.get("checkpoint_minutes") or ())
+    marks_s = [m for m in marks_s if m > trained_s]
+    began = time.perf_counter() - trained_s  # wall seconds of training, resumed runs included
     head.train()
     for step in range(start, steps):
         torch.manual_seed(step_seed(seed, step, info.rank, _GLOBAL_STREAM))
@@ -362,10 +373,22 @@ def train(cfg: DictConfig) -> dict[str, float]:
             bar.set_postfix(
                 {k.removeprefix("loss_"): f"{v:.3g}" for k, v in metrics.items() if k != "lr"}
             )
-        if done % ckpt_every == 0 or done == steps:
-            checkpoint(done)
+        elapsed = time.perf_counter() - began
+        if info.world_size > 1:  # every rank stops at the same step
+            elapsed_t = torch.tensor([elapsed], device=device)
+            dist.all_reduce(elapsed_t, op=dist.ReduceOp.MAX)
+            elapsed = float(elapsed_t)
+        out_of_time = budget_s is not None and elapsed >= budget_s
+        at_mark = bool(marks_s) and elapsed >= marks_s[0]
+        while marks_s and elapsed >= marks_s[0]:
+            marks_s.pop(0)
+        if done % ckpt_every == 0 or done == steps or out_of_time or at_mark:
+            checkpoint(done, elapsed)
             if info.world_size > 1:
                 dist.barrier()
+        if out_of_time:
+            log.info("stopped at step %d: the %.1f min budget is spent", done, budget_s / 60)
+            break
     bar.close()
     if info.world_size > 1:
         # Free DDP (its reducer holds the process group) while the group is alive: left to train's

@@ -1,7 +1,7 @@
 """Shared pytest set-up: the machine is small and shared, keep every test single-threaded.
 
 Tests that run ManiSkill carry the ``sim`` marker (``pytest -m "not sim"`` runs the rest, without a
-simulator): every test in ``tests/envs`` and ``tests/recipes``, the docstring examples of
+simulator): every test in ``tests/envs``, the evaluation recipe's tests, the docstring examples of
 ``forge_tree/envs``, and every test that asks for one of :data:`SIM_FIXTURES`.
 """
 from pathlib import Path
@@ -14,13 +14,13 @@ import pytest  # noqa: E402
 
 SIM_FIXTURES = frozenset({"stackcube_demo_dir", "stackcube_episodes", "pick_env"})
 _ROOT = Path(__file__).resolve().parent.parent
-_SIM_DIRS = (_ROOT / "tests" / "envs", _ROOT / "tests" / "recipes", _ROOT / "forge_tree" / "envs")
+_SIM_PATHS = (_ROOT / "tests" / "envs", _ROOT / "tests" / "recipes" / "test_evaluate.py", _ROOT / "forge_tree" / "envs")
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
         path = Path(str(item.fspath)).resolve()
-        in_sim_dir = any(path.is_relative_to(d) for d in _SIM_DIRS)
+        in_sim_dir = any(path.is_relative_to(d) for d in _SIM_PATHS)
         if in_sim_dir or SIM_FIXTURES.intersection(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.sim)
 

@@ -138,6 +138,35 @@ def test_smoke_run_through_hydra_overrides(tmp_path):
     assert [int(r[0]) for r in rows] == [3, 6] and all(np.isfinite(float(r[1])) for r in rows)
 
 
+def test_a_time_budget_stops_training_with_a_checkpoint_of_its_seconds(tmp_path):
+    out = tmp_path / "run"
+    result = _run([PYTHON, str(RECIPE), *TINY, "train.steps=100000", "train.max_minutes=0.05",
+                   "train.checkpoint_every=100000", "train.checkpoint_minutes=[0.01]", "train.keep_checkpoints=5",
+                   "logger=none", f"out_dir={out}", f"hydra.run.dir={tmp_path / 'h'}"])
+    assert result.returncode == 0, result.stderr[-3000:]
+    found = sorted((out / "checkpoints").glob("step_*.pt"))
+    assert len(found) == 2  # the 0.6 s mark and the 3 s budget
+    mark, last = (load_checkpoint(f) for f in found)
+    assert 0.6 <= mark["train_seconds"] < last["train_seconds"] and 3.0 <= last["train_seconds"] < 60
+    assert mark["step"] < last["step"] < 100000
+
+
+def test_a_unet_head_with_an_observation_history_trains_and_records_both(tmp_path):
+    out = tmp_path / "run"
+    _short_demos(tmp_path / "demos", length=20)
+    tiny = [o for o in TINY if not o.startswith("task")]
+    result = _run([PYTHON, str(RECIPE), *tiny, "task=stack_cube", f"task.demo_dir={tmp_path / 'demos'}",
+                   "task.observation_history=2", "task.min_valid=4", "model=unet", "model.widths=[8,16]",
+                   "model.horizon=8", "model.time_dim=8", "loss=full_sequence", "train.steps=2", "logger=none",
+                   f"out_dir={out}", f"hydra.run.dir={tmp_path / 'h'}"])
+    assert result.returncode == 0, result.stderr[-3000:]
+    from forge_tree.training.checkpoint import load_diffusion_head
+
+    head, ckpt = load_diffusion_head(latest_checkpoint(out / "checkpoints"))
+    assert type(head).__name__ == "UNetHead" and ckpt["model_config"]["kind"] == "unet"
+    assert ckpt["encoder"]["history"] == 2 and head.config.context_dim == 2 * ckpt["encoder"]["observation_dim"]
+
+
 def test_kill_and_resume_matches_an_uninterrupted_run(tmp_path):
     common = [
         *TINY,

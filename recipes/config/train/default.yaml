@@ -13,3 +13,5 @@ checkpoint_every: 1000
 keep_checkpoints: 3   # newest N kept
 num_threads: null     # torch intra-op threads (null: torch's default)
 progress: true        # tqdm bar
+max_minutes: null     # wall-clock budget: stop (and checkpoint) once training has run this long
+checkpoint_minutes: []  # also checkpoint when training has run this many minutes, e.g. [15, 30, 45, 60]
