@@ -46,6 +46,8 @@ _PUBLIC = {
     # the simulator side
     "ManiSkillEnv": "forge_tree.envs",
     "SceneGraphReward": "forge_tree.envs",
+    "SceneState": "forge_tree.envs",
+    "BatchedActionSpace": "forge_tree.envs",
     "SceneAdapter": "forge_tree.envs",
     "generate_demos": "forge_tree.envs",
     "supported_tasks": "forge_tree.envs",

@@ -4,16 +4,20 @@ ManiSkill itself is imported only when an env is built or demonstrations are gen
 """
 
 from forge_tree.envs.demos import DemoConfig, generate_demos
+from forge_tree.envs.gym_compat import BatchedActionSpace
 from forge_tree.envs.maniskill import ManiSkillEnv, scene_state
+from forge_tree.envs.scene_transform import SceneState
 from forge_tree.envs.scenes import SceneAdapter, TaskProgress, scene_graph_for, task_progress
 from forge_tree.envs.task_specs import TaskSpec, get_task_spec, supported_tasks
 from forge_tree.envs.transforms import SceneGraphReward
 
 __all__ = [
+    "BatchedActionSpace",
     "DemoConfig",
     "ManiSkillEnv",
     "SceneAdapter",
     "SceneGraphReward",
+    "SceneState",
     "TaskProgress",
     "TaskSpec",
     "generate_demos",

@@ -7,13 +7,21 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite
+from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from forge_tree.envs.scenes import SceneAdapter, instruction_texts, relation_name
 from forge_tree.modules.scene.graph import Relation, SceneGraph
 from forge_tree.modules.scene.options import PredicateOptions
 
-__all__ = ["SceneGraphReward"]
+__all__ = ["MissingSceneError", "SceneGraphReward"]
+
+
+class MissingSceneError(KeyError):
+    """The env or the data holds no ``scene`` entry for :class:`SceneGraphReward` to read."""
+
+    def __str__(self) -> str:  # a KeyError quotes its message; this one is a sentence
+        return str(self.args[0]) if self.args else ""
 
 
 class SceneGraphReward(Transform):
@@ -120,9 +128,20 @@ class SceneGraphReward(Transform):
             return [relation_name(r) for r in self.fixed_relations]
         return [relation_name(r) for r in self.adapter.relations(instruction or self.instruction)]
 
+    def _missing_scene(self, keys: list, where: str) -> MissingSceneError:
+        shown = sorted(str(k) for k in keys)
+        return MissingSceneError(
+            f"{type(self).__name__} reads a {self.scene_key!r} entry, but {where} has none (it has "
+            f"{shown}). On a ManiSkill env this project did not build (GymWrapper(gym.make(...)), "
+            "ManiSkillVectorEnv), add forge_tree.envs.SceneState before it: "
+            "TransformedEnv(env, Compose(SceneState(), SceneGraphReward(...)))"
+        )
+
     @torch.no_grad()
     def _write(self, tensordict: TensorDictBase, *, reward: bool, fallback: str | None = None) -> TensorDictBase:
-        scene = tensordict.get(self.scene_key)
+        scene = tensordict.get(self.scene_key, None)
+        if scene is None:
+            raise self._missing_scene(list(tensordict.keys()), "the data")
         graph = self._graph(scene, self._instruction(tensordict, fallback))
         names = [relation_name(r) for r in graph.relations]
         if self._names is not None and names != self._names:
@@ -136,6 +155,9 @@ class SceneGraphReward(Transform):
         tensordict.set(self.breakdown_key, breakdown)
         if reward:
             mean = sat.mean(-2) if names else sat.new_ones(*batch, 1)
+            previous = tensordict.get(self.reward_key, None)  # keep the env's reward shape
+            if isinstance(previous, torch.Tensor) and previous.numel() == mean.numel():
+                mean = mean.reshape(previous.shape)
             tensordict.set(self.reward_key, self.scale * mean)
         return tensordict
 
@@ -163,7 +185,22 @@ class SceneGraphReward(Transform):
         found = instruction_texts(getattr(observation_spec[self.instruction_key], "example_data", None))
         return next(iter(sorted(found)), None)
 
+    def set_container(self, container: Transform | EnvBase) -> None:
+        """Refuses, when the env is built, a parent env whose observation spec has no scene entry."""
+        super().set_container(container)
+        try:
+            spec = self.parent.observation_spec if self.parent is not None else None
+        except Exception:  # a lazy transform before this one: checked again when the specs are made
+            spec = None
+        if spec is not None:
+            self._check_scene_spec(spec)
+
+    def _check_scene_spec(self, observation_spec: Composite) -> None:
+        if self.scene_key not in observation_spec.keys(True):
+            raise self._missing_scene(list(observation_spec.keys()), "the parent env's observation spec")
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._check_scene_spec(observation_spec)
         names = self.relation_names(self._spec_instruction(observation_spec))
         self._names = names
         batch = observation_spec.shape

@@ -124,3 +124,10 @@ class TestOnStoredData:
             SceneGraphReward()
         with pytest.raises(ValueError, match="either"):
             SceneGraphReward("StackCube-v1", relations=[Relation("left_of", "cubeA", "cubeB")])
+
+
+def test_data_without_a_scene_is_refused_naming_the_key_and_the_fix():
+    from forge_tree.envs.transforms import MissingSceneError
+
+    with pytest.raises(MissingSceneError, match=r"'scene' entry, but the data has none.*SceneState"):
+        SceneGraphReward("StackCube-v1")(TensorDict(observation=torch.zeros(1, 3), batch_size=[1]))
