@@ -2,8 +2,8 @@
 
 Compares, side by side in one run, ManiSkill's step with the task's default reward against the
 sparse reward the evaluation uses, and the per-step task metrics (`TaskProgress`) against the way
-they were computed up to session 7: two full `score_terms` passes, one per collision option, each on
-its own scene graph. Both metric paths are checked to agree on every step.
+they were computed before commit 28e4ea1: two full `score_terms` passes, one per collision option,
+each on its own scene graph. Both metric paths are checked to agree on every step.
 
     .venv/bin/python benchmarks/bench_eval_step.py [--steps 100] [--tasks StackCube-v1 ...]
 """
@@ -44,7 +44,7 @@ def _ms_per_step(env: ManiSkillEnv, steps: int) -> float:
 
 
 def _two_pass_collision(adapter, td) -> tuple[torch.Tensor, torch.Tensor]:
-    """Session 7's metrics path: a scene graph and a full ``score_terms`` per collision option."""
+    """The metrics path before commit 28e4ea1: a scene graph and a full ``score_terms`` per collision option."""
     scene = td["scene"]
     graph = adapter.success_graph(scene)
     arm = td["observation"][..., :7].to(graph.objects["position"])

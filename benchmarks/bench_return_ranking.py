@@ -23,7 +23,7 @@ potential, refined with ``--refine-steps`` / ``--refine-rate`` / ``--refine-mode
 NAME:KEY=VALUE,...`` ranks the same candidates again by the plan return ``R`` of a scene graph with
 those ``PredicateOptions`` / ``ScoreWeights`` fields (``NAME:`` alone: the task's own), e.g.
 ``--rescore plain: --rescore tracking:tracking_gain=0.4 --rescore overlap:overlap=10``: which
-return ranks candidates the way the simulator does, without a play-out per option (session 14):
+return ranks candidates the way the simulator does, without a play-out per option:
 
     .venv/bin/python benchmarks/bench_return_ranking.py StackCube-v1 --seeds 10 --commit-to-release 4 --dp-eta 1 \
         --guided --refine-steps 15 --refine-rate 0.02 --refine-mode normalized --save rows.pt

@@ -12,7 +12,7 @@ hold itself judges with the planner's tolerances. Every episode starts in a rebu
 (``reconfigure_on_reset``), so two runs that differ in one option are paired episode by episode.
 
     .venv/bin/python benchmarks/hold_agreement.py StackCube-v1 --seeds 50 --dp-eta 1
-    .venv/bin/python benchmarks/hold_agreement.py StackCube-v1 --seeds 50 --hold-target last_action  # session 6
+    .venv/bin/python benchmarks/hold_agreement.py StackCube-v1 --seeds 50 --hold-target last_action  # hold by repeating the last joint targets
 """
 from __future__ import annotations
 

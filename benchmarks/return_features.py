@@ -7,7 +7,7 @@ two candidates from one state, the one that did better scores higher; 0.5 is no 
 spread within a state. Features: the weighted terms of the scene-graph return ``R``, the grasp
 geometry at the plan's first closing token, and a few path statistics of the executed tokens.
 
-    .venv/bin/python benchmarks/return_features.py PickCube-v1 results/PickCube-v1/session4/ranking/rows_seeds20.pt
+    .venv/bin/python benchmarks/return_features.py PickCube-v1 results/PickCube-v1/return_ranking_2026-12-15/rows_seeds50000-50019.pt
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Where a PegInsertionSide-v1 episode ends up: the peg's head in the hole's frame along the episode.
 
-A diagnostic of why no variant inserts the peg (docs/results.md, session 8). Every ``--every`` steps
+A diagnostic of where the peg stops short of the hole (written 2026-12-16). Every ``--every`` steps
 it prints the peg head's position in the hole's frame (ManiSkill's ``has_peg_inserted``: success
 needs x >= -0.015 m and |y|, |z| within the hole's radius), whether ManiSkill sees the peg grasped,
 the TCP's distance to the peg's centre, whether the scene graph counts the peg held, how far the

@@ -1,6 +1,6 @@
 """Where a StackCube-v1 Diffusion Policy episode ends up: cubeA relative to cubeB along the episode.
 
-A diagnostic of the hover failure (docs/results.md, sessions 4 and 5). Each seed runs with a freshly
+A diagnostic of the hover failure that ``commit_to_release`` fixed (2026-12-15). Each seed runs with a freshly
 seeded policy, so an episode does not replay the one ``recipes/evaluate.py`` ran on that seed: the
 runner keeps one policy generator across its episodes.
 

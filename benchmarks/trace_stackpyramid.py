@@ -1,6 +1,6 @@
 """Where a StackPyramid-v1 Diffusion Policy episode goes: the push of cubeA to cubeB, then cubeC.
 
-A diagnostic of why StackPyramid fails (docs/results.md, session 16). Every ``--every`` steps: the
+A diagnostic of why StackPyramid fails (docs/results.md, StackPyramid-v1). Every ``--every`` steps: the
 horizontal distance of cubeA to cubeB (ManiSkill's success asks for at most 6.2 cm, the norm of a
 cube's xy size plus 5 mm), the TCP relative to cubeA and cubeC, cubeC's height, the gripper command
 and ManiSkill's success flag. The policy runs with ``recipes/evaluate.py``'s

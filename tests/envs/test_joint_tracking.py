@@ -46,7 +46,7 @@ def test_a_gain_of_0_4_follows_the_simulated_arm_and_reaching_every_target_does_
         graph = scene_graph_for("StackCube-v1", predicates=PredicateOptions(tracking_gain=gain))(scene)
         predicted = tracked_joints(graph, targets.to(graph.objects["position"].dtype))
         errors[gain] = (predicted[:, :7] - reached.to(predicted)).norm(dim=-1)
-    # results/StackCube-v1/session14/joint_tracking.py: 2.6 mrad mean with the model, 32 without (~1.5 steps behind)
+    # benchmarks/joint_tracking.py: 2.6 mrad mean with the model, 32 without (~1.5 steps behind)
     assert errors[0.4].mean() < 0.004
     assert errors[1.0].mean() > 0.015
     assert errors[0.4][:25].max() < 0.4 * errors[1.0][:25].max()  # during the ramp, where the lag is
