@@ -14,7 +14,9 @@ killed writer never leaves a pair that looks complete.
 from __future__ import annotations
 
 import json
+import logging
 import os
+import shlex
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -25,12 +27,17 @@ from forge_tree.data.episode import PHASES, Episode
 from forge_tree.data.stages import label_stages
 
 __all__ = [
+    "MissingObservationsError",
     "MissingStageLabelsError",
+    "TaskMismatchError",
     "TrajectoryFileError",
     "read_trajectories",
     "write_trajectories",
     "trajectory_files",
 ]
+
+logger = logging.getLogger(__name__)
+
 
 class TrajectoryFileError(ValueError):
     """A trajectory file is missing, truncated or not in ManiSkill's format."""
@@ -38,6 +45,38 @@ class TrajectoryFileError(ValueError):
 
 class MissingStageLabelsError(TrajectoryFileError):
     """A trajectory carries no stage labels."""
+
+
+class MissingObservationsError(TrajectoryFileError):
+    """A trajectory holds no flat state observations (ManiSkill's motion planner saves none)."""
+
+
+class TaskMismatchError(TrajectoryFileError):
+    """A trajectory file holds demonstrations of another task than the one asked for."""
+
+    def __init__(self, path: Path, found: str, expected: str, *, message: str | None = None) -> None:
+        super().__init__(message or f"{path} holds {found} demonstrations, expected {expected}")
+        self.path, self.found, self.expected = path, found, expected
+
+
+_REPLAY = "python -m mani_skill.trajectory.replay_trajectory --traj-path {path} -o state --save-traj"
+
+
+def _no_state_observations(h5_path: Path, key: str, obs: Any, meta: Mapping[str, Any]) -> MissingObservationsError:
+    obs_mode = meta.get("env_info", {}).get("env_kwargs", {}).get("obs_mode")
+    saved = f" (saved with obs_mode={obs_mode!r})" if obs_mode else ""
+    if obs is None:
+        what = "no obs entry"
+    elif isinstance(obs, h5py.Group) and not len(obs):
+        what = "an empty obs group"
+    else:
+        what = f"obs as a group of {sorted(obs.keys())}, not a flat state vector"
+    stem = h5_path.name.split(".")[0]
+    return MissingObservationsError(
+        f"{h5_path}:{key} holds {what}{saved}; ManiSkill's motion planner saves no observations by "
+        f"default. Replay it with state observations: {_REPLAY.format(path=shlex.quote(str(h5_path)))} "
+        f"and read the {stem}.state.*.h5 file it writes beside it."
+    )
 
 
 def _write_nested(group: h5py.Group, name: str, value: Any) -> None:
@@ -152,12 +191,8 @@ def _read_file(h5_path: Path, *, require_stages: bool) -> list[Episode]:
         keys = sorted((k for k in f.keys() if k.startswith("traj_")), key=lambda k: int(k.split("_")[1]))
         for key in keys:
             g = f[key]
-            if "obs" not in g:
-                raise TrajectoryFileError(
-                    f"{h5_path}:{key} has no observations; replay it with state observations first: "
-                    "python -m mani_skill.trajectory.replay_trajectory --traj-path FILE --obs-mode state "
-                    "--target-control-mode pd_joint_pos"
-                )
+            if not isinstance(g.get("obs"), h5py.Dataset):
+                raise _no_state_observations(h5_path, key, g.get("obs"), meta)
             if require_stages and "stage_id" not in g:
                 raise MissingStageLabelsError(
                     f"{h5_path}:{key} carries no stage labels. Label it with "
@@ -204,7 +239,11 @@ def read_trajectories(
         require_stages: raise :class:`MissingStageLabelsError` for an episode without stage labels.
         label_missing: label episodes without stage labels with
             :func:`forge_tree.data.stages.label_stages` instead of raising.
-        env_id: if given, refuse files recorded on another task.
+        env_id: if given, refuse files recorded on another task (:class:`TaskMismatchError`).
+
+    A ManiSkill file without flat state observations (the motion planner's ``obs_mode=none``) raises
+    :class:`MissingObservationsError` with the ``replay_trajectory`` command that adds them; in a
+    directory, such a file is skipped where its replay (``NAME.state.*.h5``) lies beside it.
 
     Examples:
         >>> episodes = read_trajectories("data/demos/StackCube-v1")  # doctest: +SKIP
@@ -212,10 +251,19 @@ def read_trajectories(
         (98, 8)
     """
     episodes: list[Episode] = []
-    for h5 in trajectory_files(path):
-        eps = _read_file(h5, require_stages=require_stages and not label_missing)
+    files = trajectory_files(path)
+    for h5 in files:
+        try:
+            eps = _read_file(h5, require_stages=require_stages and not label_missing)
+        except MissingObservationsError:
+            prefix = h5.name.split(".")[0] + ".state."
+            replayed = [f for f in files if f != h5 and f.name.startswith(prefix)]
+            if not replayed:
+                raise
+            logger.info("%s: no state observations, reading its replay %s instead", h5, replayed[0].name)
+            continue
         if env_id is not None and eps and eps[0].env_id and eps[0].env_id != env_id:
-            raise TrajectoryFileError(f"{h5} holds {eps[0].env_id} demonstrations, expected {env_id}")
+            raise TaskMismatchError(h5, eps[0].env_id, env_id)
         episodes.extend(eps)
     if label_missing:
         for ep in episodes:
