@@ -90,14 +90,13 @@ def make_training_data(
             observation_normalizer=obs_norm,
         )
     if task.kind == "demos":
-        from forge_tree.data.windows import WindowDataset
-
         path = to_absolute_path(task.demo_dir)
         if not Path(path).exists():
             raise FileNotFoundError(
                 f"no demonstrations at {path}; run recipes/make_demos.py first."
             )
-        dataset = WindowDataset.from_path(
+        dataset = _demo_windows(
+            task,
             path,
             horizon=horizon,
             max_episodes=task.get("max_episodes"),
@@ -118,6 +117,23 @@ def make_training_data(
             observation_history=dataset.observation_history,
         )
     raise ValueError(f"unknown task kind {task.kind!r} (expected 'synthetic' or 'demos').")
+
+
+def _demo_windows(task: DictConfig, path: str, **kwargs: Any) -> Any:
+    """The demos' windows; demonstrations of another task than ``task.name`` are refused."""
+    from forge_tree.data.trajectories import TaskMismatchError
+    from forge_tree.data.windows import WindowDataset
+
+    name = task.get("name")
+    try:
+        return WindowDataset.from_path(path, env_id=name, **kwargs)
+    except TaskMismatchError as err:
+        message = (
+            f"task.name is {name} but task.demo_dir={path} holds {err.found} demonstrations "
+            f"({err.path.name}): point task.demo_dir at {name} demonstrations, or train with a task config "
+            f"whose name is {err.found}"
+        )
+        raise TaskMismatchError(err.path, err.found, err.expected, message=message) from None
 
 
 @dataclass

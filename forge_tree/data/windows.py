@@ -214,14 +214,16 @@ class WindowDataset:
         horizon: int = 64,
         label_missing: bool = False,
         max_episodes: int | None = None,
+        env_id: str | None = None,
         **kwargs,
     ) -> "WindowDataset":
         """Windows of the trajectories at ``path`` with normalization stats stored beside them.
 
         ``max_episodes`` keeps the episodes of the lowest seeds only (their own statistics, not the
         stored ones), so a smaller dataset is a prefix of a larger one from the same command.
+        ``env_id`` refuses files of another task (:class:`~forge_tree.data.trajectories.TaskMismatchError`).
         """
-        episodes = read_trajectories(path, label_missing=label_missing)
+        episodes = read_trajectories(path, label_missing=label_missing, env_id=env_id)
         if not episodes:
             raise ValueError(f"{path} holds no episodes")
         cache_dir = path if Path(path).is_dir() else None

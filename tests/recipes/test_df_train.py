@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import signal
 import statistics
 import subprocess
@@ -320,3 +321,19 @@ def test_ddp_two_processes_with_torchrun(tmp_path):
     ckpt = load_checkpoint(latest_checkpoint(out / "checkpoints"))
     assert ckpt["step"] == 4 and ckpt["world_size"] == 2
     assert len(list((out / "checkpoints").glob("step_*.pt"))) == 1
+
+
+def test_demos_of_another_task_are_refused_naming_both_and_the_directory(tmp_path):
+    from forge_tree.data.trajectories import TaskMismatchError
+
+    recipe = _recipe()
+    _short_demos(tmp_path, length=20)  # StackCube-v1 demos
+    task = OmegaConf.create(
+        {"name": "PickCube-v1", "kind": "demos", "demo_dir": str(tmp_path), "label_missing": False,
+         "min_valid": None, "stride": 1}
+    )
+    expected = f"task.name is PickCube-v1 but task.demo_dir={tmp_path} holds StackCube-v1 demonstrations (demos.h5)"
+    with pytest.raises(TaskMismatchError, match=re.escape(expected)):
+        recipe.make_training_data(task, horizon=16, batch_size=4, kinematics=PandaKinematics())
+    task.name = "StackCube-v1"
+    assert recipe.make_training_data(task, horizon=16, batch_size=4, kinematics=PandaKinematics()).num_windows > 0
