@@ -21,6 +21,7 @@ import numpy as np
 
 from forge_tree.data.episode import PHASES, Episode
 from forge_tree.data.trajectories import write_trajectories
+from forge_tree.envs.demo_manifest import ShardLayout, check_shard_layout
 from forge_tree.envs.maniskill import scene_state
 from forge_tree.envs.task_specs import get_task_spec
 
@@ -355,7 +356,9 @@ def generate_demos(config: DemoConfig, *, progress: Callable[[int, int], None] |
 
     Shard ``i`` holds the successful episodes of seeds ``[start_seed + i * S, start_seed + (i+1) * S)``
     with ``S = episodes_per_shard``. Finished shards are kept; the run goes on with the next shards
-    until ``num_episodes`` successes are stored or ``max_attempts`` seeds were tried.
+    until ``num_episodes`` successes are stored or ``max_attempts`` seeds were tried. A rerun into a
+    directory made with another task, ``start_seed`` or ``episodes_per_shard`` raises
+    :class:`~forge_tree.envs.demo_manifest.ShardLayoutError` (the layout is kept in ``manifest.json``).
 
     Args:
         config: what to generate.
@@ -379,6 +382,7 @@ def generate_demos(config: DemoConfig, *, progress: Callable[[int, int], None] |
     for stale in out_dir.glob("*.tmp"):
         stale.unlink()
     per = config.episodes_per_shard
+    check_shard_layout(out_dir, ShardLayout(config.env_id, start_seed=config.start_seed, episodes_per_shard=per))
     max_attempts = config.max_attempts or max(4 * config.num_episodes, 8)
     done = _finished_shards(out_dir)
     successes, attempts = sum(done.values()), len(done) * per

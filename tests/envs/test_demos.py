@@ -59,6 +59,7 @@ def test_resume_after_kill(tmp_path):
         assert (out / name).stat().st_mtime_ns == mtime
     assert not list(out.glob("*.tmp"))
     assert len(read_trajectories(out)) == stats["episodes"]
+    assert '"episodes_per_shard": 1' in (out / "manifest.json").read_text()  # the layout both runs share
 
 
 @pytest.mark.parametrize("first", ["mplib", "mani_skill"])
@@ -80,3 +81,49 @@ def test_motion_planner_constructs_in_either_import_order(first):
 def test_unsolvable_task_is_refused(tmp_path):
     with pytest.raises(ValueError, match="Supported tasks"):
         generate_demos(DemoConfig("NoSuchTask-v1", str(tmp_path), num_episodes=1))
+
+
+def _episode_with_seed(seed):
+    from forge_tree.data.episode import Episode
+
+    return Episode(
+        actions=np.zeros((3, 8), np.float32), observations=np.zeros((4, 9), np.float32),
+        success=np.ones(3, bool), stage_id=np.zeros(3, np.int64), env_id="PickCube-v1", seed=seed,
+    )
+
+
+def test_a_rerun_with_other_shard_settings_is_refused_naming_both(tmp_path):
+    import re
+
+    from forge_tree.envs.demo_manifest import ShardLayout, ShardLayoutError, check_shard_layout
+
+    out = tmp_path / "PickCube-v1"
+    check_shard_layout(out, ShardLayout("PickCube-v1", start_seed=0, episodes_per_shard=4))  # what a first run records
+    stored = "env_id=PickCube-v1, start_seed=0, episodes_per_shard=4"
+    for change, differs in ((dict(episodes_per_shard=2), "episodes_per_shard"), (dict(start_seed=7), "start_seed"),
+                            (dict(env_id="StackCube-v1"), "env_id")):
+        config = DemoConfig(**{"env_id": "PickCube-v1", "out_dir": str(out), "num_episodes": 1, **change})
+        requested = f"env_id={config.env_id}, start_seed={config.start_seed}, episodes_per_shard={config.episodes_per_shard}"
+        message = f"{out} was generated with {stored} (its manifest.json); this run asks for {requested} (differs in {differs})"
+        with pytest.raises(ShardLayoutError, match=re.escape(message)):
+            generate_demos(config)
+    check_shard_layout(out, ShardLayout("PickCube-v1", start_seed=0, episodes_per_shard=4))  # the same settings resume
+
+
+def test_shards_from_before_the_manifest_are_checked_by_their_seeds(tmp_path):
+    import json
+
+    from forge_tree.data.trajectories import write_trajectories
+    from forge_tree.envs.demo_manifest import ShardLayout, ShardLayoutError, check_shard_layout
+
+    write_trajectories(tmp_path / "shard_00001.h5", [_episode_with_seed(4), _episode_with_seed(6)], env_id="PickCube-v1")
+    with pytest.raises(ShardLayoutError, match=r"shard_00001.json holds seeds \[4, 6\].*seeds \[2, 4\) in that shard"):
+        generate_demos(DemoConfig("PickCube-v1", str(tmp_path), num_episodes=1, episodes_per_shard=2))
+    with pytest.raises(ShardLayoutError, match=r"env_id=PickCube-v1 \(shard_00000.json\).*differs in env_id"):
+        write_trajectories(tmp_path / "shard_00000.h5", [_episode_with_seed(0)], env_id="PickCube-v1")
+        check_shard_layout(tmp_path, ShardLayout("StackCube-v1", episodes_per_shard=4))
+    assert not (tmp_path / "manifest.json").exists()
+    check_shard_layout(tmp_path, ShardLayout("PickCube-v1", episodes_per_shard=4))  # the layout they were made with
+    assert json.loads((tmp_path / "manifest.json").read_text()) == {
+        "env_id": "PickCube-v1", "start_seed": 0, "episodes_per_shard": 4,
+    }
