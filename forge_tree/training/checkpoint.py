@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
 import random
 import tempfile
 from pathlib import Path
@@ -24,6 +25,7 @@ from forge_tree.modules.diffusion.heads import build_head
 
 __all__ = [
     "CHECKPOINT_VERSION",
+    "CheckpointFileError",
     "ConfigMismatchError",
     "capture_rng_state",
     "check_config_match",
@@ -45,6 +47,10 @@ _SUFFIX = ".pt"
 
 class ConfigMismatchError(ValueError):
     """A checkpoint was loaded into a model built with a different configuration."""
+
+
+class CheckpointFileError(ValueError):
+    """A file is truncated, or is not a forge-tree checkpoint."""
 
 
 def make_ema(model: nn.Module, *, decay: float = 0.999) -> AveragedModel:
@@ -142,12 +148,51 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
 def load_checkpoint(
     path: str | os.PathLike, *, map_location: str | torch.device = "cpu"
 ) -> dict[str, Any]:
-    """Loads a checkpoint with ``weights_only=True`` (no code runs) and checks its version."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    """Loads a checkpoint with ``weights_only=True`` (no code runs) and checks its version.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        CheckpointFileError: a directory, a truncated file, a file that is no ``torch.save`` dict of
+            tensors, numbers and strings, or one without forge-tree's ``version``; each names ``path``.
+    """
+    path = Path(path)
+    if path.is_dir():
+        latest = latest_checkpoint(path)
+        found = f"its newest checkpoint is {latest}" if latest else f"it holds no {_PREFIX}*{_SUFFIX} files"
+        raise CheckpointFileError(f"{path} is a directory, not a checkpoint file: {found}")
+    if not path.is_file():
+        raise FileNotFoundError(f"No checkpoint file at {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as err:
+        refused = [line.strip() for line in str(err).splitlines() if "global" in line.lower()]
+        if refused:  # weights_only refuses classes and functions
+            raise CheckpointFileError(
+                f"{path} holds Python objects beyond tensors, numbers and strings, which weights_only "
+                f"loading refuses (no forge-tree checkpoint does): {refused[0]}"
+            ) from err
+        raise _unreadable(path, err) from err
+    except (EOFError, KeyError, ValueError) as err:
+        raise _unreadable(path, err) from err
+    except RuntimeError as err:
+        if "PytorchStreamReader" in str(err) or "zip archive" in str(err):
+            raise _unreadable(path, err) from err
+        raise RuntimeError(f"{path}: {err}") from err
+    if not isinstance(ckpt, dict) or "version" not in ckpt:
+        what = f"a dict of {sorted(ckpt)[:8]}" if isinstance(ckpt, dict) else f"a {type(ckpt).__name__}"
+        raise CheckpointFileError(f"{path} is not a forge-tree checkpoint: it holds {what}, with no 'version'")
     version = ckpt.get("version")
     if version != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: checkpoint version {version!r}, expected {CHECKPOINT_VERSION}.")
+        raise CheckpointFileError(f"{path}: checkpoint version {version!r}, expected {CHECKPOINT_VERSION}.")
     return ckpt
+
+
+def _unreadable(path: Path, err: BaseException) -> CheckpointFileError:
+    detail = str(err).splitlines()[0].split(". ")[0] if str(err) else ""
+    return CheckpointFileError(
+        f"{path} ({path.stat().st_size} bytes) is truncated or not a torch checkpoint: "
+        f"{type(err).__name__}{': ' + detail if detail else ''}"
+    )
 
 
 def checkpoint_path(directory: str | os.PathLike, step: int) -> Path:
@@ -211,6 +256,12 @@ def load_diffusion_head(
     (``Normalizer.from_state_dict``) for ``"action"`` and ``"observation"``.
     """
     ckpt = load_checkpoint(path, map_location=map_location)
+    missing = [k for k in ("model_config", "model") if k not in ckpt]
+    if missing:
+        raise CheckpointFileError(
+            f"{path} is a checkpoint but not of a diffusion head (no {', '.join(missing)}); "
+            "recipes/df_train.py writes those"
+        )
     if expected_config is not None:
         check_config_match(ckpt["model_config"], expected_config)
     head = build_head(ckpt["model_config"])
@@ -219,7 +270,10 @@ def load_diffusion_head(
         state = {k[len(prefix) :]: v for k, v in ckpt["ema"].items() if k.startswith(prefix)}
     else:
         state = ckpt["model"]
-    head.load_state_dict(state)
+    try:
+        head.load_state_dict(state)
+    except RuntimeError as err:
+        raise CheckpointFileError(f"{path}: its weights do not fit the head of its own model_config: {err}") from err
     return head.to(map_location).eval(), ckpt
 
 
@@ -231,6 +285,8 @@ def export_inference_checkpoint(
     so it cannot be resumed; about a quarter of the training checkpoint's size.
     """
     ckpt = load_checkpoint(src)
+    if use_ema and "ema" not in ckpt:
+        raise CheckpointFileError(f"{src} holds no EMA weights; export its raw weights with use_ema=False")
     if use_ema:
         prefix = "module."
         weights = {k[len(prefix) :]: v for k, v in ckpt["ema"].items() if k.startswith(prefix)}

@@ -153,3 +153,30 @@ def test_load_diffusion_head_uses_ema_weights_and_checks_the_config(tmp_path):
     torch.testing.assert_close(averaged.input_proj.weight, head.input_proj.weight - 0.5)
     with pytest.raises(ConfigMismatchError, match=r"depth \(checkpoint 1, requested 2\)"):
         load_diffusion_head(path, expected_config={**ckpt["model_config"], "depth": 2})
+
+
+def test_a_bad_checkpoint_file_is_named(tmp_path):
+    from forge_tree.training.checkpoint import CheckpointFileError, load_diffusion_head, save_checkpoint
+
+    good = save_checkpoint(tmp_path / "step_000000001.pt", {"step": 1})
+    with pytest.raises(FileNotFoundError, match=f"No checkpoint file at {tmp_path / 'nothere.pt'}"):
+        load_checkpoint(tmp_path / "nothere.pt")
+    with pytest.raises(CheckpointFileError, match=f"{tmp_path} is a directory.*newest checkpoint is {good}"):
+        load_checkpoint(tmp_path)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:200])
+    text = tmp_path / "notes.pt"
+    text.write_text("not a checkpoint")
+    for bad in (truncated, text):
+        with pytest.raises(CheckpointFileError, match=f"{bad} .* bytes. is truncated or not a torch checkpoint"):
+            load_checkpoint(bad)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.ones(2)}, other)
+    with pytest.raises(CheckpointFileError, match=rf"{other} is not a forge-tree checkpoint: it holds a dict of \['weights'\]"):
+        load_checkpoint(other)
+    with pytest.raises(CheckpointFileError, match=f"{good} is a checkpoint but not of a diffusion head"):
+        load_diffusion_head(good)
+    evil = tmp_path / "evil.pt"
+    torch.save({"version": 1, "obj": WarmupCosine(1, 2)}, evil)
+    with pytest.raises(CheckpointFileError, match=f"{evil} holds Python objects.*Unsupported global"):
+        load_checkpoint(evil)
