@@ -103,8 +103,12 @@ def test_a_rerun_with_other_shard_settings_is_refused_naming_both(tmp_path):
     for change, differs in ((dict(episodes_per_shard=2), "episodes_per_shard"), (dict(start_seed=7), "start_seed"),
                             (dict(env_id="StackCube-v1"), "env_id")):
         config = DemoConfig(**{"env_id": "PickCube-v1", "out_dir": str(out), "num_episodes": 1, **change})
-        requested = f"env_id={config.env_id}, start_seed={config.start_seed}, episodes_per_shard={config.episodes_per_shard}"
-        message = f"{out} was generated with {stored} (its manifest.json); this run asks for {requested} (differs in {differs})"
+        requested = (
+            f"env_id={config.env_id}, start_seed={config.start_seed}, episodes_per_shard={config.episodes_per_shard}"
+        )
+        message = (
+            f"{out} was generated with {stored} (its manifest.json); this run asks for {requested} (differs in {differs})"
+        )
         with pytest.raises(ShardLayoutError, match=re.escape(message)):
             generate_demos(config)
     check_shard_layout(out, ShardLayout("PickCube-v1", start_seed=0, episodes_per_shard=4))  # the same settings resume
@@ -116,7 +120,8 @@ def test_shards_from_before_the_manifest_are_checked_by_their_seeds(tmp_path):
     from forge_tree.data.trajectories import write_trajectories
     from forge_tree.envs.demo_manifest import ShardLayout, ShardLayoutError, check_shard_layout
 
-    write_trajectories(tmp_path / "shard_00001.h5", [_episode_with_seed(4), _episode_with_seed(6)], env_id="PickCube-v1")
+    episodes = [_episode_with_seed(4), _episode_with_seed(6)]  # shard 1 of episodes_per_shard=4
+    write_trajectories(tmp_path / "shard_00001.h5", episodes, env_id="PickCube-v1")
     with pytest.raises(ShardLayoutError, match=r"shard_00001.json holds seeds \[4, 6\].*seeds \[2, 4\) in that shard"):
         generate_demos(DemoConfig("PickCube-v1", str(tmp_path), num_episodes=1, episodes_per_shard=2))
     with pytest.raises(ShardLayoutError, match=r"env_id=PickCube-v1 \(shard_00000.json\).*differs in env_id"):

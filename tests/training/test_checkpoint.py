@@ -172,7 +172,8 @@ def test_a_bad_checkpoint_file_is_named(tmp_path):
             load_checkpoint(bad)
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.ones(2)}, other)
-    with pytest.raises(CheckpointFileError, match=rf"{other} is not a forge-tree checkpoint: it holds a dict of \['weights'\]"):
+    foreign = rf"{other} is not a forge-tree checkpoint: it holds a dict of \['weights'\]"
+    with pytest.raises(CheckpointFileError, match=foreign):
         load_checkpoint(other)
     with pytest.raises(CheckpointFileError, match=f"{good} is a checkpoint but not of a diffusion head"):
         load_diffusion_head(good)
