@@ -5,6 +5,7 @@ ManiSkill itself is imported only when an env is built or demonstrations are gen
 
 from forge_tree.envs.demos import DemoConfig, generate_demos
 from forge_tree.envs.gym_compat import BatchedActionSpace
+from forge_tree.envs.history import observation_history
 from forge_tree.envs.maniskill import ManiSkillEnv, scene_state
 from forge_tree.envs.scene_transform import SceneState
 from forge_tree.envs.scenes import SceneAdapter, TaskProgress, scene_graph_for, task_progress
@@ -22,6 +23,7 @@ __all__ = [
     "TaskSpec",
     "generate_demos",
     "get_task_spec",
+    "observation_history",
     "scene_graph_for",
     "scene_state",
     "supported_tasks",
