@@ -19,7 +19,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 from torch import nn
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torch.optim.swa_utils import AveragedModel
 
 from forge_tree.modules.diffusion.heads import build_head
 
@@ -28,6 +28,7 @@ __all__ = [
     "CheckpointFileError",
     "ConfigMismatchError",
     "capture_rng_state",
+    "ema_decay",
     "check_config_match",
     "export_inference_checkpoint",
     "latest_checkpoint",
@@ -53,8 +54,23 @@ class CheckpointFileError(ValueError):
     """A file is truncated, or is not a forge-tree checkpoint."""
 
 
-def make_ema(model: nn.Module, *, decay: float = 0.999) -> AveragedModel:
-    """Exponential moving average of ``model``'s parameters and buffers.
+def ema_decay(num_averaged: int, *, decay: float = 0.999, power: float = 0.75) -> float:
+    """The EMA's decay after ``num_averaged`` updates: ``min(decay, 1 - (1 + n) ** -power)``.
+
+    The warm-up of diffusers' ``EMAModel`` (``power = 3/4``, as in Diffusion Policy): early on the
+    average follows the model closely, so it never carries much of the random initialisation (at a
+    fixed 0.999, 13% of it is left after 2000 steps); from about 10 000 steps on it is ``decay``.
+
+    Examples:
+        >>> from forge_tree.training.checkpoint import ema_decay
+        >>> round(ema_decay(1000), 4), ema_decay(100_000)
+        (0.9944, 0.999)
+    """
+    return min(decay, 1.0 - (1.0 + num_averaged) ** -power)
+
+
+def make_ema(model: nn.Module, *, decay: float = 0.999, power: float = 0.75) -> AveragedModel:
+    """Exponential moving average of ``model``'s parameters and buffers, with :func:`ema_decay`'s warm-up.
 
     Examples:
         >>> import torch
@@ -65,7 +81,19 @@ def make_ema(model: nn.Module, *, decay: float = 0.999) -> AveragedModel:
         >>> torch.equal(ema.module.weight, model.weight)
         True
     """
-    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+    if not 0.0 <= decay <= 1.0:
+        raise ValueError(f"the EMA decay must lie in [0, 1], got {decay}")
+
+    @torch.no_grad()
+    def update(averaged: list[torch.Tensor], current: list[torch.Tensor], num_averaged: torch.Tensor) -> None:
+        weight = 1.0 - ema_decay(int(num_averaged), decay=decay, power=power)
+        if torch.is_floating_point(averaged[0]) or torch.is_complex(averaged[0]):
+            torch._foreach_lerp_(averaged, current, weight)
+        else:
+            for a, c in zip(averaged, current, strict=True):
+                a.copy_(a * (1 - weight) + c * weight)
+
+    return AveragedModel(model, multi_avg_fn=update, use_buffers=True)
 
 
 def capture_rng_state() -> dict[str, Any]:

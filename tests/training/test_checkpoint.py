@@ -13,6 +13,7 @@ from forge_tree.training.checkpoint import (
     capture_rng_state,
     check_config_match,
     checkpoint_path,
+    ema_decay,
     latest_checkpoint,
     load_checkpoint,
     load_diffusion_head,
@@ -141,7 +142,7 @@ def test_load_diffusion_head_uses_ema_weights_and_checks_the_config(tmp_path):
     with torch.no_grad():
         for p in head.parameters():
             p.add_(1.0)
-    ema.update_parameters(head)  # EMA now sits half-way between the two
+    ema.update_parameters(head)  # EMA moves 1 - ema_decay(1) of the way (its warm-up caps decay at 0.5)
     path = save_checkpoint(
         tmp_path / "c.pt",
         {"model": head.state_dict(), "ema": ema.state_dict(), "model_config": asdict(head.config)},
@@ -150,9 +151,27 @@ def test_load_diffusion_head_uses_ema_weights_and_checks_the_config(tmp_path):
     averaged, ckpt = load_diffusion_head(path)
     assert not averaged.training
     torch.testing.assert_close(raw.input_proj.weight, head.input_proj.weight)
-    torch.testing.assert_close(averaged.input_proj.weight, head.input_proj.weight - 0.5)
+    torch.testing.assert_close(averaged.input_proj.weight, head.input_proj.weight - ema_decay(1, decay=0.5))
     with pytest.raises(ConfigMismatchError, match=r"depth \(checkpoint 1, requested 2\)"):
         load_diffusion_head(path, expected_config={**ckpt["model_config"], "depth": 2})
+
+
+def test_the_ema_warm_up_forgets_the_initialisation():
+    """A weight that jumps from 0 to 1 after the first update: the EMA keeps prod(decay_n) of the 0."""
+    model = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        model.weight.zero_()
+    ema = make_ema(model, decay=0.999)
+    ema.update_parameters(model)
+    with torch.no_grad():
+        model.weight.fill_(1.0)
+    kept = 1.0
+    for n in range(1, 2001):
+        ema.update_parameters(model)
+        kept *= ema_decay(n, decay=0.999)
+    assert ema.module.weight.item() == pytest.approx(1.0 - kept, abs=1e-5)
+    assert kept < 1e-4 and 0.999**2000 > 0.13  # a fixed decay would still hold 13.5% of the initialisation
+    assert ema_decay(1, decay=0.999) == pytest.approx(1 - 2**-0.75) and ema_decay(10**6) == 0.999
 
 
 def test_a_bad_checkpoint_file_is_named(tmp_path):
