@@ -6,12 +6,11 @@ PY := .venv/bin/python
 setup:
 	bash scripts/setup.sh
 
-# FORGE-Tree (DF+MCTD) against the Diffusion Policy baseline on StackCube, shipped checkpoints.
+# FORGE-Tree (DF+MCTD, budgets 1 and 16) against the Diffusion Policy baseline on StackCube, shipped checkpoints,
+# with StackCube's chosen settings (recipes/config/task/stack_cube.yaml).
 # One torch thread: the head is small, and more threads than free cores made planning ~10x slower.
 demo: setup
-	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py env_id=StackCube-v1 episodes=6 variants=[diffusion_policy,mctd] budgets=[1,16] heads.mctd=full_sequence \
-		policy.diffusion_policy_eta=1.0 policy.refine_steps=15 policy.refine_rate=0.02 policy.refine_mode=normalized \
-		+ranking.predicates.tracking_gain=0.4 +ranking.predicates.on_top_horizontal_tolerance=0.01 out_dir=results/demo
+	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py task=stack_cube episodes=6 out_dir=results/demo
 
 test: setup
 	$(PY) -m pytest -q

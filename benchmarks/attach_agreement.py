@@ -2,10 +2,11 @@
 
 Makes the motion planner's demonstration of seed 2 (the first seed it solves) under ``--out``
 unless it is there, then rolls the demo's own joint positions (gripper closed) through the plan
-rollout (:func:`~forge_tree.modules.scene.scoring.rollout`) from the first frame where the scene
-graph counts the peg held, and compares the modelled peg with ManiSkill's: position error (mm) and
+rollout (:meth:`~forge_tree.modules.scene.scorer.PlanScorer.rollout`) from the first frame where the
+task's scorer counts the peg held, and compares the modelled peg with ManiSkill's: position error (mm) and
 rotation error (rad) up to the first frame ManiSkill counts inserted, once with the held peg turning
-with the wrist (``PredicateOptions.attach_rotation``, the default) and once translating only; then
+with the wrist (from the TCP's orientation) and once translating only (a robot model that gives no
+orientation: the attach model of sessions 1-9); then
 the largest rotation error inside the hole, where the box pushes the peg in the grasp and no attach
 model follows. ``tests/envs/test_scenes.py`` asserts the same bounds on a fresh demo.
 
@@ -14,7 +15,6 @@ model follows. ``tests/envs/test_scenes.py`` asserts the same bounds on a fresh 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 
@@ -25,10 +25,23 @@ from forge_tree.envs.agreement import episode_scene, state_success
 from forge_tree.envs.demos import DemoConfig, generate_demos
 from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.modules.robot.rotations import quaternion_to_matrix
-from forge_tree.modules.scene import scoring
 from forge_tree.modules.scene.predicates import aligned_rotation_violation
+from forge_tree.modules.scene.scorer import PlanScorer
 
 ENV_ID = "PegInsertionSide-v1"
+
+
+class _PositionOnly:
+    """A robot model without the TCP's orientation: the attach model then only translates a held object."""
+
+    def __init__(self, kinematics):
+        self.kinematics = kinematics
+
+    def tcp_position(self, joints):
+        return self.kinematics.tcp_position(joints)
+
+    def link_capsules(self, joints):
+        return self.kinematics.link_capsules(joints)
 
 
 def main() -> None:
@@ -42,16 +55,19 @@ def main() -> None:
     episode = read_trajectories(args.out)[0]
     scene = episode_scene(episode)
     adapter = scene_graph_for(ENV_ID)
+    scorer = adapter.scorer()
     peg = adapter(scene).index("peg")
-    held = adapter(scene).held_objects()[:, peg]
+    held = scorer.held_objects(adapter(scene))[:, peg]
     first, last = int(held.nonzero()[0]), int(held.nonzero()[-1])
     inserted = int(torch.as_tensor(state_success(episode)).nonzero()[0])
 
     def errors(attach_rotation: bool, frames: slice):
         graph = adapter(scene[first])
-        graph.predicate_options = dataclasses.replace(graph.predicate_options, attach_rotation=attach_rotation)
+        model = scorer if attach_rotation else PlanScorer(
+            tolerances=scorer.tolerances, dynamics=scorer.dynamics, kinematics=_PositionOnly(scorer.kinematics)
+        )
         joints = torch.as_tensor(episode.observations[frames, :7]).to(graph.objects["position"])
-        plan = scoring.rollout(graph, torch.cat([joints, -torch.ones_like(joints[:, :1])], dim=-1))
+        plan = model.rollout(graph, torch.cat([joints, -torch.ones_like(joints[:, :1])], dim=-1))
         truth = scene[frames]["peg"]
         position = (plan.object_position[:, peg] - truth["position"]).norm(dim=-1)
         rotation = plan.object_rotation[:, peg] if attach_rotation else graph.object_rotation[peg].expand(len(truth), 3, 3)

@@ -18,8 +18,8 @@ import torch
 
 from forge_tree.envs.maniskill import ManiSkillEnv, default_reward_mode
 from forge_tree.envs.scenes import task_progress
-from forge_tree.modules.scene.scoring import observed_gripper_command
-from forge_tree.modules.scene import scoring
+from forge_tree.modules.scene.rollout import observed_gripper_command
+from forge_tree.modules.scene.scorer import PlanScorer
 
 TASKS = ["PickCube-v1", "StackCube-v1", "StackPyramid-v1", "PegInsertionSide-v1"]
 
@@ -46,13 +46,16 @@ def _ms_per_step(env: ManiSkillEnv, steps: int) -> float:
 def _two_pass_collision(adapter, td) -> tuple[torch.Tensor, torch.Tensor]:
     """The metrics path before commit 28e4ea1: a scene graph and a full ``score_terms`` per collision option."""
     scene = td["scene"]
-    graph = adapter.success_graph(scene)
+    graph = adapter(scene)
+    success = adapter.success_predicates
+    collisions = adapter.task.collisions
+    judge = PlanScorer.from_weights({}, tolerances=success, collisions=collisions)
     arm = td["observation"][..., :7].to(graph.objects["position"])
-    token = torch.cat([arm, observed_gripper_command(graph).reshape(1, 1)], dim=-1).unsqueeze(-2)
-    penalty = scoring.score_terms(graph, token)["collision"]
-    touching = dataclasses.replace(adapter.collisions, link_margin=0.0, object_margin=0.0)
-    contact = scoring.score_terms(adapter.success_graph(scene, collisions=touching), token)["collision"] > 0
-    adapter.success_graph(scene).violations()  # the relation metrics both paths compute
+    token = torch.cat([arm, observed_gripper_command(graph, success).reshape(1, 1)], dim=-1).unsqueeze(-2)
+    penalty = judge.score_terms(graph, token)["collision"]
+    touching = dataclasses.replace(collisions, link_margin=0.0, object_margin=0.0)
+    contact = judge.replace(collisions=touching).score_terms(graph, token)["collision"] > 0
+    adapter(scene).violations(success)  # the relation metrics both paths compute
     return penalty, contact
 
 

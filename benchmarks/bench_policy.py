@@ -21,8 +21,12 @@ from tensordict import TensorDict
 from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.diffusion.transformer import DiffusionHead
 from forge_tree.modules.diffusion.encoders import StateEncoder
-from forge_tree.modules.policy.policy import VARIANTS, ForgeTreePolicy
+from forge_tree.modules.policy import ForgeTreePolicy
 from forge_tree.modules.scene.graph import Relation, SceneGraph
+from forge_tree.modules.scene.scorer import PlanScorer
+
+# the planners, and MCTD without a scorer (the "no scene graph" ablation)
+VARIANTS = ("diffusion_policy", "df", "mctd", "mctd_no_scene_graph")
 
 D_OBS, HORIZON, N_EXEC = 42, 64, 8
 HOME = (0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8, 0.0)
@@ -83,9 +87,12 @@ def main() -> None:
     rows = []
     for budget in args.budgets:
         for variant in args.variants:
+            scored = variant == "mctd"
             policy = ForgeTreePolicy(
-                head, StateEncoder(D_OBS), normalizer, variant=variant, scene_graph_fn=scene_graph_fn,
-                n_exec=N_EXEC, num_simulations=budget, max_children=args.max_children, seed=args.seed,
+                head, StateEncoder(D_OBS), normalizer, planner="mctd" if variant.startswith("mctd") else variant,
+                scene_builder=scene_graph_fn if scored else None, scorer=PlanScorer() if scored else None,
+                execution={"n_exec": N_EXEC}, search={"num_simulations": budget, "max_children": args.max_children},
+                seed=args.seed,
             ).to(device)
             rows.append((budget, variant, run(policy, td, args.steps, device)))
 

@@ -19,14 +19,14 @@ outcome the candidate decides and what picking by one simulator play-out would r
     .venv/bin/python benchmarks/bench_return_ranking.py PickCube-v1 --load rows.pt  # a saved run
 
 ``--guided`` makes every other candidate as MCTD's guided children are (guidance 1 on the policy's
-potential, refined with ``--refine-steps`` / ``--refine-rate`` / ``--refine-mode``). ``--rescore
-NAME:KEY=VALUE,...`` ranks the same candidates again by the plan return ``R`` of a scene graph with
-those ``PredicateOptions`` / ``ScoreWeights`` fields (``NAME:`` alone: the task's own), e.g.
-``--rescore plain: --rescore tracking:tracking_gain=0.4 --rescore overlap:overlap=10``: which
-return ranks candidates the way the simulator does, without a play-out per option:
+potential, refined with ``--refine-steps`` / ``--refine-rate``). ``--rescore NAME:KEY=VALUE,...`` ranks
+the same candidates again by the plan return ``R`` of the task's scorer with those ``PredicateOptions``
+/ ``RolloutDynamics`` fields or term weights (``NAME:`` alone: the task's own), e.g.
+``--rescore plain: --rescore tracking:tracking_gain=0.4 --rescore ontop:on_top_horizontal_tolerance=0.01``:
+which return ranks candidates the way the simulator does, without a play-out per option:
 
     .venv/bin/python benchmarks/bench_return_ranking.py StackCube-v1 --seeds 10 --commit-to-release 4 --dp-eta 1 \
-        --guided --refine-steps 15 --refine-rate 0.02 --refine-mode normalized --save rows.pt
+        --guided --refine-steps 15 --refine-rate 0.02 --save rows.pt
     .venv/bin/python benchmarks/bench_return_ranking.py StackCube-v1 --load rows.pt --rescore plain: \
         --rescore tracking:tracking_gain=0.4
 """
@@ -47,10 +47,10 @@ from forge_tree.envs.scenes import scene_graph_for, task_progress  # noqa: E402
 from forge_tree.envs.task_specs import get_task_spec  # noqa: E402
 from forge_tree.evaluation.factory import make_policy  # noqa: E402
 from forge_tree.modules.planning.meta_actions import MetaAction  # noqa: E402
-from forge_tree.modules.scene.options import PredicateOptions, ScoreWeights  # noqa: E402
-from forge_tree.modules.planning.objectives import plan_typicality  # noqa: E402
 from forge_tree.modules.planning.plan_window import PlanWindow, fresh_window  # noqa: E402
-from forge_tree.modules.scene import scoring
+from forge_tree.modules.policy import CommitThroughRelease  # noqa: E402
+from forge_tree.modules.scene.options import PredicateOptions, RolloutDynamics  # noqa: E402
+from forge_tree.modules.scene.scorer import DEFAULT_WEIGHTS  # noqa: E402
 
 TUNING_SEED = 50000  # evaluation seeds start at 100000, demo seeds at 0
 
@@ -95,11 +95,11 @@ def rank_states(
     env = ManiSkillEnv(env_id, max_episode_steps=10 * horizon_steps, terminate_on_success=False)
     obs_dim = env.observation_spec["observation"].shape[-1]
     scene_fn = scene_graph_for(env_id)
-    common = dict(n_exec=n_exec, num_inference_steps=32, stride=4, seed=0, commit_to_release=commit_to_release)
-    dp = make_policy("diffusion_policy", checkpoint, env_id=env_id, observation_dim=obs_dim,
-                     options={**common, "diffusion_policy_eta": dp_eta})
-    mctd = make_policy("mctd", checkpoint, env_id=env_id, observation_dim=obs_dim, scene_graph_fn=scene_fn,
-                       options={**common, "eta": 1.0, **(refine or {})})
+    rules = [] if commit_to_release is None else [CommitThroughRelease(extra=commit_to_release)]
+    common = dict(env_id=env_id, observation_dim=obs_dim, rules=rules, execution={"n_exec": n_exec}, seed=0)
+    dp = make_policy("diffusion_policy", checkpoint, sampling={"eta": dp_eta}, **common)
+    mctd = make_policy("mctd", checkpoint, scene_builder=scene_fn, scorer=scene_fn.scorer(),
+                       sampling={"eta": 1.0, **(refine or {})}, **common)
     denoiser = mctd.replanner.planner.denoiser
     progress = task_progress(env_id)
     generator = torch.Generator().manual_seed(0)
@@ -115,7 +115,7 @@ def rank_states(
                 # the pieces of one MCTD expansion (private helpers: this is a diagnostic)
                 context = mctd._encode(observation.to(mctd.device), None)[0]
                 reference = mctd._reference(observation[0])
-                objectives = mctd._objectives(mctd.scene_graph_fn(td["scene"][0], env.instruction), reference)
+                objectives = mctd._objectives(mctd.scene_builder(td["scene"][0], env.instruction), reference)
                 window = fresh_window(mctd.horizon, mctd.action_dim, mctd.schedule.num_timesteps, generator=generator)
                 actions = [MetaAction(0, mctd.horizon, 4, guidance=float(guided and k % 2))
                            for k in range(candidates)]
@@ -124,7 +124,6 @@ def rank_states(
                                    potential_fn=objectives.potential_fn if guided else None)
                     ret = objectives.reward_fn(out.x)
                 ret = (ret[0] if isinstance(ret, tuple) else ret).double().cpu().numpy()
-                typicality = plan_typicality(denoiser.eps_fn, denoiser.schedule, context, out.x).numpy()
                 outcomes = []  # [candidates][repeats]: the Diffusion Policy's noise differs between repeats
                 executed = []
                 for k in range(candidates):
@@ -142,7 +141,7 @@ def rank_states(
                 success = trials.mean(1)
                 error = np.array([np.mean([o[1] for o in rep]) for rep in outcomes])
                 plans = mctd.clip(mctd.denormalize(out.x, reference))
-                rows.append({"seed": first_seed + s, "step": step, "ret": ret, "typicality": typicality,
+                rows.append({"seed": first_seed + s, "step": step, "ret": ret,
                              "success": success, "trials": trials, "error": error, "plans": plans.cpu(),
                              "executed": np.array(executed),
                              "scene": td["scene"][0].cpu(), "instruction": env.instruction})
@@ -154,7 +153,6 @@ def rank_states(
 
 def summarize(rows: list[dict]) -> dict[str, float]:
     top = np.array([r["success"][int(np.argmax(r["ret"]))] for r in rows])
-    typical = np.array([r["success"][int(np.argmax(r["typicality"]))] for r in rows])
     bottom = np.array([r["success"][int(np.argmin(r["ret"]))] for r in rows])
     mean = np.array([r["success"].mean() for r in rows])
     oracle = np.array([r["success"].max() for r in rows])
@@ -165,7 +163,6 @@ def summarize(rows: list[dict]) -> dict[str, float]:
         "random pick": mean.mean(),
         "top by R": top.mean(),
         "bottom by R": bottom.mean(),
-        "top by typicality": typical.mean(),
         "any candidate (oracle)": oracle.mean(),
         "top >= mean": float((top >= mean).mean()),
         "best err, top (m)": err_top.mean(),
@@ -186,10 +183,10 @@ def concordance(rows: list[dict], key: str = "ret") -> float:
 
 def diagnostics(rows: list[dict], env_id: str, n_exec: int) -> dict[str, float]:
     """Why the return can or cannot help: candidate spread, the return's concordance, a play-out ceiling."""
-    scene_fn = scene_graph_for(env_id)
+    kinematics = scene_graph_for(env_id).scorer().kinematics
     spread = []
     for r in rows:
-        tcp = scene_fn(r["scene"], r["instruction"]).kinematics.tcp_position(r["plans"][:, :n_exec].double())
+        tcp = kinematics.tcp_position(r["plans"][:, :n_exec].double())
         spread.append(1000 * (tcp - tcp.mean(0)).norm(dim=-1).mean().item())
     stats = {"executed TCP spread (mm)": float(np.mean(spread)), "concordance of R": concordance(rows)}
     trials = [r.get("trials") for r in rows]
@@ -203,34 +200,35 @@ def diagnostics(rows: list[dict], env_id: str, n_exec: int) -> dict[str, float]:
     return stats
 
 
-def _option_overrides(spec: str) -> tuple[str, dict, dict]:
-    """``NAME:KEY=VALUE,...`` into the name and its PredicateOptions and ScoreWeights overrides."""
+def _option_overrides(spec: str) -> tuple[str, dict, dict, dict]:
+    """``NAME:KEY=VALUE,...`` into the name and its PredicateOptions, RolloutDynamics and term weight overrides."""
     name, _, body = spec.partition(":")
-    fields = {"predicates": {f.name: f for f in dataclasses.fields(PredicateOptions)},
-              "weights": {f.name: f for f in dataclasses.fields(ScoreWeights)}}
-    overrides = {"predicates": {}, "weights": {}}
+    fields = {"predicates": {f.name: f.type for f in dataclasses.fields(PredicateOptions)},
+              "dynamics": {f.name: f.type for f in dataclasses.fields(RolloutDynamics)},
+              "weights": {term: "float" for term in DEFAULT_WEIGHTS}}
+    overrides = {"predicates": {}, "dynamics": {}, "weights": {}}
     for item in filter(None, body.split(",")):
         key, _, value = item.partition("=")
         group = next((g for g, known in fields.items() if key in known), None)
         if group is None:
-            raise SystemExit(f"--rescore {spec!r}: {key!r} is neither a PredicateOptions nor a ScoreWeights field")
-        kind = fields[group][key].type
+            raise SystemExit(f"--rescore {spec!r}: {key!r} is no PredicateOptions or RolloutDynamics field nor a term")
+        kind = fields[group][key]
         overrides[group][key] = (value.lower() == "true") if kind in (bool, "bool") else float(value)
-    return name or spec, overrides["predicates"], overrides["weights"]
+    return name or spec, overrides["predicates"], overrides["dynamics"], overrides["weights"]
 
 
 def rescored(rows: list[dict], env_id: str, specs: list[str]) -> list[dict]:
     """Per ``--rescore`` spec: the concordance and the top candidate's success of its plan return."""
-    task = scene_graph_for(env_id)
+    adapter = scene_graph_for(env_id)
     table = []
     for spec in specs:
-        name, predicates, weights = _option_overrides(spec)
-        adapter = task.with_options(predicates=predicates, weights=weights)
+        name, predicates, dynamics, weights = _option_overrides(spec)
+        scorer = adapter.scorer(predicates=predicates, dynamics=dynamics, weights=weights)
         key = f"R[{name}]"
         for r in rows:
             graph = adapter(r["scene"], r["instruction"])
             with torch.no_grad():
-                r[key] = scoring.plan_return(graph, r["plans"].to(graph.objects["position"].dtype)).numpy()
+                r[key] = scorer.plan_return(graph, r["plans"].to(graph.objects["position"].dtype)).numpy()
         top = np.mean([r["success"][int(np.argmax(r[key]))] for r in rows])
         table.append({"return": name, "options": spec.partition(":")[2] or "-",
                       "concordance": concordance(rows, key), "top by it": float(top)})
@@ -262,10 +260,9 @@ def main() -> None:
     parser.add_argument("--guided", action="store_true",
                         help="every other candidate guided (weight 1) and refined, as MCTD's guided children")
     parser.add_argument("--refine-steps", type=int, default=0)
-    parser.add_argument("--refine-rate", type=float, default=0.1)
-    parser.add_argument("--refine-mode", default="smoothed")
+    parser.add_argument("--refine-rate", type=float, default=0.02)
     parser.add_argument("--rescore", action="append", default=[], metavar="NAME:KEY=VALUE,...",
-                        help="also rank by the plan return with these PredicateOptions/ScoreWeights fields")
+                        help="also rank by the plan return with these PredicateOptions/RolloutDynamics fields or weights")
     parser.add_argument("--save", default=None, help="torch.save the per-state rows (plans, scene, outcomes) here")
     parser.add_argument("--first-seed", type=int, default=TUNING_SEED,
                         help=f"first tuning seed (default {TUNING_SEED}; evaluation seeds start at 100000)")
@@ -286,8 +283,7 @@ def main() -> None:
                            candidates=args.candidates,
                            n_exec=args.n_exec, repeats=args.repeats,
                            commit_to_release=args.commit_to_release, dp_eta=args.dp_eta, guided=args.guided,
-                           refine={"refine_steps": args.refine_steps, "refine_rate": args.refine_rate,
-                                   "refine_mode": args.refine_mode})
+                           refine={"refine_steps": args.refine_steps, "refine_rate": args.refine_rate})
     if args.save:
         torch.save(rows, args.save)
     seeds = sorted({r["seed"] for r in rows})

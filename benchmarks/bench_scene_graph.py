@@ -19,7 +19,7 @@ from tensordict import TensorDict
 
 from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.modules.scene.graph import Relation, SceneGraph
-from forge_tree.modules.scene import scoring
+from forge_tree.modules.scene.scorer import PlanScorer
 
 REST = (0.0, math.pi / 8, 0.0, -5 * math.pi / 8, 0.0, 3 * math.pi / 4, math.pi / 4, 0.04)
 
@@ -40,7 +40,7 @@ def _graph() -> SceneGraph:
     scene["tcp_orientation"] = torch.tensor([0.0, 1.0, 0.0, 0.0])
     scene["gripper_opening"] = torch.tensor([0.08])
     relations = [Relation("on_top", "cubeA", "cubeB"), Relation("left_of", "cubeB", "cubeA")]
-    return SceneGraph.from_scene(scene, relations, kinematics=PandaKinematics())
+    return SceneGraph.from_scene(scene, relations)
 
 
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
@@ -65,37 +65,38 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     graph = _graph()
+    scorer = PlanScorer(kinematics=PandaKinematics())
     generator = torch.Generator().manual_seed(0)
     joints = torch.tensor(REST) + 0.1 * torch.randn(args.batch, args.length, 8, generator=generator)
     joints[..., 7] = torch.where(torch.arange(args.length) < args.length // 2, 0.04, -0.01)
 
     def u_and_grad() -> torch.Tensor:
         x = joints.clone().requires_grad_()
-        (grad,) = torch.autograd.grad(scoring.potential(graph, x).sum(), x)
+        (grad,) = torch.autograd.grad(scorer.potential(graph, x).sum(), x)
         return grad
 
     def no_grad(fn: Callable[[torch.Tensor], object]) -> Callable[[], object]:
         def run() -> object:
             with torch.no_grad():
-                return fn(joints)
+                return fn(graph, joints)
 
         return run
 
-    kinematics = graph.kinematics
+    kinematics = scorer.kinematics
 
-    def forward_kinematics(j: torch.Tensor) -> object:
+    def forward_kinematics(graph: SceneGraph, j: torch.Tensor) -> object:
         return kinematics.tcp_position(j), kinematics.link_capsules(j)
 
-    def straight_line(j: torch.Tensor) -> object:
+    def straight_line(graph: SceneGraph, j: torch.Tensor) -> object:
         tcp = kinematics.tcp_position(j[:, [0, -1]])
-        return scoring.straight_line_collision(graph, tcp[:, 0], tcp[:, 1])
+        return scorer.straight_line_collision(graph, tcp[:, 0], tcp[:, 1])
 
     rows = [
         ("U + grad (guidance step)", u_and_grad),
-        ("U", no_grad(graph.potential)),
-        ("R (plan_return)", no_grad(graph.plan_return)),
+        ("U", no_grad(scorer.potential)),
+        ("R (plan_return)", no_grad(scorer.plan_return)),
         ("FK: tcp_position + link_capsules", no_grad(forward_kinematics)),
-        ("rollout (FK + attach model)", no_grad(graph.rollout)),
+        ("rollout (FK + attach model)", no_grad(scorer.rollout)),
         ("straight-line proxy (r_fast, FK of 2 tokens)", no_grad(straight_line)),
     ]
     print(f"plans: {args.batch} x {args.length} tokens, CPU, torch threads: {torch.get_num_threads()}")

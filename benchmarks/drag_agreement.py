@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/drag_agreement.py --trace 0   # one demo, step by step
 
 ManiSkill's StackPyramid solution presses the closed gripper on cubeA and slides it next to cubeB.
-For each recorded demonstration, the plan rollout (:func:`~forge_tree.modules.scene.scoring.rollout`)
+For each recorded demonstration, the plan rollout (:meth:`~forge_tree.modules.scene.scorer.PlanScorer.rollout`)
 runs from the episode's first frame along the demo's own joint *targets* (the actions, what a plan
 holds) with the gripper commands, once per ``drag_height``, through the controller model of each
 ``tracking_gain``; the table gives the horizontal error of cubeA's final position against
@@ -23,7 +23,6 @@ from _demo_windows import missing_demos
 from forge_tree.data.trajectories import read_trajectories
 from forge_tree.envs.agreement import episode_scene
 from forge_tree.envs.scenes import scene_graph_for
-from forge_tree.modules.scene.scoring import rollout, tracked_joints
 
 ENV_ID = "StackPyramid-v1"
 
@@ -53,8 +52,9 @@ def main() -> None:
         plan = torch.as_tensor(episode.actions).to(truth)
         for gain in args.gains:
             for height in args.heights:
-                graph = adapter.with_options(predicates={"drag_height": height, "tracking_gain": gain})(scene[0])
-                end = rollout(graph, tracked_joints(graph, plan)).object_position[-1, graph.index("cubeA"), :2]
+                graph = adapter(scene[0])
+                scorer = adapter.scorer(dynamics={"drag_height": height, "tracking_gain": gain})
+                end = scorer.rollout(graph, plan).object_position[-1, graph.index("cubeA"), :2]
                 errors.setdefault((gain, height), []).append(float((end - truth[-1, :2]).norm()))
     pushes = torch.tensor(pushed)
     print(f"{len(episodes)} demos of {ENV_ID}; the push moved cubeA {pushes.median():.3f} m (median), "
@@ -70,12 +70,12 @@ def main() -> None:
 def trace(episode) -> None:
     """Every other step while cubeA moves or the TCP is within 6 cm above it."""
     scene = episode_scene(episode)
-    graph = scene_graph_for(ENV_ID)(scene[0])
+    kinematics = scene_graph_for(ENV_ID).scorer().kinematics
     cube = scene["cubeA", "position"][1:]
     measured = torch.as_tensor(episode.observations[1:, :7]).to(cube)
     commanded = torch.as_tensor(episode.actions[:, :7]).to(cube)
-    measured_z = graph.kinematics.tcp_position(measured)[:, 2] - cube[:, 2]
-    commanded_z = graph.kinematics.tcp_position(commanded)[:, 2] - cube[:, 2]
+    measured_z = kinematics.tcp_position(measured)[:, 2] - cube[:, 2]
+    commanded_z = kinematics.tcp_position(commanded)[:, 2] - cube[:, 2]
     speed = torch.cat([(cube[1:, :2] - cube[:-1, :2]).norm(dim=-1), cube.new_zeros(1)])
     print("| step | cubeA moves (m/step) | measured TCP above cubeA (m) | commanded TCP above cubeA (m) |")
     print("|---|---|---|---|")

@@ -1,18 +1,17 @@
-"""Does ``hold_when_satisfied`` hold only where ManiSkill agrees the task is done?
+"""Does the ``HoldWhenSatisfied`` rule hold only where ManiSkill agrees the task is done?
 
-``ForgeTreePolicy(hold_when_satisfied=True)`` stops planning while every goal relation of the scene
+``ForgeTreePolicy(rules=[HoldWhenSatisfied(...)])`` stops planning while every goal relation of the scene
 graph holds. A hold where ManiSkill's success is false is a false positive: the robot stands still
 in a state that is not a success, possibly to the end of the episode. This runs the policy with
-the hold on (the options of ``recipes/config/evaluate.yaml``, tuning seeds, never the evaluation
+the hold on (the library's options, the hold judging with the task's planner tolerances, tuning seeds, never the evaluation
 seeds), and at every held step reads ManiSkill's own ``evaluate()`` flags. It prints one row per
 episode that held, then a summary: episodes, successes, episodes that held, episodes that held and
 never succeeded, and the held steps per combination of ManiSkill flags. The last column counts the held steps whose
-observed scene also meets every relation at ManiSkill's success tolerances (``success_graph``): the
+observed scene also meets every relation at ManiSkill's success tolerances (``success_predicates``): the
 hold itself judges with the planner's tolerances. Every episode starts in a rebuilt scene
 (``reconfigure_on_reset``), so two runs that differ in one option are paired episode by episode.
 
     .venv/bin/python benchmarks/hold_agreement.py StackCube-v1 --seeds 50 --dp-eta 1
-    .venv/bin/python benchmarks/hold_agreement.py StackCube-v1 --seeds 50 --hold-target last_action  # hold by repeating the last joint targets
 """
 from __future__ import annotations
 
@@ -21,12 +20,12 @@ import collections
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.evaluation.factory import make_policy
+from forge_tree.modules.policy import CommitThroughRelease, HoldWhenSatisfied
 
 ROOT = Path(__file__).resolve().parents[1]
 TUNING_SEED = 50000  # evaluation seeds start at 100000, demo seeds at 0
@@ -37,17 +36,15 @@ def _flags(env) -> dict[str, bool]:
     return {k: bool(v.reshape(-1)[0]) for k, v in info.items() if k.startswith("is_") or k == "success"}
 
 
-def run(env_id: str, checkpoint: str, *, variant: str, seeds: range, dp_eta: float,
-        hold_target: str | None = None) -> list[dict]:
-    options = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
-    options.update(hold_when_satisfied=True, diffusion_policy_eta=dp_eta)
-    if hold_target is not None:
-        options["hold_target"] = hold_target
+def run(env_id: str, checkpoint: str, *, variant: str, seeds: range, dp_eta: float) -> list[dict]:
     steps = get_task_spec(env_id).max_episode_steps
     env = ManiSkillEnv(env_id, max_episode_steps=steps, terminate_on_success=False, reconfigure_on_reset=True)
     adapter = scene_graph_for(env_id)
+    scorer = adapter.scorer()
+    rules = [CommitThroughRelease(), HoldWhenSatisfied(tolerances=scorer.tolerances)]
     policy = make_policy(variant, checkpoint, env_id=env_id, observation_dim=env.observation_spec["observation"].shape[-1],
-                         scene_graph_fn=adapter, options=options)
+                         scene_builder=adapter, scorer=scorer, rules=rules, sampling={"eta": dp_eta})
+    options = {"seed": 0}
     rows = []
     for seed in seeds:
         env.set_seed(seed)
@@ -62,7 +59,7 @@ def run(env_id: str, checkpoint: str, *, variant: str, seeds: range, dp_eta: flo
                 td = policy(td)
             held = policy.stats()[0]["held_steps"] > held_before
             if held:
-                violations = adapter.success_graph(td["scene"][0], env.instruction).violations()
+                violations = adapter(td["scene"][0], env.instruction).violations(adapter.success_predicates)
                 success_geometry += int(bool((violations <= 0).all()))
             td = env.step(td)["next"]
             flags = _flags(env)
@@ -84,14 +81,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=TUNING_SEED)
     parser.add_argument("--dp-eta", type=float, default=1.0, help="DDIM eta of the Diffusion Policy")
-    parser.add_argument("--hold-target", default=None, help="ForgeTreePolicy hold_target (default: evaluate.yaml's)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     checkpoint = args.checkpoint or str(ROOT / "checkpoints" / args.env_id / "dp_full_sequence.pt")
     rows = run(args.env_id, checkpoint, variant=args.variant, seeds=range(args.first_seed, args.first_seed + args.seeds),
-               dp_eta=args.dp_eta, hold_target=args.hold_target)
-    print(f"{args.env_id}, {args.variant}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1}, hold on, "
-          f"hold_target {args.hold_target or 'as evaluate.yaml'}")
+               dp_eta=args.dp_eta)
+    print(f"{args.env_id}, {args.variant}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1}, hold on")
     print("| seed | success | first held step | held steps by ManiSkill flags | held steps at success tolerances |")
     print("|---|---|---|---|---|")
     total = collections.Counter()

@@ -4,7 +4,7 @@ From StackCube-v1's seed-0 start the arm joint targets ramp away from the table 
 then hold for 15. The script prints how far the reached joints trail the targets (joint 0, in
 radians and in ramp steps), the least-squares gain ``g`` of ``q_t - q_{t-1} = g (a_t - q_{t-1})``,
 and the mean joint error over the 40 steps of the model that moves each step ``g`` of the way to
-its targets (``PredicateOptions.tracking_gain``, :func:`~forge_tree.modules.scene.scoring.tracked_joints`)
+its targets (``RolloutDynamics.tracking_gain``, :func:`~forge_tree.modules.scene.rollout.tracked_joints`)
 for a few gains; ``g = 1`` is the rollout that reaches every target at once. The output of
 2026-12-17 is ``results/StackCube-v1/joint_tracking_2026-12-17.txt``;
 ``tests/envs/test_joint_tracking.py`` checks the gains 0.4 and 1.0.

@@ -3,7 +3,7 @@
 Reads the rows that ``benchmarks/bench_return_ranking.py --save`` wrote (tuning seeds only: the
 candidate plans of each replan state, the scene there, the return ``R`` of each candidate and the
 success of its play-out), describes each candidate by the unweighted terms of the plan score
-(:func:`~forge_tree.modules.scene.scoring.score_terms`, with the controller model
+(:meth:`~forge_tree.modules.scene.scorer.PlanScorer.score_terms`, with the controller model
 ``tracking_gain=0.4``) plus where the plan releases cubeA against cubeB (horizontal and vertical
 offset from stacked, the release token), and fits a logistic regression on the play-out outcomes,
 leaving one seed out at a time. It prints the success of the candidate the fitted value ranks first
@@ -21,18 +21,16 @@ import numpy as np
 import torch
 
 from forge_tree.envs.scenes import scene_graph_for
-from forge_tree.modules.scene import scoring
-from forge_tree.modules.scene.options import PredicateOptions
 
 TERMS = ("terminal", "stage", "reach", "relation", "satisfaction", "collision", "roughness")
 
 
-def features(row, adapter) -> np.ndarray:
+def features(row, adapter, scorer) -> np.ndarray:
     graph = adapter(row["scene"], row["instruction"])
     plans = row["plans"].to(graph.objects["position"].dtype)
     with torch.no_grad():
-        terms = scoring.score_terms(graph, plans)
-        plan = scoring.rollout(graph, plans)
+        terms = scorer.score_terms(graph, plans)
+        plan = scorer.rollout(graph, plans)
     a, b = graph.index("cubeA"), graph.index("cubeB")
     opens = plans[..., 7] > 0
     last = plans.shape[-2] - 1
@@ -58,8 +56,9 @@ def main() -> None:
     parser.add_argument("rows", nargs="+", help="files written by bench_return_ranking.py --save (StackCube-v1)")
     args = parser.parse_args()
     rows = [r for path in args.rows for r in torch.load(path, weights_only=False)]
-    adapter = scene_graph_for("StackCube-v1", predicates=PredicateOptions(tracking_gain=0.4))
-    X = [features(r, adapter) for r in rows]
+    adapter = scene_graph_for("StackCube-v1")
+    scorer = adapter.scorer(dynamics={"tracking_gain": 0.4})
+    X = [features(r, adapter, scorer) for r in rows]
     seeds = sorted({r["seed"] for r in rows})
     learned, by_return, random_pick, oracle = [], [], [], []
     for held in seeds:

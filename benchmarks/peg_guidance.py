@@ -1,6 +1,6 @@
 """Does guidance move a PegInsertionSide plan's peg onto the hole's axis? One state, guided samples.
 
-The Diffusion Policy (evaluate.yaml's options, ``commit_to_goal`` 4) plays episode ``seed`` for
+The Diffusion Policy (the library's options, the ``CommitToGoal`` rule) plays episode ``seed`` for
 ``--at`` steps. From that state, for every guidance weight, ``--samples`` whole-window plans are
 drawn the way one MCTD child is (``lengths [64]``, stride 4, temperature 1, that weight only, fresh
 noise per sample), and the scene graph's attach model says where each plan leaves the peg at its
@@ -9,9 +9,9 @@ clears the peg by 3 mm), how deep its head is (x; ManiSkill counts x >= -0.015 m
 ``inserted`` violation. Predictions, not simulation: what the guidance asks of the plan.
 
     .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 0 1 2 4 6 8 16
-    .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 1 4 --refine-steps 8 --refine-rates 0.1 1
+    .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 1 4 --refine-steps 15 --refine-rates 0.02 0.1
 
-``--refine-steps`` adds the smoothed gradient steps after denoising (``policy.refine_steps``); the
+``--refine-steps`` adds the normalized gradient steps after denoising (``policy.sampling.refine_steps``); the
 entry column is the head's off-axis error at the first token whose head reaches ``--entry``.
 
 ``--execute`` also plays each plan's future tokens open loop in the simulator from the same state
@@ -19,26 +19,22 @@ entry column is the head's off-axis error at the first token whose head reaches 
 how far it is from the predicted head at the plan's last token, and whether ManiSkill counts the peg
 inserted at any executed step: does the simulator follow the prediction?
 
-    .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 0 1 --refine-steps 8 --execute
+    .venv/bin/python benchmarks/peg_guidance.py 50002 --at 96 --weights 0 1 --refine-steps 15 --execute
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import statistics
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
-from forge_tree.envs.task_scenes import TASK_SCENES
 from forge_tree.evaluation.factory import make_policy
+from forge_tree.modules.policy import CommitThroughRelease, CommitToGoal, HoldWhenSatisfied
 from forge_tree.modules.scene.graph import Relation
-from forge_tree.modules.scene.options import ScoreWeights
-from forge_tree.modules.scene import scoring
 
 ENV_ID = "PegInsertionSide-v1"
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,13 +46,9 @@ def main() -> None:
     parser.add_argument("--at", type=int, default=96, help="steps the Diffusion Policy plays first")
     parser.add_argument("--weights", type=float, nargs="+", default=[0.0, 1.0, 4.0, 16.0])
     parser.add_argument("--samples", type=int, default=6)
-    parser.add_argument("--refine-steps", type=int, default=0, help="policy.refine_steps of the guided children")
-    parser.add_argument("--refine-rates", type=float, nargs="+", default=[0.1], help="policy.refine_rate values")
-    parser.add_argument("--refine-max-step", type=float, default=None, help="policy.refine_max_step")
-    parser.add_argument("--refine-mode", default="smoothed", help="policy.refine_mode")
-    parser.add_argument("--path-weight", type=float, default=0.0, help="ScoreWeights.path of the scene graph")
-    parser.add_argument("--wall-weight", type=float, default=0.0, help="ScoreWeights.wall of the scene graph")
-    parser.add_argument("--approach-weight", type=float, default=0.0, help="ScoreWeights.approach of the scene graph")
+    parser.add_argument("--refine-steps", type=int, default=0, help="sampling.refine_steps of the guided children")
+    parser.add_argument("--refine-rates", type=float, nargs="+", default=[0.02], help="sampling.refine_rate values")
+    parser.add_argument("--approach-weight", type=float, default=0.0, help="the approach term's weight of the scorer")
     parser.add_argument("--standoff", type=float, default=None, help="PredicateOptions.approach_standoff (m)")
     parser.add_argument("--entry", type=float, default=-0.03,
                         help="hole-frame x (m) where the entry column reads the head's off-axis error")
@@ -66,15 +58,12 @@ def main() -> None:
     torch.set_num_threads(1)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.at + 200, terminate_on_success=False, reward_mode="sparse")
-    predicates = TASK_SCENES[ENV_ID].predicates
-    if args.standoff is not None:
-        predicates = dataclasses.replace(predicates, approach_standoff=args.standoff)
-    weights = ScoreWeights(path=args.path_weight, wall=args.wall_weight, approach=args.approach_weight)
-    scene_fn = scene_graph_for(ENV_ID, weights=weights, predicates=predicates)
+    scene_fn = scene_graph_for(ENV_ID)
+    predicates = None if args.standoff is None else {"approach_standoff": args.standoff}
+    scorer = scene_fn.scorer(weights={"approach": args.approach_weight}, predicates=predicates)
     observation_dim = env.observation_spec["observation"].shape[-1]
-    base = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
-    base.update(commit_to_goal=4, diffusion_policy_eta=1.0)
-    policy = make_policy("diffusion_policy", args.checkpoint, env_id=ENV_ID, options=base, scene_graph_fn=scene_fn,
+    rules = [CommitThroughRelease(), CommitToGoal(scorer=scorer), HoldWhenSatisfied(tolerances=scorer.tolerances)]
+    policy = make_policy("diffusion_policy", args.checkpoint, env_id=ENV_ID, scene_builder=scene_fn, rules=rules,
                          observation_dim=observation_dim)
     env.set_seed(args.seed)
     td = env.reset()
@@ -87,7 +76,7 @@ def main() -> None:
     start = env.unwrapped.get_state_dict()
 
     graph = scene_fn(td["scene"][0])
-    judge = scene_graph_for(ENV_ID, weights=ScoreWeights(approach=1.0), predicates=predicates)(td["scene"][0])
+    judge = scorer.replace(weights={"approach": 1.0})
     peg, hole = graph.index("peg"), graph.index("hole")
     inserted = list(graph.relations).index(Relation("inserted", "peg", "hole"))
     rotation, origin = graph.object_rotation[hole], graph.objects["position"][hole]
@@ -101,7 +90,7 @@ def main() -> None:
         return local(state_graph.objects["position"][peg] + axis * half_length)
 
     now = head_of(graph)
-    print(f"seed {args.seed}, step {args.at}: peg held {bool(graph.held_objects()[peg])}, head now "
+    print(f"seed {args.seed}, step {args.at}: peg held {bool(scorer.held_objects(graph)[peg])}, head now "
           f"x {float(now[0]):+.3f} m, {1000 * float(now[1:].norm()):.1f} mm off axis")
 
     def execute(actions: torch.Tensor) -> tuple[torch.Tensor, bool]:
@@ -125,18 +114,17 @@ def main() -> None:
     for weight, (steps, rate) in ((w, r) for w in args.weights for r in refine):
         rows = []
         for sample in range(args.samples):
-            options = dict(base, num_simulations=1, seed=sample, refine_steps=steps, refine_rate=rate,
-                           refine_max_step=args.refine_max_step, refine_mode=args.refine_mode,
-                           meta_actions=dict(lengths=[64], start_window=0, strides=[4], guidance=[weight],
-                                             temperatures=[1.0]))
-            child = make_policy("mctd", args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
-                                observation_dim=observation_dim)
+            search = dict(num_simulations=1, meta_actions=dict(lengths=[64], start_window=0, strides=[4],
+                                                               guidance=[weight], temperatures=[1.0]))
+            child = make_policy("mctd", args.checkpoint, env_id=ENV_ID, scene_builder=scene_fn, scorer=scorer,
+                                rules=rules, sampling=dict(refine_steps=steps, refine_rate=rate), search=search,
+                                seed=sample, observation_dim=observation_dim)
             child.manual_seed(1000 + sample)
             with torch.no_grad():
                 child(td.clone())
             window = child.plan_window()
             joints = child.denormalize(window.x, child._envs[0].reference)
-            plan = scoring.rollout(graph, joints)
+            plan = scorer.rollout(graph, joints)
             axis = (plan.object_rotation[:, peg, :, 0] if plan.object_rotation is not None
                     else graph.object_rotation[peg][:, 0].expand(plan.tcp_position.shape))
             heads = local(plan.object_position[:, peg] + axis * half_length)  # [L, 3]
@@ -144,7 +132,7 @@ def main() -> None:
             entering = (heads[:, 0] >= args.entry).nonzero()
             entry = 1000 * float(heads[int(entering[0]), 1:].norm()) if len(entering) else float("nan")
             row = (1000 * float(head[1:].norm()), entry, 1000 * float(centre[1:].norm()), float(head[0]),
-                   float(graph.violations(plan.final)[inserted]), bool(plan.held[-1, peg]))
+                   float(graph.violations(scorer.tolerances, plan.final)[inserted]), bool(plan.held[-1, peg]))
             if args.execute:
                 future = child.denormalize(window.x[window.pointer - 1:], child._envs[0].reference)  # token 0 answered td
                 sim_heads, sim_inserted = execute(future)
@@ -156,7 +144,7 @@ def main() -> None:
                         1000 * float((sim_heads[-1] - heads[-1]).norm()), sim_inserted,
                         1000 * float(predicted[k, 1:].norm()), 1000 * float(sim_heads[k, 1:].norm()),
                         1000 * float((sim_heads[k] - predicted[k]).norm()))
-            rows.append(row + (float(scoring.score_terms(judge, joints)["approach"]),))
+            rows.append(row + (float(judge.score_terms(graph, joints)["approach"]),))
         mean = [statistics.mean(r[k] for r in rows) for k in range(5)]
         line = (f"| {weight:g} | {rate:g} | {mean[0]:.1f} | {mean[1]:.1f} | {mean[2]:.1f} | {mean[3]:+.3f} "
                 f"| {mean[4]:.4f} | {sum(r[5] for r in rows)}/{len(rows)} |")

@@ -24,17 +24,17 @@ from bench_return_ranking import concordance  # noqa: E402
 
 from forge_tree.envs.scenes import scene_graph_for  # noqa: E402
 from forge_tree.modules.scene.attach import gripper_switches  # noqa: E402
-from forge_tree.modules.scene import scoring
 
 
-def features(row: dict, graph, n_exec: int) -> dict[str, np.ndarray]:
+def features(row: dict, graph, scorer, n_exec: int) -> dict[str, np.ndarray]:
     joints = row["plans"].to(graph.objects["position"].dtype)
-    terms, weights = scoring.score_terms(graph, joints), graph.weights
+    terms, weights = scorer.score_terms(graph, joints), scorer.weights
     out = {"R": np.asarray(row["ret"], float)}
-    for name, sign in (("satisfaction", 1.0), ("terminal", -1.0), ("stage", -1.0), ("reach", -1.0),
-                       ("collision", -1.0), ("roughness", -1.0)):
-        out[f"R term: {name}"] = (sign * getattr(weights, name) * terms[name]).detach().numpy()
-    plan = scoring.rollout(graph, joints)
+    for term, weight in scorer.terms:
+        if term.in_return:
+            sign = 1.0 if term.reward else -1.0
+            out[f"R term: {term.name}"] = (sign * weight * terms[term.name]).detach().numpy()
+    plan = scorer.rollout(graph, joints)
     tcp, closed = plan.tcp_position.detach(), plan.closed
     target = graph.objects["position"][0]  # the task's first object: the one to move
     closing = gripper_switches(joints[..., -1]) & closed  # open before the first token, as in the old rows
@@ -60,9 +60,10 @@ def main() -> None:
     torch.set_num_threads(1)
     rows = [r for path in args.rows for r in torch.load(path, weights_only=False)]
     adapter = scene_graph_for(args.env_id)
+    scorer = adapter.scorer()
     table: dict[str, list[np.ndarray]] = {}
     for r in rows:
-        for name, value in features(r, adapter(r["scene"], r["instruction"]), args.n_exec).items():
+        for name, value in features(r, adapter(r["scene"], r["instruction"]), scorer, args.n_exec).items():
             table.setdefault(name, []).append(value)
     print(f"{args.env_id}: {len(rows)} replan states, {len(rows[0]['success'])} candidates each, "
           f"random pick {np.mean([r['success'].mean() for r in rows]):.3f}")

@@ -5,9 +5,9 @@ it prints the peg head's position in the hole's frame (ManiSkill's ``has_peg_ins
 needs x >= -0.015 m and |y|, |z| within the hole's radius), whether ManiSkill sees the peg grasped,
 the TCP's distance to the peg's centre, whether the scene graph counts the peg held, how far the
 peg's axis is turned from the hole's beyond ``aligned_with``'s tolerance, and the steps the
-evaluation counted in collision since the last row. The policy runs with the options of
-``recipes/config/evaluate.yaml``'s ``policy`` section (the MCTD grid included), overridden by the
-flags below, and is seeded with the episode's seed, as `recipes/evaluate.py` does.
+evaluation counted in collision since the last row. The policy runs with the library's options (the
+MCTD grid included) and evaluate.yaml's rules (``CommitThroughRelease``, ``HoldWhenSatisfied``),
+changed by the flags below, and is seeded with the episode's seed, as `recipes/evaluate.py` does.
 
 ``--plans``: one row per replan instead, where the TCP is and where the new plan puts it (forward
 kinematics of its joint targets) at token 0, at token ``--n-exec`` - 1 and at the window's end,
@@ -26,11 +26,11 @@ import logging
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for, task_progress
 from forge_tree.evaluation.factory import make_policy
+from forge_tree.modules.policy import WHOLE_WINDOW_GRID, CommitThroughRelease, CommitToGoal, HoldWhenSatisfied
 from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.modules.robot.rotations import quaternion_to_matrix
 from forge_tree.modules.scene.graph import Relation
@@ -65,26 +65,29 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=f"checkpoints/{ENV_ID}/dp_full_sequence.pt")
     parser.add_argument("--variant", default="diffusion_policy", help="an evaluate.py variant")
     parser.add_argument("--budget", type=int, default=16, help="MCTD simulations per decision (mctd variants)")
-    parser.add_argument("--eta", type=float, default=1.0, help="the Diffusion Policy's DDIM stochasticity")
+    parser.add_argument("--eta", type=float, default=1.0, help="the sampler's DDIM stochasticity")
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--every", type=int, default=25)
     parser.add_argument("--n-exec", type=int, default=32, help="tokens executed per replan")
     parser.add_argument("--commit-to-goal", type=int, default=None,
-                        help="ForgeTreePolicy's commit_to_goal (default off, as evaluate.yaml)")
+                        help="the CommitToGoal rule's extra tokens (default off, as evaluate.yaml)")
     parser.add_argument("--guidance", type=float, nargs="+", default=None,
-                        help="the MCTD grid's guidance weights (default: evaluate.yaml's)")
+                        help="the MCTD grid's guidance weights (default: the library's)")
     parser.add_argument("--plans", action="store_true", help="one row per replan: where the plan puts the TCP")
     args = parser.parse_args()
     torch.set_num_threads(1)
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False, reward_mode="sparse")
     scene_fn = scene_graph_for(ENV_ID)
-    options = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / "evaluate.yaml").policy)
-    options.update(n_exec=args.n_exec, diffusion_policy_eta=args.eta, num_simulations=args.budget,
-                   commit_to_goal=args.commit_to_goal)
+    scorer = scene_fn.scorer()
+    rules = [CommitThroughRelease(), HoldWhenSatisfied(tolerances=scorer.tolerances)]
+    if args.commit_to_goal is not None:
+        rules.append(CommitToGoal(extra=args.commit_to_goal, scorer=scorer))
+    search = {"num_simulations": args.budget}
     if args.guidance is not None:
-        options["meta_actions"]["guidance"] = args.guidance
-    policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, options=options, scene_graph_fn=scene_fn,
+        search["meta_actions"] = {**WHOLE_WINDOW_GRID, "guidance": args.guidance}
+    policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, scene_builder=scene_fn, scorer=scorer,
+                         rules=rules, execution={"n_exec": args.n_exec}, sampling={"eta": args.eta}, search=search,
                          observation_dim=env.observation_spec["observation"].shape[-1])
     metrics = task_progress(ENV_ID)
     kinematics = PandaKinematics()
@@ -116,8 +119,8 @@ def main() -> None:
                 continue
             _, head = task.has_peg_inserted()
             graph = scene_fn(td["scene"][0])
-            held = bool(graph.held_objects()[graph.index("peg")])
-            angle = float(graph.violations()[list(graph.relations).index(Relation("aligned_with", "peg", "hole"))])
+            held = bool(scorer.held_objects(graph)[graph.index("peg")])
+            angle = float(graph.violations(scorer.tolerances)[list(graph.relations).index(Relation("aligned_with", "peg", "hole"))])
             print(f"| {seed} | {step + 1} | {_fmt(head[0])} | {float(task.box_hole_radii[0]):.3f} "
                   f"| {bool(task.agent.is_grasping(task.peg)[0])} "
                   f"| {float((task.agent.tcp.pose.p - task.peg.pose.p).norm()):.3f} | {held} | {angle:.3f} "

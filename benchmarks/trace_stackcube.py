@@ -1,6 +1,6 @@
 """Where a StackCube-v1 Diffusion Policy episode ends up: cubeA relative to cubeB along the episode.
 
-A diagnostic of the hover failure that ``commit_to_release`` fixed (2026-12-15). Each seed runs with a freshly
+A diagnostic of the hover failure that the ``CommitThroughRelease`` rule fixed (2026-12-15). Each seed runs with a freshly
 seeded policy, so an episode does not replay the one ``recipes/evaluate.py`` ran on that seed: the
 runner keeps one policy generator across its episodes.
 
@@ -8,7 +8,8 @@ runner keeps one policy generator across its episodes.
 - ``--plans``: at every replan, where the new plan opens the gripper (its first open token while
   the gripper is closed) and where it leaves the TCP relative to cubeB, token 0 and the last token
   (forward kinematics of the joint targets), and how many tokens run before the next replan.
-- ``--commit-to-release N``: the policy option of that name (``None`` by default here, as before it existed).
+- ``--commit-to-release N``: the ``CommitThroughRelease(extra=N)`` rule (off by default here, as before it existed);
+  ``--eta``: the sampler's DDIM stochasticity (0 by default here, the baseline of that time).
 - ``--variant df --checkpoint <a stage head>``: the same for another evaluation variant.
 
     .venv/bin/python benchmarks/trace_stackcube.py 100000 100001 --checkpoint checkpoints/StackCube-v1/dp_full_sequence.pt
@@ -23,6 +24,7 @@ import torch
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.evaluation.factory import make_policy
+from forge_tree.modules.policy import CommitThroughRelease
 from forge_tree.modules.robot.kinematics import PandaKinematics
 
 ENV_ID = "StackCube-v1"
@@ -65,7 +67,7 @@ def trace_plans(env: ManiSkillEnv, policy, seed: int, steps: int, kinematics: Pa
         if window.pointer != 1:  # not planned in this call
             return
         joints = policy.denormalize(window.x, policy._envs[0].reference)
-        closed = joints[:, -1] < policy.gripper_threshold
+        closed = joints[:, -1] < 0.0  # pd_joint_pos: -1 closed, 1 open
         opens = (~closed).nonzero().flatten()
         release = str(int(opens[0])) if bool(closed[0]) and opens.numel() else "-"
         tcp = kinematics.tcp_position(joints[:, :7].unsqueeze(0))[0] - task.cubeB.pose.p[0]
@@ -85,13 +87,15 @@ def main() -> None:
     parser.add_argument("--plans", action="store_true", help="one row per replan: where the plan releases")
     parser.add_argument("--commit-to-release", type=int, default=None)
     parser.add_argument("--variant", default="diffusion_policy", help="an evaluate.py variant, e.g. df with a stage head")
+    parser.add_argument("--eta", type=float, default=0.0, help="the sampler's DDIM stochasticity")
     args = parser.parse_args()
     torch.set_num_threads(1)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False)
     obs_dim = env.observation_spec["observation"].shape[-1]
-    options = dict(n_exec=32, num_inference_steps=32, stride=4, seed=0, commit_to_release=args.commit_to_release)
-    policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, observation_dim=obs_dim, options=options,
-                         scene_graph_fn=scene_graph_for(ENV_ID))
+    rules = [] if args.commit_to_release is None else [CommitThroughRelease(extra=args.commit_to_release)]
+    adapter = scene_graph_for(ENV_ID)
+    policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, observation_dim=obs_dim, rules=rules,
+                         sampling={"eta": args.eta}, scene_builder=adapter, scorer=adapter.scorer())
     if args.plans:
         print("| seed | replan step | cubeA - cubeB (m) | first release token | plan TCP - cubeB, token 0 | last token | tokens run |")
         print("|---|---|---|---|---|---|---|")

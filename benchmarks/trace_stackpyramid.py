@@ -4,7 +4,7 @@ A diagnostic of why StackPyramid fails (docs/results.md, StackPyramid-v1). Every
 horizontal distance of cubeA to cubeB (ManiSkill's success asks for at most 6.2 cm, the norm of a
 cube's xy size plus 5 mm), the TCP relative to cubeA and cubeC, cubeC's height, the gripper command
 and ManiSkill's success flag. The policy runs with ``recipes/evaluate.py``'s
-defaults for the Diffusion Policy at eta 1 (``n_exec`` 32, ``commit_to_release`` 4, the hold), freshly
+defaults for the Diffusion Policy at eta 1 (``n_exec`` 32, ``CommitThroughRelease`` 4, the hold), freshly
 seeded per episode with the episode's seed, so an episode does not replay evaluate.py's on that seed.
 
     .venv/bin/python benchmarks/trace_stackpyramid.py 50002 --checkpoint checkpoints/StackPyramid-v1/demos205/dp_full_sequence.pt
@@ -19,6 +19,7 @@ from trace_stackcube import _fmt, run
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.evaluation.factory import make_policy
+from forge_tree.modules.policy import CommitThroughRelease, HoldWhenSatisfied
 
 ENV_ID = "StackPyramid-v1"
 
@@ -33,10 +34,10 @@ def main() -> None:
     torch.set_num_threads(1)
     env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False)
     obs_dim = env.observation_spec["observation"].shape[-1]
-    options = dict(n_exec=32, num_inference_steps=32, stride=4, seed=0, commit_to_release=4, eta=1.0,
-                   diffusion_policy_eta=1.0, hold_when_satisfied=True)
+    adapter = scene_graph_for(ENV_ID)
+    rules = [CommitThroughRelease(extra=4), HoldWhenSatisfied(tolerances=adapter.scorer().tolerances)]
     policy = make_policy("diffusion_policy", args.checkpoint, env_id=ENV_ID, observation_dim=obs_dim,
-                         options=options, scene_graph_fn=scene_graph_for(ENV_ID))
+                         rules=rules, sampling={"eta": 1.0}, scene_builder=adapter)
     print("| seed | step | cubeA - cubeB, xy (m) | TCP - cubeA (m) | TCP - cubeC (m) | cubeC z (m) | gripper command | success |")
     print("|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:

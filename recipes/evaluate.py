@@ -1,6 +1,14 @@
 """Evaluate FORGE-Tree variants and the Diffusion Policy baseline on a ManiSkill task.
 
-    python recipes/evaluate.py env_id=StackCube-v1 episodes=20 variants=[diffusion_policy,mctd] budgets=[1,16]
+    python recipes/evaluate.py task=stack_pyramid                    # the task's chosen settings
+    python recipes/evaluate.py env_id=PegInsertionSide-v1 episodes=8  # the same: env_id finds its task file
+    python recipes/evaluate.py task=stack_cube policy.sampling.refine_steps=0 out_dir=/tmp/no_refine
+
+Settings, lowest first: the library's defaults (the policy's option groups and the score weights,
+stored here from :mod:`forge_tree.modules.policy.options` and
+:data:`~forge_tree.modules.scene.scorer.DEFAULT_WEIGHTS`), ``config/evaluate.yaml``, the ``evaluate:``
+block of the task's file ``config/task/<task>.yaml`` (the one named by ``task=``, else the one whose
+``name`` is ``env_id``), the command line.
 
 Writes ``<out_dir>/<variant>[_b<budget>].json|csv`` per run, ``summary.md`` (the table, rewritten as
 each run ends) and ``success.png`` (success vs budget and vs planning time). Every checkpoint and
@@ -16,24 +24,48 @@ import json
 import logging
 import os
 from pathlib import Path
+from typing import Any
 
 import hydra
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from torchrl.envs import TransformedEnv
+
+from forge_tree.envs.history import observation_history
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for, task_progress
+from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.evaluation.episode_log import EpisodeLog
-from forge_tree.evaluation.factory import EVALUATION_VARIANTS, HEAD_FOR_VARIANT, load_head, make_policy
+from forge_tree.evaluation.factory import EVALUATION_VARIANTS, HEAD_FOR_VARIANT, load_head, make_policy, make_rules
 from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import plot_success, summary_markdown, write_run
 from forge_tree.evaluation.runner import run_episodes
-from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.modules.scene.options import PredicateOptions, ScoreWeights
+from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions
+from forge_tree.modules.scene.options import PredicateOptions, RolloutDynamics
+from forge_tree.modules.scene.scorer import DEFAULT_WEIGHTS, PlanScorer
 
 log = logging.getLogger(__name__)
-HOLD_TOLERANCES = ("planner", "success")
+TASK_DIR = Path(__file__).resolve().parent / "config" / "task"
+
+
+def library_defaults() -> dict[str, Any]:
+    """The library's defaults of what evaluate.yaml configures: the policy's option groups and the
+    score weights (``config/evaluate.yaml`` lists ``_library`` first in its defaults)."""
+    return {
+        "policy": {
+            "execution": dataclasses.asdict(ExecutionOptions()),
+            "sampling": dataclasses.asdict(SamplingOptions()),
+            "search": dataclasses.asdict(SearchOptions()),
+        },
+        "weights": dict(DEFAULT_WEIGHTS),
+    }
+
+
+ConfigStore.instance().store(name="_library", node=library_defaults())
 
 
 def _runs(cfg: DictConfig) -> list[tuple[str, int | None]]:
@@ -57,44 +89,110 @@ def _checkpoint(cfg: DictConfig, variant: str) -> Path:
     return Path(to_absolute_path(cfg.checkpoint_dir)) / cfg.checkpoints[head]
 
 
-def _make_env_fn(task: str, max_steps: int, video: bool, reconfigure: bool):
+def _make_env_fn(task: str, max_steps: int, video: bool, reconfigure: bool, history: int = 1):
     # The evaluation reads success, never the reward: a sparse reward spares ManiSkill's dense one,
     # three quarters of a PegInsertionSide step on the CPU backend (docs/results.md, session 8).
     def make_env():
-        return ManiSkillEnv(task, max_episode_steps=max_steps, terminate_on_success=False, reward_mode="sparse",
-                            render_mode="rgb_array" if video else None, reconfigure_on_reset=reconfigure)
+        env = ManiSkillEnv(task, max_episode_steps=max_steps, terminate_on_success=False, reward_mode="sparse",
+                           render_mode="rgb_array" if video else None, reconfigure_on_reset=reconfigure)
+        # a head trained on H stacked observations sees them stacked here too: [*B, H, d_obs]
+        return env if history == 1 else TransformedEnv(env, observation_history(history))
 
     return make_env
 
 
+def task_file(env_id: str) -> Path | None:
+    """The file of ``config/task/`` whose ``name`` is ``env_id`` (``None`` without one)."""
+    found = [path for path in sorted(TASK_DIR.glob("*.yaml")) if OmegaConf.load(path).get("name") == env_id]
+    if len(found) > 1:
+        raise ValueError(f"several task files name {env_id}: {[p.name for p in found]}; pick one with task=")
+    return found[0] if found else None
+
+
+def with_task_settings(cfg: DictConfig, command_line: list[str]) -> DictConfig:
+    """``cfg`` with the task's ``evaluate:`` block applied over evaluate.yaml and under the command line.
+
+    Args:
+        cfg: the composed config (evaluate.yaml, the ``task`` group's file if one was chosen, the
+            command line).
+        command_line: the keys the command line set (``policy.sampling.refine_steps``, ...).
+    """
+    task = cfg.get("task")
+    if task is None:
+        path = task_file(cfg.env_id)
+        task = None if path is None else OmegaConf.load(path)
+    elif "env_id" in command_line and cfg.env_id != task.name:
+        raise ValueError(f"env_id={cfg.env_id} is not the task file's {task.name}; give one of the two")
+    settings = OmegaConf.create({}) if task is None else task.get("evaluate") or OmegaConf.create({})
+    unknown = sorted(set(settings) - set(cfg))
+    if unknown:
+        raise ValueError(f"the task file's evaluate block sets unknown key(s) {unknown}")
+    merged = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False))
+    if task is not None:
+        merged.task = task
+        merged.env_id = task.name
+    merged = OmegaConf.merge(merged, settings)
+    given = OmegaConf.to_container(cfg, resolve=False)
+    for key in command_line:  # the command line has the last word
+        found, value = _lookup(given, key)
+        if found:
+            OmegaConf.update(merged, key, value, merge=False)
+    return merged
+
+
+def _lookup(tree: Any, key: str) -> tuple[bool, Any]:
+    for part in key.split("."):
+        if not isinstance(tree, dict) or part not in tree:
+            return False, None
+        tree = tree[part]
+    return True, tree
+
+
+def _command_line_keys() -> list[str]:
+    keys = []
+    for override in HydraConfig.get().overrides.task:
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key != "task" and not key.startswith("hydra"):
+            keys.append(key)
+    return keys
+
+
 @hydra.main(version_base=None, config_path="config", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
+    cfg = with_task_settings(cfg, _command_line_keys())
     spec = get_task_spec(cfg.env_id)
     max_steps = int(cfg.max_steps or spec.max_episode_steps)
     runs = _runs(cfg)
     probe = ManiSkillEnv(cfg.env_id)
     observation_dim = probe.observation_spec["observation"].shape[-1]
     probe.close()
-    scene_fn = _scene_adapter(cfg)  # fail before any episode: unknown predicate options or score weights
-    hold_graph_fn = _hold_graph_fn(cfg, scene_fn)  # and an unknown hold_tolerances
-    ranking_graph_fn = _ranking_graph_fn(cfg, scene_fn)  # and unknown ranking options
-    for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints
-        load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
+    adapter = scene_graph_for(cfg.env_id)
+    scorer = _scorer(cfg, adapter)  # fail before any episode: unknown tolerances, dynamics or weights
+    ranker = _ranker(cfg, scorer)  # and unknown ranking options
+    rules = make_rules(OmegaConf.to_container(cfg.rules, resolve=True), scorer=scorer)  # and unknown rules
+    histories = {}  # observations per encoder input, as each variant's head was trained
+    for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints and bad policy options
+        _policy_options(cfg, variant)
+        _, ckpt = load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
+        histories[variant] = int(ckpt.get("encoder", {}).get("history", 1))
     out_dir = Path(to_absolute_path(cfg.out_dir))
     metrics_fn = task_progress(cfg.env_id)
     rows, finished_logs = [], []
     for variant, budget in runs:
         name = variant if budget is None else f"{variant}_b{budget}"
-        options = dict(OmegaConf.to_container(cfg.policy, resolve=True))
+        options = _policy_options(cfg, variant)
         if budget is not None:
-            options["num_simulations"] = budget
-        policy = make_policy(variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
-                             scene_graph_fn=scene_fn, hold_scene_graph_fn=hold_graph_fn,
-                             ranking_scene_graph_fn=ranking_graph_fn, options=options)
+            options["search"]["num_simulations"] = budget
+        policy = make_policy(
+            variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
+            scene_builder=adapter, scorer=scorer, ranker=ranker, rules=rules, execution=options["execution"],
+            sampling=options["sampling"], search=options["search"], seed=options["seed"],
+        )
         identity = {
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
         }
-        run_options = _run_options(cfg, options, max_steps, ranks=policy.ranking_scene_graph_fn is not None)
+        read = options if EVALUATION_VARIANTS[variant].planner == "mctd" else {k: v for k, v in options.items() if k != "search"}
+        run_options = _run_options(cfg, read, max_steps, ranks=policy.ranker is not None)
         episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
             **identity, "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": run_options,
         })
@@ -115,7 +213,8 @@ def main(cfg: DictConfig) -> None:
             bar.set_postfix(success=f"{successes}/{bar.n}")
 
         if len(episodes) < int(cfg.episodes):
-            make_env = _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode))
+            make_env = _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode),
+                                    histories[variant])
             episodes += run_episodes(
                 make_env, policy, num_episodes=int(cfg.episodes) - len(episodes), seed=int(cfg.seed) + len(episodes),
                 max_steps=max_steps, num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
@@ -169,58 +268,82 @@ def _resumed(episode_log: EpisodeLog, cfg: DictConfig) -> list[dict]:
     return episodes
 
 
-def _overrides(cfg: DictConfig, group: str, options: type, *, prefix: str = "") -> dict:
-    overrides = dict(OmegaConf.to_container(cfg[group], resolve=True)) if cfg.get(group) else {}
+def _policy_options(cfg: DictConfig, variant: str) -> dict[str, Any]:
+    """The policy's option groups for ``variant``: ``policy`` with ``variant_policy.<variant>`` on top,
+    checked against the library's dataclasses."""
+    merged = OmegaConf.merge(cfg.policy, (cfg.get("variant_policy") or {}).get(variant) or {})
+    options = OmegaConf.to_container(merged, resolve=True)
+    unknown = sorted(set(options) - {"execution", "sampling", "search", "seed"})
+    if unknown:
+        raise ValueError(f"policy: unknown group(s) {unknown}; it has execution, sampling, search and seed")
+    for group, cls in (("execution", ExecutionOptions), ("sampling", SamplingOptions), ("search", SearchOptions)):
+        _overrides(options[group], cls, prefix=f"policy.{group}")
+    return options
+
+
+def _overrides(values: Any, options: type, *, prefix: str) -> dict:
+    """``values`` (a mapping of ``options`` fields) as a dict, refused where it names another field."""
+    values = dict(OmegaConf.to_container(values, resolve=True)) if isinstance(values, DictConfig) else dict(values or {})
     known = {field.name for field in dataclasses.fields(options)}
-    unknown = sorted(set(overrides) - known)
+    unknown = sorted(set(values) - known)
     if unknown:
-        raise ValueError(f"{prefix}{group}: unknown option(s) {unknown}; {options.__name__} has {sorted(known)}")
-    return overrides
+        raise ValueError(f"{prefix}: unknown option(s) {unknown}; {options.__name__} has {sorted(known)}")
+    return values
 
 
-def _ranking_overrides(cfg: DictConfig) -> dict:
-    """``ranking.predicates`` / ``ranking.weights``, the non-empty ones only."""
-    ranking = cfg.get("ranking") or OmegaConf.create({})
-    unknown = sorted(set(ranking) - {"predicates", "weights"})
+def _weights(values: Any, *, prefix: str) -> dict:
+    values = dict(OmegaConf.to_container(values, resolve=True)) if isinstance(values, DictConfig) else dict(values or {})
+    unknown = sorted(set(values) - set(DEFAULT_WEIGHTS))
     if unknown:
-        raise ValueError(f"ranking: unknown group(s) {unknown}; it takes 'predicates' and 'weights'")
-    groups = {"predicates": _overrides(ranking, "predicates", PredicateOptions, prefix="ranking."),
-              "weights": _overrides(ranking, "weights", ScoreWeights, prefix="ranking.")}
-    return {group: values for group, values in groups.items() if values}
+        raise ValueError(f"{prefix}: unknown score term(s) {unknown}; the terms are {list(DEFAULT_WEIGHTS)}")
+    return values
 
 
-def _scene_adapter(cfg: DictConfig):
-    """The task's scene adapter, its planner tolerances and score weights overridden by the config."""
-    return scene_graph_for(cfg.env_id).with_options(
-        predicates=_overrides(cfg, "predicates", PredicateOptions), weights=_overrides(cfg, "weights", ScoreWeights)
+def _scorer(cfg: DictConfig, adapter) -> PlanScorer:
+    """The planner's scorer: the task's tolerances, dynamics and collision geometry with the config's
+    ``predicates`` and ``dynamics`` on top, weighted by ``weights``."""
+    return adapter.scorer(
+        weights=_weights(cfg.weights, prefix="weights"),
+        predicates=_overrides(cfg.predicates, PredicateOptions, prefix="predicates"),
+        dynamics=_overrides(cfg.dynamics, RolloutDynamics, prefix="dynamics"),
     )
 
 
-def _ranking_graph_fn(cfg: DictConfig, scene_fn):
-    """The graph that ranks MCTD's candidates: the planner's with ``ranking``'s overrides, or ``None``
-    (no overrides: the planner's graph ranks as it guides)."""
+def _ranking_overrides(cfg: DictConfig) -> dict:
+    """``ranking.predicates`` / ``ranking.dynamics`` / ``ranking.weights``, the non-empty ones only."""
+    ranking = cfg.get("ranking") or OmegaConf.create({})
+    unknown = sorted(set(ranking) - {"predicates", "dynamics", "weights"})
+    if unknown:
+        raise ValueError(f"ranking: unknown group(s) {unknown}; it takes 'predicates', 'dynamics' and 'weights'")
+    groups = {
+        "predicates": _overrides(ranking.get("predicates"), PredicateOptions, prefix="ranking.predicates"),
+        "dynamics": _overrides(ranking.get("dynamics"), RolloutDynamics, prefix="ranking.dynamics"),
+        "weights": _weights(ranking.get("weights"), prefix="ranking.weights"),
+    }
+    return {group: values for group, values in groups.items() if values}
+
+
+def _ranker(cfg: DictConfig, scorer: PlanScorer) -> PlanScorer | None:
+    """The scorer that ranks the searching variants' candidates: the planner's with ``ranking``'s
+    overrides on top, or ``None`` (no overrides: the planner's scorer ranks as it guides)."""
     overrides = _ranking_overrides(cfg)
-    return scene_fn.with_options(**overrides) if overrides else None
-
-
-def _hold_graph_fn(cfg: DictConfig, scene_fn):
-    """The graph ``policy.hold_when_satisfied`` judges with: the planner's (``None``) or the task's success one."""
-    choice = cfg.get("hold_tolerances", "planner")
-    if choice not in HOLD_TOLERANCES:
-        raise ValueError(f"unknown hold_tolerances {choice!r}; choose one of {list(HOLD_TOLERANCES)}")
-    return scene_fn.success_graph if choice == "success" else None
+    if not overrides:
+        return None
+    return scorer.replace(
+        tolerances=overrides.get("predicates"), dynamics=overrides.get("dynamics"), weights=overrides.get("weights")
+    )
 
 
 def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int, *, ranks: bool = False) -> dict:
     """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json);
-    ``ranks``: the run's policy ranks by ``ranking``'s graph."""
-    return {"policy": policy_options, "predicates": _overrides(cfg, "predicates", PredicateOptions),
-            "weights": _overrides(cfg, "weights", ScoreWeights), "max_steps": max_steps,
+    ``ranks``: the run's policy ranks by ``ranking``'s scorer."""
+    return {"policy": policy_options, "rules": OmegaConf.to_container(cfg.rules, resolve=True),
+            "predicates": _overrides(cfg.predicates, PredicateOptions, prefix="predicates"),
+            "dynamics": _overrides(cfg.dynamics, RolloutDynamics, prefix="dynamics"),
+            "weights": _weights(cfg.weights, prefix="weights"), "max_steps": max_steps,
             "success_hold_steps": int(cfg.success_hold_steps),
             "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode),
             "reconfigure_each_episode": bool(cfg.reconfigure_each_episode),
-            # only where not the default, so runs from before the option pool with runs after it
-            **({"hold_tolerances": cfg.hold_tolerances} if cfg.get("hold_tolerances", "planner") != "planner" else {}),
             **({"ranking": _ranking_overrides(cfg)} if ranks else {})}
 
 

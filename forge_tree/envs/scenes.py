@@ -1,8 +1,9 @@
 """Per-task adapters: the env's ``scene`` TensorDict + instruction -> a :class:`SceneGraph` with goal relations.
 
 :class:`SceneAdapter` builds the graphs of one task (:mod:`forge_tree.envs.task_scenes` holds what it
-knows per task): the planner's graph (:func:`scene_graph_for`, the policy's ``scene_graph_fn``), the
-graph judged with ManiSkill's success tolerances (used by
+knows per task): the scene graph of a ``scene`` entry (:func:`scene_graph_for`, the policy's
+``scene_builder``), the task's planner scorer (:meth:`SceneAdapter.scorer`: its tolerances, collision
+geometry and rollout dynamics), its ManiSkill success tolerances (used by
 :class:`~forge_tree.envs.transforms.SceneGraphReward`) and the evaluation metrics of a real scene
 (:meth:`SceneAdapter.progress`; :func:`task_progress` gives them per env from an env's step output).
 
@@ -16,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from functools import lru_cache
-from typing import Any
+from typing import Any, Mapping
 
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
@@ -26,10 +27,10 @@ from torch import Tensor
 from forge_tree.envs.relation_parser import RelationParser, RuleBasedParser
 from forge_tree.envs.task_scenes import TASK_SCENES, TaskScene
 from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.modules.robot.kinematics import ArmGeometry, PandaKinematics
-from forge_tree.modules.scene.scoring import collision_penalties, observed_gripper_command
-from forge_tree.modules.scene.graph import KinematicsLike, Relation, SceneGraph
-from forge_tree.modules.scene.options import CollisionOptions, PredicateOptions, ScoreWeights
+from forge_tree.modules.scene.graph import Relation, SceneGraph
+from forge_tree.modules.scene.options import CollisionOptions, PredicateOptions, RolloutDynamics
+from forge_tree.modules.scene.rollout import KinematicsLike, observed_gripper_command
+from forge_tree.modules.scene.scorer import PlanScorer
 
 __all__ = [
     "SceneAdapter",
@@ -75,53 +76,23 @@ def instruction_texts(value: object) -> set[str]:
     raise TypeError(f"an instruction entry should hold strings, got {type(value).__name__}")
 
 
-class _SharedPanda:
-    """One :class:`PandaKinematics` per dtype and device, built on first use and shared by every graph."""
-
-    def __init__(self) -> None:
-        self._models: dict[tuple[torch.dtype, torch.device], torch.nn.Module] = {}
-
-    def model(self, like: Tensor) -> torch.nn.Module:
-        key = (like.dtype, like.device)
-        if key not in self._models:
-            self._models[key] = PandaKinematics(dtype=like.dtype).to(like.device)
-        return self._models[key]
-
-    def tcp_position(self, joints: Tensor) -> Tensor:
-        return self.model(joints).tcp_position(joints)
-
-    def tcp_pose(self, joints: Tensor) -> Tensor:
-        return self.model(joints).tcp_pose(joints)
-
-    def link_capsules(self, joints: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        return self.model(joints).link_capsules(joints)
-
-    def arm_geometry(self, joints: Tensor) -> ArmGeometry:
-        return self.model(joints).arm_geometry(joints)
-
-
-_SHARED_KINEMATICS = _SharedPanda()
-
-
 class SceneAdapter:
-    """Builds scene graphs of one task from its ``scene`` TensorDict and instruction.
+    """Builds scene graphs of one task from its ``scene`` TensorDict and instruction, and the task's scorer.
 
-    Calling the adapter gives the planner's graph (``ForgeTreePolicy(scene_graph_fn=adapter)``);
-    :meth:`success_graph` the one judged with ManiSkill's success tolerances; :meth:`progress` the
-    evaluation metrics of a real scene. Every graph shares one robot model, and relations are parsed
-    once per instruction.
+    Calling the adapter gives the scene graph (``ForgeTreePolicy(scene_builder=adapter)``);
+    :meth:`scorer` the task's planner scorer (its tolerances, collision geometry and rollout dynamics,
+    fields replaced as asked); :attr:`success_predicates` ManiSkill's success tolerances;
+    :meth:`progress` the evaluation metrics of a real scene. Relations are parsed once per
+    instruction; every scorer it makes shares one robot model.
 
     Args:
         task: a task id or a :class:`TaskScene`.
 
     Keyword Args:
         parser: instruction -> relations; default :class:`RuleBasedParser` with the task's aliases.
-        kinematics: robot model of the graphs; default one shared :class:`PandaKinematics` (per dtype
-            and device), built on first use.
-        predicates: planner tolerances, default the task's.
-        success_predicates: success tolerances, default the task's.
-        collisions: :class:`CollisionOptions` of every graph (default: the task's).
-        weights: :class:`ScoreWeights` of the planner's graph.
+        kinematics: robot model of the scorers; default one shared
+            :class:`~forge_tree.modules.robot.kinematics.PandaKinematics` (per dtype and device),
+            built on first use.
 
     Examples:
         >>> import torch
@@ -137,6 +108,8 @@ class SceneAdapter:
         >>> progress = adapter.progress(scene)  # the task's own instruction
         >>> bool(progress["satisfied"]), progress["terminal_error"].item()
         (True, 0.0)
+        >>> adapter.scorer(dynamics={"tracking_gain": 0.4}).dynamics.tracking_gain
+        0.4
     """
 
     def __init__(
@@ -145,10 +118,6 @@ class SceneAdapter:
         *,
         parser: RelationParser | None = None,
         kinematics: KinematicsLike | None = None,
-        predicates: PredicateOptions | None = None,
-        success_predicates: PredicateOptions | None = None,
-        collisions: CollisionOptions | None = None,
-        weights: ScoreWeights | None = None,
     ) -> None:
         if isinstance(task, str):
             if task not in TASK_SCENES:
@@ -158,35 +127,33 @@ class SceneAdapter:
         self.task = task
         self.instruction = get_task_spec(task.env_id).instruction
         self.parser = parser if parser is not None else RuleBasedParser(aliases=task.aliases)
-        self.kinematics = kinematics if kinematics is not None else _SHARED_KINEMATICS
-        self.predicates = predicates or task.predicates
-        self.success_predicates = success_predicates or task.success_predicates
-        self.collisions = collisions or task.collisions
-        self.weights = weights or ScoreWeights()
+        self.kinematics = kinematics
+        self.success_predicates = task.success_predicates
         self._parsed: dict[str, list[Relation]] = {}
+        # the success metrics: ManiSkill's tolerances, the task's collision geometry, no drag or lag
+        self._judge = PlanScorer([], tolerances=task.success_predicates, collisions=task.collisions, kinematics=kinematics)
 
-    def with_options(
-        self, *, predicates: dict[str, Any] | None = None, weights: dict[str, Any] | None = None
-    ) -> SceneAdapter:
-        """A copy whose planner tolerances and score weights have these fields replaced (on top of
-        this adapter's); it shares the parser, robot model and success tolerances.
+    def scorer(
+        self,
+        *,
+        weights: Mapping[str, float] | None = None,
+        predicates: PredicateOptions | Mapping[str, Any] | None = None,
+        dynamics: RolloutDynamics | Mapping[str, Any] | None = None,
+        collisions: CollisionOptions | Mapping[str, Any] | None = None,
+    ) -> PlanScorer:
+        """The task's planner scorer: :meth:`PlanScorer.from_weights` with ``weights``, and the task's
+        tolerances, rollout dynamics and collision geometry with these fields replaced (a mapping) or
+        replaced whole (a dataclass).
 
-        Examples:
-            >>> adapter = scene_graph_for("StackCube-v1").with_options(predicates={"tracking_gain": 0.4})
-            >>> adapter.predicates.tracking_gain, adapter.weights == scene_graph_for("StackCube-v1").weights
-            (0.4, True)
+        Raises:
+            ValueError: an unknown term or option name.
         """
-        adapter = SceneAdapter(
-            self.task,
-            parser=self.parser,
+        task = self.task
+        base = PlanScorer.from_weights(
+            weights, tolerances=task.predicates, dynamics=task.dynamics, collisions=task.collisions,
             kinematics=self.kinematics,
-            predicates=dataclasses.replace(self.predicates, **(predicates or {})),
-            success_predicates=self.success_predicates,
-            collisions=self.collisions,
-            weights=dataclasses.replace(self.weights, **(weights or {})),
         )
-        adapter._parsed = self._parsed  # same parser, same relations
-        return adapter
+        return base.replace(tolerances=predicates, dynamics=dynamics, collisions=collisions)
 
     def relations(self, instruction: str | NonTensorData | None = None) -> list[Relation]:
         """Goal relations of ``instruction`` (default: the task's own) over the task's nodes.
@@ -205,28 +172,8 @@ class SceneAdapter:
         return list(self._parsed[instruction])
 
     def __call__(self, scene: TensorDictBase, instruction: str | NonTensorData | None = None) -> SceneGraph:
-        """The planner's graph of ``scene`` (any batch) for ``instruction``."""
-        return SceneGraph.from_scene(
-            scene,
-            self.relations(instruction),
-            kinematics=self.kinematics,
-            predicates=self.predicates,
-            collisions=self.collisions,
-            weights=self.weights,
-        )
-
-    def success_graph(
-        self, scene: TensorDictBase, instruction: str | None = None, *, collisions: CollisionOptions | None = None
-    ) -> SceneGraph:
-        """The graph of ``scene`` judged with ManiSkill's success tolerances."""
-        return SceneGraph.from_scene(
-            scene,
-            self.relations(instruction),
-            kinematics=self.kinematics,
-            predicates=self.success_predicates,
-            collisions=collisions or self.collisions,
-            weights=self.weights,
-        )
+        """The scene graph of ``scene`` (any batch) with the goal relations of ``instruction``."""
+        return SceneGraph.from_scene(scene, self.relations(instruction))
 
     def terminal_error(self, graph: SceneGraph) -> Tensor:
         """``[*S]`` distance (m) of the task's manipulated object to where the task wants it."""
@@ -266,7 +213,7 @@ class SceneAdapter:
             joints: ``[*S, >=7]`` robot joint positions, e.g. ``observation[..., :9]`` (ManiSkill's state
                 observation starts with the 7 arm and 2 finger positions). The 7 arm joints are read;
                 the gripper is the scene's, closed where it holds an object or its gap is under 7 cm
-                (:func:`~forge_tree.modules.scene.scoring.observed_gripper_command`), so a held
+                (:func:`~forge_tree.modules.scene.rollout.observed_gripper_command`), so a held
                 object is not an obstacle. Adds the collision entries.
             tolerance: a relation holds where ``phi_r <= tolerance`` (m or rad). The tolerances of the
                 relations themselves live in ``success_predicates``, so the default is exact.
@@ -279,9 +226,9 @@ class SceneAdapter:
             configuration, m^2, margins included) and ``in_collision`` (a link capsule penetrates an
             object or the table, no margins; contacts the task needs are exempt).
         """
-        graph = self.success_graph(scene, instruction)
-        phi = graph.violations()
-        sat = graph.satisfaction()
+        graph = self(scene, instruction)
+        phi = graph.violations(self.success_predicates)
+        sat = graph.satisfaction(self.success_predicates)
         names = [relation_name(r) for r in graph.relations]
         batch = graph.batch_size
         out = TensorDict(
@@ -297,8 +244,9 @@ class SceneAdapter:
             batch_size=batch,
         )
         if joints is not None:
-            touching = dataclasses.replace(self.collisions, link_margin=0.0, object_margin=0.0)
-            penalty, contact = self._collision(graph, joints, [self.collisions, touching])
+            collisions = self._judge.collisions
+            touching = dataclasses.replace(collisions, link_margin=0.0, object_margin=0.0)
+            penalty, contact = self._collision(graph, joints, [collisions, touching])
             out["collision"] = penalty
             out["in_collision"] = contact > 0
         return out
@@ -307,18 +255,18 @@ class SceneAdapter:
         joints = joints.to(graph.objects["position"])
         if joints.shape[-1] < 7:
             raise ValueError(f"joints need the 7 arm joint positions, got shape {tuple(joints.shape)}")
-        gripper = observed_gripper_command(graph).reshape(joints.shape[:-1] + (1,))
+        gripper = observed_gripper_command(graph, self.success_predicates).reshape(joints.shape[:-1] + (1,))
         token = torch.cat([joints[..., :7], gripper], dim=-1)
-        return collision_penalties(graph, token.unsqueeze(-2), options)
+        return self._judge.collision_penalties(graph, token.unsqueeze(-2), options)
 
     def __repr__(self) -> str:
         return f"SceneAdapter({self.task.env_id!r}, parser={type(self.parser).__name__})"
 
 
 def scene_graph_for(env_id: str, **options) -> SceneAdapter:
-    """The policy's ``scene_graph_fn(scene, instruction) -> SceneGraph`` for ``env_id``.
+    """The policy's ``scene_builder(scene, instruction) -> SceneGraph`` for ``env_id``.
 
-    Keyword arguments are those of :class:`SceneAdapter`; every adapter made without a ``kinematics``
+    Keyword arguments are those of :class:`SceneAdapter`; every scorer made without a ``kinematics``
     shares the same robot model.
 
     Examples:
@@ -332,7 +280,8 @@ class TaskProgress:
     """The evaluation's per-step metrics of one task, from an env's step output.
 
     Called on a TensorDict of batch ``[N]`` holding ``scene``, ``observation`` (its first 9 entries are
-    the robot's joint positions, for the collision check) and ``instruction`` (default: the task's),
+    the robot's joint positions, for the collision check; of a stacked history ``[N, H, d]``, the last
+    frame's) and ``instruction`` (default: the task's),
     it returns one plain dict per env: ``relation_sat`` (mean ``sat_r``), ``satisfied`` (every relation
     holds), ``terminal_error`` (m, the manipulated object to where the task wants it), ``lift_height``
     (m, that object's bottom above the table), ``insertion_depth`` (m, a bar's end past its hole's
@@ -379,6 +328,8 @@ class TaskProgress:
         if len(texts) > 1:
             raise ValueError(f"one batch holds several instructions {sorted(texts)}; judge them separately")
         observation = tensordict.get(self.observation_key, None)
+        if observation is not None and observation.dim() > tensordict.batch_dims + 1:
+            observation = observation[..., -1, :]  # a stacked history [*B, H, d]: the current frame
         joints = None if observation is None else observation[..., :9]
         return self.adapter.progress(
             tensordict.get(self.scene_key), next(iter(texts), None), joints=joints, tolerance=self.tolerance

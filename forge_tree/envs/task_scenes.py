@@ -3,8 +3,9 @@
 For every task of :func:`forge_tree.envs.task_specs.supported_tasks`, a :class:`TaskScene` holds
 
 - ``aliases``: the words (colours) its instructions use for its objects;
-- ``predicates``: the tolerances of the *planner's* graph, tight enough that a plan reaching
+- ``predicates``: the tolerances the *planner* scores plans with, tight enough that a plan reaching
   ``phi = 0`` leaves a stable, successful scene;
+- ``dynamics``: what the planner's rollout assumes a plan does to the scene (StackPyramid's drag);
 - ``success_predicates``: ManiSkill's own success geometry (``evaluate()`` of each task in
   ``mani_skill/envs/tasks/tabletop/``), so that "all goal relations hold" agrees with the simulator's
   success flag;
@@ -21,7 +22,7 @@ from torch import Tensor
 
 from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.modules.scene.graph import GOAL, SceneGraph
-from forge_tree.modules.scene.options import CollisionOptions, PredicateOptions
+from forge_tree.modules.scene.options import CollisionOptions, PredicateOptions, RolloutDynamics
 
 __all__ = ["TASK_SCENES", "TaskScene", "TargetFn"]
 
@@ -64,9 +65,10 @@ class TaskScene:
         subject: the object the task moves (its terminal error is measured).
         target: where the task wants ``subject``, ``target(graph) -> [*S, 3]``.
         aliases: words that name the task's nodes in instructions (colours), for the parser.
-        predicates: tolerances of the planner's graph.
+        predicates: the planner's tolerances.
         success_predicates: tolerances matching ManiSkill's success check.
         collisions: the planner's collision geometry (nodes that are open space).
+        dynamics: the planner's rollout dynamics.
 
     Examples:
         >>> TASK_SCENES["StackCube-v1"].aliases["red"]
@@ -80,6 +82,7 @@ class TaskScene:
     predicates: PredicateOptions = PredicateOptions()
     success_predicates: PredicateOptions = PredicateOptions()
     collisions: CollisionOptions = CollisionOptions()
+    dynamics: RolloutDynamics = RolloutDynamics()
 
     @property
     def node_names(self) -> tuple[str, ...]:
@@ -114,7 +117,7 @@ TASK_SCENES: dict[str, TaskScene] = {
         ),
         # A next to B: |xy| <= |2 half_size_xy| + 0.005; C on A and on B: same xy and |dz| > 0.02;
         # A and C not grasped (and static). The planner's tolerances let C sit across A and B; its
-        # attach model drags a cube the closed fingers press on (TCP under 3 cm above the centre),
+        # rollout drags a cube the closed fingers press on (TCP under 3 cm above the centre),
         # as ManiSkill's solution pushes A to B (benchmarks/drag_agreement.py)
         TaskScene(
             "StackPyramid-v1",
@@ -122,9 +125,9 @@ TASK_SCENES: dict[str, TaskScene] = {
             target=_on_top_of_both("cubeA", "cubeB", "cubeC"),
             aliases={"red": "cubeA", "green": "cubeB", "blue": "cubeC"},
             predicates=PredicateOptions(
-                near_radius=0.05, on_top_horizontal_tolerance=0.035, on_top_vertical_tolerance=0.01,
-                drag_height=0.03,
+                near_radius=0.05, on_top_horizontal_tolerance=0.035, on_top_vertical_tolerance=0.01
             ),
+            dynamics=RolloutDynamics(drag_height=0.03),
             success_predicates=PredicateOptions(
                 near_radius=2 * _CUBE_XY + 0.005,
                 on_top_horizontal_tolerance=2 * _CUBE_XY + 0.005,

@@ -117,10 +117,10 @@ class SceneGraphReward(Transform):
                 )
         return next(iter(sorted(found)), None) or fallback or self.instruction
 
-    def _graph(self, scene: TensorDictBase, instruction: str | None) -> SceneGraph:
+    def _graph(self, scene: TensorDictBase, instruction: str | None) -> tuple[SceneGraph, PredicateOptions]:
         if self.fixed_relations is not None:
-            return SceneGraph.from_scene(scene, self.fixed_relations, predicates=self.predicates)
-        return self.adapter.success_graph(scene, instruction)
+            return SceneGraph.from_scene(scene, self.fixed_relations), self.predicates
+        return self.adapter(scene, instruction), self.adapter.success_predicates
 
     def relation_names(self, instruction: str | None = None) -> list[str]:
         """Breakdown entry names, one per goal relation."""
@@ -142,14 +142,14 @@ class SceneGraphReward(Transform):
         scene = tensordict.get(self.scene_key, None)
         if scene is None:
             raise self._missing_scene(list(tensordict.keys()), "the data")
-        graph = self._graph(scene, self._instruction(tensordict, fallback))
+        graph, tolerances = self._graph(scene, self._instruction(tensordict, fallback))
         names = [relation_name(r) for r in graph.relations]
         if self._names is not None and names != self._names:
             raise ValueError(
                 f"{type(self).__name__}: the data's relations {names} differ from those of the specs "
                 f"{self._names}; give the instruction the env was built with"
             )
-        sat = graph.satisfaction().unsqueeze(-1).to(torch.get_default_dtype())  # [*B, R, 1]
+        sat = graph.satisfaction(tolerances).unsqueeze(-1).to(torch.get_default_dtype())  # [*B, R, 1]
         batch = scene.batch_size
         breakdown = TensorDict({n: sat[..., i, :] for i, n in enumerate(names)}, batch_size=batch)
         tensordict.set(self.breakdown_key, breakdown)

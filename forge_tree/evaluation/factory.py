@@ -3,27 +3,38 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple, Sequence
 
-from forge_tree.modules.robot.action_frames import ACTION_FRAMES
-from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.modules.diffusion.encoders import StateEncoder
+from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions, options_from
+from forge_tree.modules.policy.policy import ForgeTreePolicy, SceneBuilder
+from forge_tree.modules.policy.rules import RULES, CommitToGoal, ExecutionRule, HoldWhenSatisfied
+from forge_tree.modules.robot.action_frames import ACTION_FRAMES
 from forge_tree.modules.robot.kinematics import PandaKinematics
-from forge_tree.modules.policy.policy import ForgeTreePolicy
+from forge_tree.modules.scene.scorer import PlanScorer
 from forge_tree.training.checkpoint import load_diffusion_head
 
-__all__ = ["EVALUATION_VARIANTS", "HEAD_FOR_VARIANT", "load_head", "make_policy"]
+__all__ = ["EVALUATION_VARIANTS", "EvaluationVariant", "HEAD_FOR_VARIANT", "load_head", "make_policy", "make_rules"]
 
-# evaluation variant -> (ForgeTreePolicy variant, which trained head it uses)
-EVALUATION_VARIANTS: dict[str, tuple[str, str]] = {
-    "diffusion_policy": ("diffusion_policy", "full_sequence"),
-    "df": ("df", "stage"),
-    "mctd": ("mctd", "stage"),
-    "mctd_no_scene_graph": ("mctd_no_scene_graph", "stage"),
-    "mctd_no_stage": ("mctd", "random_all"),
+
+class EvaluationVariant(NamedTuple):
+    """What an evaluation variant plans with: a planner, a trained head, and whether a scorer guides it."""
+
+    planner: str
+    head: str
+    scored: bool
+
+
+EVALUATION_VARIANTS: dict[str, EvaluationVariant] = {
+    "diffusion_policy": EvaluationVariant("diffusion_policy", "full_sequence", False),
+    "df": EvaluationVariant("df", "stage", True),  # the scorer guides it where sampling.guidance != 0
+    "mctd": EvaluationVariant("mctd", "stage", True),
+    "mctd_no_scene_graph": EvaluationVariant("mctd", "stage", False),
+    "mctd_no_stage": EvaluationVariant("mctd", "random_all", True),
 }
-HEAD_FOR_VARIANT = {name: head for name, (_, head) in EVALUATION_VARIANTS.items()}
+HEAD_FOR_VARIANT = {name: variant.head for name, variant in EVALUATION_VARIANTS.items()}
 _ACTION_DIM = 8
 
 
@@ -56,13 +67,34 @@ def load_head(path: str | os.PathLike, *, env_id: str, observation_dim: int) -> 
     return head, ckpt
 
 
-def _without_guidance(options: dict[str, Any]) -> dict[str, Any]:
-    # The ablation's definition: no potential to guide with. Zeroing the weights (rather than
-    # dropping them) keeps as many children per expansion as the full variant has.
-    grid = options.get("meta_actions")
-    if isinstance(grid, Mapping) and any(float(w) != 0 for w in grid.get("guidance", ())):
-        options["meta_actions"] = {**grid, "guidance": [0.0] * len(grid["guidance"])}
-    return options
+def make_rules(options: Mapping[str, Mapping[str, Any] | None], *, scorer: PlanScorer) -> list[ExecutionRule]:
+    """Execution rules from ``{name: options or None (off)}`` (names of
+    :data:`~forge_tree.modules.policy.rules.RULES`), in that order.
+
+    The rules that judge the scene judge it as the planner does: ``commit_to_goal`` with ``scorer``
+    (its tolerances and rollout dynamics), ``hold_when_satisfied`` with its tolerances, unless their
+    options say otherwise.
+
+    Examples:
+        >>> make_rules({"commit_through_release": {"extra": 2}, "commit_to_goal": None}, scorer=PlanScorer())
+        [CommitThroughRelease(extra=2)]
+    """
+    rules = []
+    for name, values in options.items():
+        if values is None:
+            continue
+        if name not in RULES:
+            raise ValueError(f"unknown execution rule {name!r}; the rules are {sorted(RULES)}")
+        values = dict(values)
+        if RULES[name] is CommitToGoal:
+            values.setdefault("scorer", scorer)
+        if RULES[name] is HoldWhenSatisfied:
+            values.setdefault("tolerances", scorer.tolerances)
+        try:
+            rules.append(RULES[name](**values))
+        except TypeError as err:
+            raise ValueError(f"rules.{name}: {err}") from None
+    return rules
 
 
 def make_policy(
@@ -71,46 +103,55 @@ def make_policy(
     *,
     env_id: str,
     observation_dim: int,
-    scene_graph_fn: Any = None,
-    hold_scene_graph_fn: Any = None,
-    ranking_scene_graph_fn: Any = None,
+    scene_builder: SceneBuilder | None = None,
+    scorer: PlanScorer | None = None,
+    ranker: PlanScorer | None = None,
+    rules: Sequence[ExecutionRule] = (),
+    execution: ExecutionOptions | Mapping[str, Any] | None = None,
+    sampling: SamplingOptions | Mapping[str, Any] | None = None,
+    search: SearchOptions | Mapping[str, Any] | None = None,
+    seed: int | None = 0,
     kinematics: PandaKinematics | None = None,
-    options: Mapping[str, Any] | None = None,
 ) -> ForgeTreePolicy:
     """A :class:`ForgeTreePolicy` for an evaluation ``variant`` (see :data:`EVALUATION_VARIANTS`).
 
-    For ``"mctd_no_scene_graph"`` the guidance weights of a ``meta_actions`` grid are set to 0 (as
-    many children as ``"mctd"`` gets from the same options, none guided). With the option
-    ``hold_when_satisfied`` or ``commit_to_goal`` every variant gets ``scene_graph_fn`` (they judge
-    the goal relations only); ``hold_scene_graph_fn``, where given, is the graph the hold judges with;
-    ``ranking_scene_graph_fn``, where given, ranks the candidates of the variants that search with a
-    scene graph (``"mctd"``, ``"mctd_no_stage"``) and is ignored by the others.
+    The head and its statistics come from ``checkpoint`` (the encoder stacks as many observations as
+    the head was trained on). ``scorer`` guides and ranks the variants that plan with one (``"mctd"``,
+    ``"mctd_no_stage"``, and ``"df"`` where ``sampling.guidance != 0``), ``ranker`` ranks instead where
+    they search; the others get neither (``"mctd_no_scene_graph"``: MCTD with every guidance weight 0
+    and a scene-free return). Every variant gets the same ``rules`` and, where the scorer or a rule
+    reads the scene, ``scene_builder``.
     """
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
     get_task_spec(env_id)
-    policy_variant, _ = EVALUATION_VARIANTS[variant]
+    planner, _, scored = EVALUATION_VARIANTS[variant]
+    sampling = options_from(SamplingOptions, sampling)
+    if planner == "df":
+        scored = sampling.guidance != 0
+    if scored and scorer is None:
+        raise ValueError(
+            f"variant {variant!r} plans with a scorer: give scorer= and scene_builder= "
+            "('mctd_no_scene_graph' searches without one)."
+        )
     head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim)
     norm = ckpt["normalization"]
-    options = dict(options or {})
-    if policy_variant == "mctd_no_scene_graph":
-        options = _without_guidance(options)
-    # the hold is an execution rule every variant gets alike; it reads the scene graph, not the planner
-    reads_scene = (
-        policy_variant in ("mctd", "df")
-        or bool(options.get("hold_when_satisfied"))
-        or options.get("commit_to_goal") is not None
-    )
+    history = int(ckpt.get("encoder", {}).get("history", 1))
+    reads_scene = scored or any(rule.needs_scene for rule in rules)
     return ForgeTreePolicy(
         head,
-        StateEncoder(observation_dim),
+        StateEncoder(observation_dim, history=history),
         Normalizer.from_state_dict(norm["action"]),
+        planner=planner,
+        scene_builder=scene_builder if reads_scene else None,
+        scorer=scorer if scored else None,
+        ranker=ranker if scored and planner == "mctd" else None,
+        rules=rules,
+        execution=execution,
+        sampling=sampling,
+        search=search,
         observation_normalizer=Normalizer.from_state_dict(norm["observation"]),
         action_frame=str(ckpt.get("action_frame", "absolute")),
-        variant=policy_variant,
-        scene_graph_fn=scene_graph_fn if reads_scene else None,
-        hold_scene_graph_fn=hold_scene_graph_fn,
-        ranking_scene_graph_fn=ranking_scene_graph_fn if policy_variant == "mctd" else None,
         kinematics=kinematics,
-        **options,
+        seed=seed,
     )

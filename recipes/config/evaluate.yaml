@@ -1,12 +1,21 @@
 # Evaluate FORGE-Tree variants against the Diffusion Policy baseline on one ManiSkill task.
-#   python recipes/evaluate.py env_id=StackCube-v1 episodes=100 variants=[diffusion_policy,df,mctd] budgets=[1,4,16,64]
-env_id: StackCube-v1
+#   python recipes/evaluate.py task=stack_pyramid                      # the task's chosen settings
+#   python recipes/evaluate.py env_id=PegInsertionSide-v1 episodes=8    # the same: env_id finds its task file
+# Settings, lowest first: the library's defaults (policy.*, weights; print them with --cfg job), this file,
+# the `evaluate:` block of the task's file (config/task/<task>.yaml), the command line. A key only a task file
+# sets (its ranking, tolerances) takes a + on the command line: +ranking.dynamics.tracking_gain=0.3
+defaults:
+  - _library              # the library's defaults of policy.* and weights.*, stored by recipes/evaluate.py
+  - _self_
+  - task: null            # a task file; null: the one whose name is env_id
+
+env_id: ${oc.select:task.name,StackCube-v1}  # the task file's task, or StackCube-v1
 episodes: 20
 seed: 100000              # evaluation seeds are seed, seed+1, ...; demos use seeds from 0 (disjoint)
 max_steps: null           # null: the task spec's evaluation limit (about twice the demo length)
 num_workers: 1            # > 1: a TorchRL ParallelEnv of that many ManiSkill envs
-variants: [diffusion_policy, df, mctd]
-budgets: [1, 4, 16]       # MCTD simulations per decision (used by the mctd* variants)
+variants: [diffusion_policy, mctd]
+budgets: [1, 16]          # MCTD simulations per decision (used by the mctd* variants)
 checkpoint_dir: checkpoints/${env_id}
 checkpoints:              # trained head per training mode, relative to checkpoint_dir
   stage: df_stage.pt
@@ -18,49 +27,23 @@ heads:                    # which head (a key of checkpoints) each variant plans
   mctd: stage
   mctd_no_scene_graph: stage
   mctd_no_stage: random_all
-policy:                   # ForgeTreePolicy options shared by all variants
-  n_exec: 32              # tokens executed per replan; 32 beat 8 and 16 on tuning seeds 50000+ (docs/results.md)
-  commit_to_release: 4    # N: holding and the plan releases at token k >= n_exec, execute through k + N
-                          # (a head that plans its release beyond n_exec never releases; docs/results.md)
-  commit_to_goal: null    # N: the plan's goal relations are least at token k >= n_exec: execute through k + N
-                          # (PegInsertionSide: plans push into the hole after token 32; docs/results.md, session 9)
-  goal_progress: 0.01     # the least drop of the summed violation below token n_exec - 1's that commit_to_goal acts on
-  hold_when_satisfied: true  # while every goal relation holds in the observed scene, hold the arm (hold_target;
-                          # gripper open where the goal asks for a release); every variant alike.
-                          # StackCube, DP eta 1, 50 paired episodes: success 13 vs 11 without, at the end
-                          # 12 vs 0 (docs/results.md, session 6)
-  hold_target: observed   # a hold sends the arm joints observed at its first step; last_action (session 6)
-                          # kept a hand pressed on the placed cube, which then jittered, never static
-  warm_start_level: 1000  # replan from pure noise: on PickCube tuning seeds 50000-50019 a whole-window MCTD
-                          # sample succeeded 8/20 from fresh windows, 2/20 warm-started at 600 (docs/results.md)
-  num_inference_steps: 32
-  stride: 4
-  eta: 1.0
-  diffusion_policy_eta: 0.0  # the baseline's DDIM stochasticity (1.0: as stochastic as DF / MCTD's sampler)
-  refine_steps: 0         # smoothed gradient steps on each guided plan after denoising (df, mctd; PartialDenoise)
-  refine_rate: 0.1        # their step size, times the child's guidance weight
-  refine_max_step: null   # the most one step moves any token entry (standardized); null: unbounded
-  refine_mode: smoothed   # normalized: plain gradient steps whose largest entry moves by refine_rate
-  max_children: 8
-  meta_actions:           # MCTD grid (MetaActionSpace options; null: the library's segment grid)
-    lengths: [64]         # whole-window edits from the frontier: the full-sequence head never saw a
-    start_window: 0       # window part clean, part noisy, and segment-wise sampling cost it success
-    strides: [4]
-    guidance: [0.0, 1.0]
-    temperatures: [1.0, 0.75, 0.5, 0.25]
-  planner_options:        # further MCTDPlanner options
-    widen: false          # true: once every (terminal) child is visited, draw a new batch, so a budget
-                          # above the child count adds candidates instead of re-scoring the same 8
-    fresh_noise: false    # true: children re-draw their pure-noise tokens (they differ even at eta 0)
-  seed: 0
-predicates:               # overrides of the task's planner tolerances (PredicateOptions; add others: +predicates.<name>=...)
-  attach_rotation: true   # held objects turn with the plan's wrist (false: they only translate, as in sessions 1-9)
-weights: {}               # overrides of the plan score's ScoreWeights, e.g. +weights.path=1.0
-ranking:                  # what ranks MCTD's candidates (mctd, mctd_no_stage): the graph above with these
-  predicates: {}          # overrides on top, e.g. +ranking.predicates.tracking_gain=0.4; its potential
-  weights: {}             # still guides and refines. Both empty: the planner's graph ranks as it guides
-hold_tolerances: planner  # what policy.hold_when_satisfied judges the goal with: the planner's tolerances
-                          # (predicates) or the task's success ones (success: ManiSkill's own geometry)
+policy:                   # ForgeTreePolicy's option groups (forge_tree/modules/policy/options.py): execution,
+                          # sampling, search; their values are the library's unless a task file or the
+                          # command line changes them, e.g. policy.sampling.refine_steps=15
+  seed: 0                 # the policy's generator (restarted at every episode, see reseed_policy_each_episode)
+variant_policy: {}        # per variant, changes to policy on top of it, e.g. +variant_policy.diffusion_policy.sampling.eta=0.0
+rules:                    # execution rules (forge_tree/modules/policy/rules.py), each its options or null (off);
+                          # every variant alike. {}: the rule with the library's options
+  commit_through_release: {}  # holding and the plan releases at token k >= n_exec: execute through k + extra
+  commit_to_goal: null    # the plan's goal relations are least at token k >= n_exec: execute through k + extra
+  hold_when_satisfied: {} # while every goal relation holds in the observed scene, hold the arm where it is
+predicates: {}            # overrides of the task's planner tolerances (PredicateOptions: +predicates.<name>=...)
+# weights: the plan score's term weights, the library's (DEFAULT_WEIGHTS) unless changed, e.g. weights.approach=10.0
+dynamics: {}              # overrides of the task's rollout dynamics (RolloutDynamics: tracking_gain, drag_*)
+ranking:                  # what ranks MCTD's candidates (mctd, mctd_no_stage): the planner's scorer with these
+  predicates: {}          # overrides on top, e.g. +ranking.dynamics.tracking_gain=0.4; the planner's scorer
+  dynamics: {}            # still guides and refines. All empty: the planner's scorer ranks as it guides
+  weights: {}
 success_hold_steps: 10
 reseed_policy_each_episode: true  # the policy's generator restarts at every episode from its seed + policy.seed:
                           # runs that differ in one option are paired episode by episode, and a run split

@@ -8,8 +8,6 @@ import torch
 
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
-from forge_tree.modules.scene.scoring import tracked_joints
-from forge_tree.modules.scene.options import PredicateOptions
 
 RAMP = torch.tensor([0.02, -0.01, 0.0, 0.01, 0.0, -0.01, 0.02])  # rad per step, away from the table
 
@@ -43,8 +41,11 @@ def test_a_gain_of_0_4_follows_the_simulated_arm_and_reaching_every_target_does_
     scene, _, targets, reached = ramp_episode
     errors = {}
     for gain in (0.4, 1.0):
-        graph = scene_graph_for("StackCube-v1", predicates=PredicateOptions(tracking_gain=gain))(scene)
-        predicted = tracked_joints(graph, targets.to(graph.objects["position"].dtype))
+        adapter = scene_graph_for("StackCube-v1")
+        graph = adapter(scene)
+        predicted = adapter.scorer(dynamics={"tracking_gain": gain}).tracked_joints(
+            graph, targets.to(graph.objects["position"].dtype)
+        )
         errors[gain] = (predicted[:, :7] - reached.to(predicted)).norm(dim=-1)
     # benchmarks/joint_tracking.py: 2.6 mrad mean with the model, 32 without (~1.5 steps behind)
     assert errors[0.4].mean() < 0.004

@@ -17,7 +17,8 @@ from forge_tree.envs.relation_parser import (
 from forge_tree.envs.scenes import TASK_SCENES, SceneAdapter, relation_name, scene_graph_for, task_progress
 from forge_tree.envs.task_specs import get_task_spec, supported_tasks
 from forge_tree.modules.scene.graph import Relation, SceneGraph
-from forge_tree.modules.scene import scoring
+from forge_tree.modules.scene.options import RolloutDynamics
+from forge_tree.modules.scene.scorer import PlanScorer
 
 R = Relation
 TASK_RELATIONS = {
@@ -122,8 +123,9 @@ class TestAdapter:
     def test_planner_and_success_tolerances_differ_where_maniskill_is_looser(self):
         adapter = scene_graph_for("StackCube-v1")
         off_centre = _stack_scene((0.025, 0.0, 0.06))  # 2.5 cm off: ManiSkill still counts it stacked
-        assert adapter(off_centre).violations()[0] > 0
-        assert adapter.success_graph(off_centre).violations()[0] == 0
+        graph = adapter(off_centre)
+        assert graph.violations(adapter.scorer().tolerances)[0] > 0
+        assert graph.violations(adapter.success_predicates)[0] == 0
 
     def test_progress_on_a_stacked_and_a_held_cube(self):
         adapter = scene_graph_for("StackCube-v1")
@@ -141,14 +143,41 @@ class TestAdapter:
         assert far["lift_height"].item() == pytest.approx(0.0, abs=1e-6)
         assert stacked["lift_height"].item() == pytest.approx(0.04, abs=1e-6)
 
-    def test_graphs_share_one_robot_model(self):
+    def test_metrics_read_the_current_frame_of_a_stacked_history(self):
+        scene = _stack_scene((0.0, 0.0, 0.06)).unsqueeze(0)
+        joints = torch.tensor([[0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8, 0.04, 0.04]])
+        flat = TensorDict(scene=scene, observation=joints, batch_size=[1])
+        stacked = TensorDict(scene=scene, observation=torch.stack([joints + 0.5, joints], dim=1), batch_size=[1])
+        progress = task_progress("StackCube-v1")
+        (from_stack,), (from_frame,) = progress(stacked), progress(flat)
+        assert math.isnan(from_stack.pop("insertion_depth")) and math.isnan(from_frame.pop("insertion_depth"))
+        assert "collision_penalty" in from_stack and from_stack == from_frame
+
+    def test_scorers_share_one_robot_model(self):
         first, second = scene_graph_for("StackCube-v1"), scene_graph_for("PickCube-v1")
         scene = _stack_scene((0.0, 0.1, 0.02))
-        assert first(scene).kinematics is first(scene).kinematics is second.kinematics
+        kinematics = first.scorer().kinematics
+        assert kinematics is first.scorer(weights={"approach": 1.0}).kinematics is second.scorer().kinematics
+        assert kinematics is PlanScorer().kinematics  # every scorer made without one
         joints = torch.zeros(2, 4, 8)
-        model = first.kinematics.model(joints)
-        assert first.kinematics.model(torch.zeros(1)) is model  # built once per dtype and device
-        assert scoring.potential(first(scene), joints).shape == (2,)
+        model = kinematics.model(joints)
+        assert kinematics.model(torch.zeros(1)) is model  # built once per dtype and device
+        assert first.scorer().potential(first(scene), joints).shape == (2,)
+
+    def test_the_task_s_scorer_with_fields_replaced(self):
+        adapter = scene_graph_for("StackPyramid-v1")
+        scorer = adapter.scorer()
+        assert scorer.dynamics.drag_height == 0.03 and scorer.tolerances.on_top_horizontal_tolerance == 0.035
+        ranked = adapter.scorer(predicates={"on_top_horizontal_tolerance": 0.01}, dynamics={"tracking_gain": 0.4},
+                                weights={"approach": 10.0})
+        assert (ranked.tolerances.on_top_horizontal_tolerance, ranked.tolerances.near_radius) == (0.01, 0.05)
+        assert (ranked.dynamics.tracking_gain, ranked.dynamics.drag_height) == (0.4, 0.03)  # the task's drag kept
+        assert ranked.weights["approach"] == 10.0 and "approach" not in scorer.weights
+        assert adapter.scorer().tolerances == scorer.tolerances  # the adapter is unchanged
+        with pytest.raises(ValueError, match="traking_gain"):
+            adapter.scorer(dynamics={"traking_gain": 0.4})
+        with pytest.raises(ValueError, match=r"unknown score term\(s\) \['settle'\]"):
+            adapter.scorer(weights={"settle": 10.0})
 
     @pytest.mark.parametrize("env_id", supported_tasks())
     def test_graph_from_a_real_env_reset(self, env_id):
@@ -166,7 +195,8 @@ class TestAdapter:
         assert list(graph.relations) == TASK_RELATIONS[env_id]
         assert set(graph.object_names) == {o.name for o in get_task_spec(env_id).objects}
         single = adapter(td["scene"][0], td.get("instruction"))  # what the policy passes: one env's scene
-        assert single.batch_size == () and torch.allclose(single.violations(), graph.violations()[0])
+        tolerances = adapter.scorer().tolerances
+        assert single.batch_size == () and torch.allclose(single.violations(tolerances), graph.violations(tolerances)[0])
         progress = task_progress(env_id).tensors(td)  # joints from the observation
         assert progress.batch_size == (1,)
         assert not progress["satisfied"].any()  # nothing is solved at reset
@@ -255,7 +285,7 @@ def test_a_peg_held_near_its_end_is_held_and_no_obstacle(peg_episode):
     carried = adapter.lift_height(graph) > 0.02  # off the table: only the gripper can hold it there
     centre_distance = (graph.objects["position"][:, peg] - graph.gripper["position"]).norm(dim=-1)
     assert carried.sum() > 20 and (centre_distance[carried] > 0.05).all()
-    assert graph.held_objects()[carried, peg].all()
+    assert adapter.scorer().held_objects(graph)[carried, peg].all()
     observation = torch.as_tensor(peg_episode.observations)
     progress = task_progress("PegInsertionSide-v1").tensors(
         TensorDict(scene=scene, observation=observation, batch_size=[observation.shape[0]])
@@ -272,8 +302,9 @@ def test_inserted_holds_on_exactly_the_demo_frames_maniskill_counts_inserted(peg
     """``inserted`` judges the peg at the hole's 3 mm clearance: no frame before the insertion
     passes, every frame ManiSkill counts inserted does (a ``near`` radius of 1 cm cannot tell a
     peg pressed against the box 1 cm off the hole from one going in)."""
-    graph = scene_graph_for("PegInsertionSide-v1")(episode_scene(peg_episode))
-    inserted = graph.violations()[:, list(graph.relations).index(R("inserted", "peg", "hole"))]
+    adapter = scene_graph_for("PegInsertionSide-v1")
+    graph = adapter(episode_scene(peg_episode))
+    inserted = graph.violations(adapter.scorer().tolerances)[:, list(graph.relations).index(R("inserted", "peg", "hole"))]
     success = state_success(peg_episode)
     assert success.sum() >= 5 and not success[0]
     assert (inserted[success] == 0).all() and (inserted[~success] > 0).all()
@@ -284,15 +315,16 @@ def test_the_demo_never_pushes_the_peg_into_the_wall(peg_episode):
     its face, so ``wall_violation`` is zero on every frame, and the same frames with the peg moved
     1 cm off the axis are in the wall wherever the peg has gone in."""
     scene = episode_scene(peg_episode)
-    graph = scene_graph_for("PegInsertionSide-v1")(scene)
+    adapter = scene_graph_for("PegInsertionSide-v1")
+    graph, tolerances = adapter(scene), adapter.scorer().tolerances
     peg, hole = graph.index("peg"), graph.index("hole")
     torch.testing.assert_close(graph.objects["half_size"][:, hole, 0], graph.objects["half_size"][:, peg, 0])
-    assert graph.open_objects.tolist() == [name == "hole" for name in graph.object_names]  # no box for the arm
-    assert (graph.wall_violation() == 0).all()
+    assert adapter.scorer().collisions.open_objects == ("hole",)  # no box for the arm
+    assert (graph.wall_violation(tolerances) == 0).all()
     aside = graph.object_rotation[:, hole, :, 1] * 0.01  # the hole's y axis, 1 cm
     moved = scene.clone()
     moved["peg", "position"] = scene["peg", "position"] + aside
-    wall = scene_graph_for("PegInsertionSide-v1")(moved).wall_violation()
+    wall = adapter(moved).wall_violation(tolerances)
     success = state_success(peg_episode)
     assert (wall[success] > 0.005).all() and (wall[0] == 0)
 
@@ -304,14 +336,28 @@ def test_the_demo_is_lined_up_before_it_pushes(peg_episode):
     every frame after."""
     from forge_tree.modules.scene.predicates import _bar_points
 
-    graph = scene_graph_for("PegInsertionSide-v1")(episode_scene(peg_episode))
+    adapter = scene_graph_for("PegInsertionSide-v1")
+    graph = adapter(episode_scene(peg_episode))
     peg, hole = graph.index("peg"), graph.index("hole")
     position, rotation, half = graph.objects["position"], graph.object_rotation, graph.objects["half_size"]
     head, _ = _bar_points(position[:, peg], rotation[:, peg], half[:, peg], position[:, hole], rotation[:, hole])
     crossed = int((head[:, 0] > -half[:, hole, 0]).nonzero()[0])
-    approach = graph.approach_violation()
+    approach = graph.approach_violation(adapter.scorer().tolerances)
     assert approach[:crossed - 10].max() > 0.01
     assert (approach[crossed - 10:] == 0).all()
+
+
+class _PositionOnly:
+    """A Panda model without the TCP's orientation: the attach model then only translates a held object."""
+
+    def __init__(self, kinematics):
+        self.kinematics = kinematics
+
+    def tcp_position(self, joints):
+        return self.kinematics.tcp_position(joints)
+
+    def link_capsules(self, joints):
+        return self.kinematics.link_capsules(joints)
 
 
 @pytest.mark.parametrize("attach_rotation", [True, False])
@@ -319,24 +365,25 @@ def test_the_attach_model_follows_the_simulated_peg_until_it_enters_the_hole(peg
     """From the first held frame, roll the demo's own joint positions (gripper closed) through the
     attach model and compare with ManiSkill's peg. Turning the held peg with the wrist predicts it
     to a fraction of a millimetre and a few milliradians until the hole pushes it in the grasp
-    (first inserted frame); translating it only misses by centimetres and tenths of a radian, since
-    the motion planner turns the peg to the box's yaw."""
-    import dataclasses
-
+    (first inserted frame); translating it only (a robot model without the TCP's orientation)
+    misses by centimetres and tenths of a radian, since the motion planner turns the peg to the box's yaw."""
     from forge_tree.modules.scene.predicates import aligned_rotation_violation
     from forge_tree.modules.robot.rotations import quaternion_to_matrix
 
     scene = episode_scene(peg_episode)
     adapter = scene_graph_for("PegInsertionSide-v1")
+    scorer = adapter.scorer()
+    if not attach_rotation:
+        scorer = PlanScorer(tolerances=scorer.tolerances, dynamics=scorer.dynamics, collisions=scorer.collisions,
+                            kinematics=_PositionOnly(scorer.kinematics))
     peg = adapter(scene).index("peg")
-    held = adapter(scene).held_objects()[:, peg]
+    held = scorer.held_objects(adapter(scene))[:, peg]
     first = int(held.nonzero()[0])
     inserted = int(torch.as_tensor(state_success(peg_episode)).nonzero()[0])
     graph = adapter(scene[first])
-    graph.predicate_options = dataclasses.replace(graph.predicate_options, attach_rotation=attach_rotation)
     frames = slice(first + 1, inserted)
     joints = torch.as_tensor(peg_episode.observations[frames, :7]).to(graph.objects["position"])
-    plan = scoring.rollout(graph, torch.cat([joints, -torch.ones_like(joints[:, :1])], dim=-1))
+    plan = scorer.rollout(graph, torch.cat([joints, -torch.ones_like(joints[:, :1])], dim=-1))
     assert inserted - first > 50 and plan.held[:, peg].all()
     truth = scene[frames]["peg"]
     position_error = (plan.object_position[:, peg] - truth["position"]).norm(dim=-1)
@@ -358,7 +405,8 @@ def test_every_insertion_relation_holds_at_the_goal_pose(env_id, subject):
         env.set_seed(0)
         td = env.reset()
         adapter = scene_graph_for(env_id)
-        assert (adapter(td["scene"][0]).violations() > 0).any()
+        tolerances = adapter.scorer().tolerances
+        assert (adapter(td["scene"][0]).violations(tolerances) > 0).any()
         task = env.unwrapped
         getattr(task, subject).set_pose(task.goal_pose)  # where ManiSkill's success puts it
         assert bool(task.evaluate()["success"].all())
@@ -372,22 +420,11 @@ def test_every_insertion_relation_holds_at_the_goal_pose(env_id, subject):
         short = adapter(env._scene_td()[0])
     finally:
         env.close()
-    assert (graph.violations() == 0).all(), dict(zip(graph.relations, graph.violations().tolist()))
+    assert (graph.violations(tolerances) == 0).all(), dict(zip(graph.relations, graph.violations(tolerances).tolist()))
     inserted = [i for i, r in enumerate(graph.relations) if r.kind == "inserted"]
-    assert short.violations()[inserted].min() > 0.005
+    assert short.violations(tolerances)[inserted].min() > 0.005
     assert graph.insertion_depth() - short.insertion_depth() == pytest.approx(0.03, abs=1e-3)
     assert graph.insertion_depth().item() > 0.01  # in, past the face
-
-
-def test_with_options_layers_fields_on_the_adapter_and_leaves_it_unchanged():
-    base = scene_graph_for("StackCube-v1").with_options(predicates={"attach_rotation": False}, weights={"path": 1.0})
-    ranked = base.with_options(predicates={"tracking_gain": 0.4}, weights={"settle": 10.0})
-    assert (ranked.predicates.tracking_gain, ranked.predicates.attach_rotation) == (0.4, False)
-    assert (ranked.weights.settle, ranked.weights.path) == (10.0, 1.0)
-    assert base.predicates.tracking_gain == 1.0 and base.weights.settle == 0.0
-    assert ranked.relations() == base.relations() and ranked.kinematics is base.kinematics
-    with pytest.raises(TypeError, match="traking_gain"):
-        base.with_options(predicates={"traking_gain": 0.4})
 
 
 @pytest.fixture(scope="module")
@@ -402,23 +439,21 @@ def test_the_drag_puts_cubea_where_the_motion_planners_push_leaves_it(pyramid_ep
     drag (on while the commanded TCP is under 3 cm above the cube's centre, the height of the fingers
     on its top) ends cubeA within 1 cm of where ManiSkill has it; without the drag the model leaves
     it where it was, the whole push off. The empty closed gripper never counts as holding cubeA."""
-    from forge_tree.modules.scene.scoring import rollout
-
     scene = episode_scene(pyramid_episode)
     truth = scene["cubeA", "position"]
     pushed = float((truth[-1, :2] - truth[0, :2]).norm())
     plan = torch.as_tensor(pyramid_episode.actions).to(truth)
     errors = {}
+    adapter = scene_graph_for("StackPyramid-v1")
+    graph = adapter(scene[0])
+    cube = graph.index("cubeA")
     for height in (0.0, 0.03):
-        adapter = scene_graph_for("StackPyramid-v1").with_options(predicates={"drag_height": height})
-        graph = adapter(scene[0])
-        cube = graph.index("cubeA")
-        end = rollout(graph, plan).object_position[-1, cube, :2]
+        end = adapter.scorer(dynamics={"drag_height": height}).rollout(graph, plan).object_position[-1, cube, :2]
         errors[height] = float((end - truth[-1, :2]).norm())
     assert pushed > 0.05
     assert errors[0.0] == pytest.approx(pushed, abs=1e-3)
     assert errors[0.03] < 0.01, errors
-    dragging = scene_graph_for("StackPyramid-v1")(scene)  # the task's planner drags by default
-    assert dragging.predicate_options.drag_height == 0.03
-    assert not dragging.held_objects()[:, dragging.index("cubeA")].any()
-    assert scene_graph_for("StackPyramid-v1").success_graph(scene[0]).predicate_options.drag_height == 0.0
+    dragging = adapter.scorer()  # the task's planner drags by default
+    assert dragging.dynamics.drag_height == 0.03
+    assert not dragging.held_objects(adapter(scene))[:, cube].any()
+    assert RolloutDynamics().drag_height == 0.0  # every other task's, and the success metrics' (no drag)

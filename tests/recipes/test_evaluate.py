@@ -8,9 +8,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from forge_tree.evaluation.factory import CheckpointError, load_head, make_policy
+from forge_tree.evaluation.factory import CheckpointError, load_head, make_policy, make_rules
 from forge_tree.evaluation.metrics import summarize_episodes, wilson_interval
 from forge_tree.evaluation.report import markdown_table, relations_table, write_run
+from forge_tree.modules.policy import CommitThroughRelease, CommitToGoal, HoldWhenSatisfied
+from forge_tree.modules.scene.scorer import DEFAULT_WEIGHTS, PlanScorer
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints" / "StackCube-v1"
@@ -27,15 +29,19 @@ def test_evaluate_smoke_run(tmp_path):
     out = tmp_path / "eval"
     result = _evaluate(
         "env_id=StackCube-v1", "episodes=2", "max_steps=8", "budgets=[1]", "variants=[diffusion_policy,mctd]",
-        "policy.max_children=2", f"out_dir={out}",
+        "policy.search.max_children=2", f"out_dir={out}",
     )
     assert result.returncode == 0, result.stderr[-3000:]
     rows = json.loads((out / "summary.json").read_text())
     assert [(r["variant"], r["budget"]) for r in rows] == [("diffusion_policy", None), ("mctd", 1)]
-    assert [r["checkpoint"] for r in rows] == ["dp_full_sequence.pt", "df_stage.pt"]
-    assert [r["options"]["policy"].get("num_simulations") for r in rows] == [None, 1]  # what made each run
+    assert [r["checkpoint"] for r in rows] == ["dp_full_sequence.pt"] * 2  # task/stack_cube.yaml: heads.mctd
+    assert "search" not in rows[0]["options"]["policy"]  # what made each run: the baseline does not search
+    assert rows[1]["options"]["policy"]["search"]["num_simulations"] == 1
+    assert rows[1]["options"]["policy"]["search"]["max_children"] == 2  # the command line
+    assert [r["options"]["policy"]["sampling"]["refine_steps"] for r in rows] == [15, 15]  # the task's file
     assert rows[0]["options"]["max_steps"] == 8 and rows[0]["options"]["reseed_policy_each_episode"] is True
-    assert rows[0]["options"]["predicates"] == {"attach_rotation": True} and rows[0]["options"]["weights"] == {}
+    assert rows[0]["options"]["predicates"] == {} and rows[0]["options"]["weights"] == DEFAULT_WEIGHTS
+    assert rows[0]["options"]["rules"] == {"commit_through_release": {}, "commit_to_goal": None, "hold_when_satisfied": {}}
     for r in rows:
         assert r["episodes"] == 2
         assert 0.0 <= r["success_ci_low"] <= r["success"] <= r["success_ci_high"] <= 1.0
@@ -90,7 +96,7 @@ def test_a_killed_run_resumes_where_it_stopped(tmp_path):
 def test_a_command_killed_in_its_second_run_does_not_run_the_first_again(tmp_path):
     out = tmp_path / "eval"
     command = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), "progress=false", "env_id=StackCube-v1",
-               "episodes=1", "max_steps=6", "budgets=[1]", "variants=[diffusion_policy,mctd]", "policy.max_children=2",
+               "episodes=1", "max_steps=6", "budgets=[1]", "variants=[diffusion_policy,mctd]", "policy.search.max_children=2",
                f"out_dir={out}"]
     second = out / "mctd_b1.episodes.jsonl"  # its header is written before the second run's first episode
     with subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) as proc:
@@ -140,40 +146,31 @@ def test_unknown_predicate_option_or_weight_fails_before_any_episode(tmp_path):
     assert "predicates: unknown option(s) ['grasp_raduis']" in result.stderr
     result = _evaluate("+weights.pathh=1.0", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
-    assert "weights: unknown option(s) ['pathh']; ScoreWeights has" in result.stderr
-    result = _evaluate("hold_tolerances=loose", f"out_dir={tmp_path}", timeout=120)
+    assert "weights: unknown score term(s) ['pathh']; the terms are" in result.stderr
+    result = _evaluate("+ranking.dynamics.traking_gain=0.4", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
-    assert "unknown hold_tolerances 'loose'; choose one of ['planner', 'success']" in result.stderr
-    result = _evaluate("+ranking.predicates.traking_gain=0.4", f"out_dir={tmp_path}", timeout=120)
+    assert "ranking.dynamics: unknown option(s) ['traking_gain']; RolloutDynamics has" in result.stderr
+    result = _evaluate("+rules.commit_to_grasp={}", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
-    assert "ranking.predicates: unknown option(s) ['traking_gain']; PredicateOptions has" in result.stderr
+    assert "unknown execution rule 'commit_to_grasp'" in result.stderr
+    result = _evaluate("+policy.sampling.refine_stepz=3", f"out_dir={tmp_path}", timeout=120)
+    assert result.returncode != 0
+    assert "policy.sampling: unknown option(s) ['refine_stepz']; SamplingOptions has" in result.stderr
     assert not (tmp_path / "summary.json").exists()
 
 
 def test_ranking_options_reach_the_searching_variants_only_and_are_recorded_there(tmp_path):
     out = tmp_path / "eval"
-    result = _evaluate("env_id=StackCube-v1", "episodes=1", "max_steps=4", "budgets=[1]",
-                       "variants=[diffusion_policy,mctd]", "policy.max_children=2",
-                       "+ranking.predicates.tracking_gain=0.4", "+ranking.weights.settle=10.0", f"out_dir={out}")
+    result = _evaluate("task=stack_cube", "episodes=1", "max_steps=4", "budgets=[1]",
+                       "variants=[diffusion_policy,mctd]", "policy.search.max_children=2",
+                       "+ranking.dynamics.tracking_gain=0.3", "+ranking.weights.approach=10.0", f"out_dir={out}")
     assert result.returncode == 0, result.stderr[-3000:]
     dp, mctd = json.loads((out / "summary.json").read_text())
     assert "ranking" not in dp["options"]  # the baseline ranks nothing: it pools with runs without the option
-    assert mctd["options"]["ranking"] == {"predicates": {"tracking_gain": 0.4}, "weights": {"settle": 10.0}}
-    assert mctd["options"]["predicates"] == {"attach_rotation": True}  # the planner's own graph is untouched
-
-
-def test_hold_tolerances_success_holds_by_maniskill_s_geometry_and_is_recorded(tmp_path):
-    out = tmp_path / "eval"
-    result = _evaluate("env_id=StackCube-v1", "episodes=1", "max_steps=4", "variants=[diffusion_policy]",
-                       "hold_tolerances=success", f"out_dir={out}")
-    assert result.returncode == 0, result.stderr[-3000:]
-    row = json.loads((out / "summary.json").read_text())[0]
-    assert row["options"]["hold_tolerances"] == "success"
-    default = _evaluate("env_id=StackCube-v1", "episodes=1", "max_steps=4", "variants=[diffusion_policy]",
-                        f"out_dir={tmp_path / 'default'}")
-    assert default.returncode == 0, default.stderr[-3000:]
-    # the default leaves the options as runs before the option wrote them, so they pool
-    assert "hold_tolerances" not in json.loads((tmp_path / "default" / "summary.json").read_text())[0]["options"]
+    # the task's ranking, the command line's on top
+    assert mctd["options"]["ranking"] == {"predicates": {"on_top_horizontal_tolerance": 0.01},
+                                          "dynamics": {"tracking_gain": 0.3}, "weights": {"approach": 10.0}}
+    assert mctd["options"]["predicates"] == {} and mctd["options"]["dynamics"] == {}  # the planner's scorer's own
 
 
 def test_missing_checkpoint_fails_before_any_episode(tmp_path):
@@ -345,38 +342,42 @@ def test_merge_results_refuses_repeated_seeds(tmp_path):
 
 def test_no_scene_graph_ablation_keeps_the_grid_without_guidance():
     grid = {"lengths": [64], "start_window": 0, "strides": [4], "guidance": [0.0, 1.0], "temperatures": [1.0, 0.5]}
-    options = {"meta_actions": grid, "n_exec": 32}
-    full = make_policy("mctd", CKPT / "df_stage.pt", env_id="StackCube-v1", observation_dim=48,
-                       scene_graph_fn=lambda scene, text: None, options=options)
-    ablation = make_policy("mctd_no_scene_graph", CKPT / "df_stage.pt", env_id="StackCube-v1",
-                           observation_dim=48, options=options)
-    assert full.replanner.planner.meta_actions.guidance == (0.0, 1.0)
-    assert ablation.replanner.planner.meta_actions.guidance == (0.0, 0.0)
+    common = dict(env_id="StackCube-v1", observation_dim=48, execution={"n_exec": 32}, search={"meta_actions": grid})
+    full = make_policy("mctd", CKPT / "df_stage.pt", scene_builder=lambda scene, text: None, scorer=PlanScorer(),
+                       **common)
+    ablation = make_policy("mctd_no_scene_graph", CKPT / "df_stage.pt", scorer=PlanScorer(), **common)
+    assert full.replanner.planner.meta_actions.guidance == (0.0, 1.0) and full.scorer is not None
+    assert ablation.replanner.planner.meta_actions.guidance == (0.0, 0.0) and ablation.scorer is None
     assert grid["guidance"] == [0.0, 1.0]  # the caller's options are not modified
+    with pytest.raises(ValueError, match="'mctd' plans with a scorer"):
+        make_policy("mctd", CKPT / "df_stage.pt", **common)
 
 
-def test_hold_when_satisfied_gives_every_variant_the_scene_graph():
+def test_a_rule_that_reads_the_scene_gives_every_variant_the_scene_builder():
     def scene_fn(scene, text):
         return None
 
     for variant in ("diffusion_policy", "mctd_no_scene_graph"):
-        plain = make_policy(variant, CKPT / "dp_full_sequence.pt", env_id="StackCube-v1", observation_dim=48,
-                            scene_graph_fn=scene_fn)
-        held = make_policy(variant, CKPT / "dp_full_sequence.pt", env_id="StackCube-v1", observation_dim=48,
-                           scene_graph_fn=scene_fn, options={"hold_when_satisfied": True})
-        assert plain.scene_graph_fn is None and "scene" not in plain.in_keys
-        assert held.scene_graph_fn is scene_fn and "scene" in held.in_keys
-        assert not held._uses_scene  # the planner itself still plans without the scene graph
+        for rule in (HoldWhenSatisfied(), CommitToGoal(extra=4)):
+            plain = make_policy(variant, CKPT / "dp_full_sequence.pt", env_id="StackCube-v1", observation_dim=48,
+                                scene_builder=scene_fn, rules=[CommitThroughRelease()])
+            reading = make_policy(variant, CKPT / "dp_full_sequence.pt", env_id="StackCube-v1", observation_dim=48,
+                                  scene_builder=scene_fn, rules=[rule])
+            assert plain.scene_builder is None and "scene" not in plain.in_keys
+            assert reading.scene_builder is scene_fn and "scene" in reading.in_keys and reading.rules == (rule,)
+            assert reading.scorer is None  # the planner itself still plans without a scorer
 
 
-def test_commit_to_goal_gives_the_baseline_the_scene_graph():
-    def scene_fn(scene, text):
-        return None
-
-    policy = make_policy("diffusion_policy", CKPT / "dp_full_sequence.pt", env_id="StackCube-v1", observation_dim=48,
-                         scene_graph_fn=scene_fn, options={"commit_to_goal": 4})
-    assert policy.scene_graph_fn is scene_fn and "scene" in policy.in_keys and policy.commit_to_goal == 4
-    assert not policy._uses_scene
+def test_rules_from_a_config_judge_the_scene_as_the_planner_does():
+    scorer = PlanScorer.from_weights({"approach": 10.0})
+    release, goal, hold = make_rules(
+        {"commit_through_release": {}, "commit_to_goal": {"extra": 2}, "hold_when_satisfied": {}}, scorer=scorer
+    )
+    assert release.extra == 4 and goal.extra == 2 and goal.progress == 0.01  # the library's defaults
+    assert goal.scorer is scorer and hold.tolerances is scorer.tolerances
+    assert make_rules({"commit_through_release": None, "hold_when_satisfied": None}, scorer=scorer) == []
+    with pytest.raises(ValueError, match="rules.commit_to_goal: .*unexpected keyword argument 'extrra'"):
+        make_rules({"commit_to_goal": {"extrra": 2}}, scorer=scorer)
 
 
 class _NoisyPolicy:

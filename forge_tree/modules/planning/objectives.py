@@ -3,10 +3,10 @@
 The planner (:class:`~forge_tree.modules.planning.mctd.MCTDPlanner`) sees normalized tokens; everything
 geometric here de-normalizes them first. Two sets:
 
-- :func:`scene_graph_objectives`: the scene graph's return ``R`` (``SceneGraph.plan_return``),
-  its potential ``U`` for guidance, a prior ``psi`` (segments whose last token is near a predicted
-  stage boundary, TCP progress towards unmet relations) and a fast reward ``r_fast = psi -``
-  straight-line collision proxy;
+- :func:`scene_graph_objectives`: a :class:`~forge_tree.modules.scene.scorer.PlanScorer`'s return
+  ``R`` (or another scorer's: the ranker) and potential ``U`` for guidance against the scene graph, a
+  prior ``psi`` (segments whose last token is near a predicted stage boundary, TCP progress towards
+  unmet relations) and a fast reward ``r_fast = psi -`` straight-line collision proxy;
 - :func:`smoothness_objectives`: no scene, uniform prior, a return of plan smoothness and a
   likelihood proxy only (the "no scene graph" ablation).
 """
@@ -18,21 +18,19 @@ from typing import TYPE_CHECKING, Callable, NamedTuple, Sequence
 import torch
 
 from forge_tree.modules.planning.meta_actions import MetaAction
-from forge_tree.modules.scene import scoring
 
 if TYPE_CHECKING:
     from forge_tree.modules.planning.mctd import ActionScoreFn, PlanState, RewardFn
-    from forge_tree.modules.scene.graph import SceneGraph
     from forge_tree.modules.planning.partial_denoise import PotentialFn
+    from forge_tree.modules.scene.graph import SceneGraph
+    from forge_tree.modules.scene.scorer import PlanScorer
 
 __all__ = [
     "ObjectiveWeights",
     "PlanObjectives",
     "joint_roughness",
-    "plan_typicality",
     "scene_graph_objectives",
     "smoothness_objectives",
-    "with_typicality",
 ]
 
 Denormalize = Callable[[torch.Tensor], torch.Tensor]
@@ -49,7 +47,6 @@ class ObjectiveWeights:
         collision: fast-reward weight of the straight-line collision proxy.
         smoothness: scene-free return weight of the joint roughness (rad^2).
         likelihood: scene-free return weight of ``mean(x0^2) / 2`` on normalized tokens.
-        typicality: return weight of :func:`plan_typicality` (0: not computed), added to either set.
 
     Examples:
         >>> from forge_tree.modules.planning.objectives import ObjectiveWeights
@@ -62,7 +59,6 @@ class ObjectiveWeights:
     collision: float = 10.0
     smoothness: float = 1.0
     likelihood: float = 0.1
-    typicality: float = 0.0
 
 
 class PlanObjectives(NamedTuple):
@@ -96,85 +92,6 @@ def joint_roughness(joints: torch.Tensor) -> torch.Tensor:
     return (arm[..., 2:, :] - 2 * arm[..., 1:-1, :] + arm[..., :-2, :]).square().sum(-1).mean(-1)
 
 
-@torch.no_grad()
-def plan_typicality(
-    eps_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
-    schedule,
-    context: torch.Tensor,
-    plans: torch.Tensor,
-    *,
-    levels: Sequence[int] = (200, 500),
-    seed: int = 0,
-) -> torch.Tensor:
-    """How well the eps-model denoises each plan back: ``-mean ||eps(x_t, t) - eps||^2`` over ``levels``.
-
-    Every plan is re-noised with the same noise (drawn from ``seed``), so the scores of candidates
-    differ only by the plans: a diffusion-loss estimate of how typical of the training data a plan is
-    (higher is more typical), at one batched network evaluation per level.
-
-    Args:
-        eps_fn: the eps-model ``(x_t [B, L, D], t [B, L], context [B, d_c]) -> eps``.
-        schedule: its noise schedule (``q_sample``).
-        context: ``[d_c]`` conditioning of the env the plans are for.
-        plans: clean normalized plans ``[B, L, D]``.
-
-    Keyword Args:
-        levels: noise levels of the estimate.
-        seed: seed of the shared noise.
-
-    Returns:
-        ``[B]`` scores (<= 0).
-
-    Examples:
-        >>> import torch
-        >>> from forge_tree.modules.planning.objectives import plan_typicality
-        >>> from forge_tree.modules.diffusion.schedules import CosineSchedule
-        >>> zero = lambda x, t, c: torch.zeros_like(x)  # predicts no noise: every plan scores -E[eps^2]
-        >>> scores = plan_typicality(zero, CosineSchedule(), torch.zeros(2), torch.randn(3, 16, 8))
-        >>> bool(torch.allclose(scores, scores[0].expand(3)))
-        True
-    """
-    if plans.dim() != 3:
-        raise ValueError(f"plans must be [B, L, D], got shape {tuple(plans.shape)}.")
-    generator = torch.Generator(device=plans.device).manual_seed(seed)
-    batch = plans.shape[0]
-    score = plans.new_zeros(batch)
-    for level in levels:
-        noise = torch.randn(plans.shape[1:], generator=generator, device=plans.device, dtype=plans.dtype)
-        noise = noise.expand_as(plans)
-        t = torch.full(plans.shape[:2], int(level), dtype=torch.long, device=plans.device)
-        eps = eps_fn(schedule.q_sample(plans, t, noise), t, context.reshape(1, -1).expand(batch, -1))
-        score = score - (eps - noise).square().mean((-1, -2))
-    return score / len(levels)
-
-
-def with_typicality(
-    objectives: PlanObjectives, typicality_fn: Callable[[torch.Tensor], torch.Tensor], weight: float
-) -> PlanObjectives:
-    """``objectives`` with ``weight * typicality_fn(x0_hat)`` added to the return (and to its breakdown).
-
-    Examples:
-        >>> import torch
-        >>> from forge_tree.modules.planning.objectives import smoothness_objectives, with_typicality
-        >>> objectives = with_typicality(smoothness_objectives(lambda z: z), lambda x0: -x0.abs().mean((-1, -2)), 2.0)
-        >>> [round(r, 4) for r in objectives.reward_fn(torch.ones(1, 4, 8)).tolist()]
-        [-2.05]
-    """
-    base = objectives.reward_fn
-
-    def reward_fn(x0_hat: torch.Tensor):
-        out = base(x0_hat)
-        typicality = typicality_fn(x0_hat)
-        if isinstance(out, tuple):
-            ret, breakdown = out
-            breakdown = breakdown.clone() if hasattr(breakdown, "clone") else dict(breakdown)
-            breakdown["typicality"] = typicality
-            return ret + weight * typicality, breakdown
-        return out + weight * typicality
-
-    return objectives._replace(reward_fn=reward_fn)
-
-
 def smoothness_objectives(
     denormalize: Denormalize, *, weights: ObjectiveWeights | None = None
 ) -> PlanObjectives:
@@ -203,9 +120,15 @@ class _SegmentScorer:
     """``psi`` and ``r_fast`` of segment edits from a node's decoded plan (cached per node)."""
 
     def __init__(
-        self, graph: SceneGraph, denormalize: Denormalize, boundaries_fn: BoundaryFn, weights: ObjectiveWeights
+        self,
+        graph: SceneGraph,
+        scorer: PlanScorer,
+        denormalize: Denormalize,
+        boundaries_fn: BoundaryFn,
+        weights: ObjectiveWeights,
     ) -> None:
-        self.graph, self.denormalize, self.boundaries_fn, self.weights = graph, denormalize, boundaries_fn, weights
+        self.graph, self.scorer, self.weights = graph, scorer, weights
+        self.denormalize, self.boundaries_fn = denormalize, boundaries_fn
         self._plan: torch.Tensor | None = None  # a strong reference, so identity stays meaningful
         self._actions: tuple[MetaAction, ...] = ()
         self._value: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -216,15 +139,15 @@ class _SegmentScorer:
             return self._value
         x0_hat = state.x0_hat
         horizon = x0_hat.shape[-2]
-        tcp = self.graph.kinematics.tcp_position(self.denormalize(x0_hat))  # [L, 3]
+        tcp = self.scorer.kinematics.tcp_position(self.denormalize(x0_hat))  # [L, 3]
         start = torch.tensor([a.start for a in actions], device=tcp.device)
         last = torch.tensor([min(a.end, horizon) - 1 for a in actions], device=tcp.device)
         here = self.graph.gripper["position"].to(tcp).expand(len(actions), 3)
         tcp_from = torch.where((start > 0).unsqueeze(-1), tcp[(start - 1).clamp_min(0)], here)
         tcp_to = tcp[last]
         distance = _boundary_distance(last.cpu(), start.cpu(), self.boundaries_fn(x0_hat), horizon)
-        progress = scoring.relation_progress(self.graph, tcp_from, tcp_to).to("cpu", torch.float64)
-        collision = scoring.straight_line_collision(self.graph, tcp_from, tcp_to).to("cpu", torch.float64)
+        progress = self.scorer.relation_progress(self.graph, tcp_from, tcp_to).to("cpu", torch.float64)
+        collision = self.scorer.straight_line_collision(self.graph, tcp_from, tcp_to).to("cpu", torch.float64)
         psi = -distance / self.weights.boundary_scale + self.weights.progress * progress
         self._plan, self._actions = x0_hat, tuple(actions)
         self._value = (psi, psi - self.weights.collision * collision)
@@ -233,54 +156,56 @@ class _SegmentScorer:
 
 def scene_graph_objectives(
     graph: SceneGraph,
+    scorer: PlanScorer,
     denormalize: Denormalize,
     boundaries_fn: BoundaryFn,
     *,
     weights: ObjectiveWeights | None = None,
     breakdown: bool = False,
-    ranking_graph: SceneGraph | None = None,
+    ranker: PlanScorer | None = None,
 ) -> PlanObjectives:
     """Objectives from a scene graph: ``R``, ``U``, boundary/progress prior, collision-aware fast reward.
 
     Args:
         graph (SceneGraph): the current scene with its goal relations.
+        scorer (PlanScorer): its potential ``U`` guides and refines the plans, its return ranks them
+            (unless ``ranker`` is given), its tolerances and collision geometry give the prior.
         denormalize (callable): normalized tokens -> joint targets (``action_normalizer.denormalize``).
         boundaries_fn (callable): ``x0_hat [L, D] -> stage-boundary token indices``.
 
     Keyword Args:
         weights (ObjectiveWeights, optional): prior and fast-reward weights.
         breakdown (bool, optional): return ``(R, score_terms)`` for decision traces. Defaults to ``False``.
-        ranking_graph (SceneGraph, optional): the same scene under other predicate options or score
-            weights, whose ``plan_return`` ranks the plans (``R``) while ``graph`` gives the
-            potential ``U`` that guides and refines them and the prior. ``None``: ``graph``.
-            Defaults to ``None``.
+        ranker (PlanScorer, optional): another scorer over the same graph whose return ranks the
+            plans (``R``) while ``scorer`` guides them. ``None``: ``scorer``. Defaults to ``None``.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from forge_tree.modules.planning.objectives import scene_graph_objectives
         >>> from forge_tree.modules.scene.graph import Relation, SceneGraph
+        >>> from forge_tree.modules.scene.scorer import PlanScorer
         >>> cube = TensorDict(position=torch.tensor([0.1, 0.0, 0.02]),
         ...     orientation=torch.tensor([1.0, 0, 0, 0]), half_size=torch.full((3,), 0.02))
         >>> scene = TensorDict(cube=cube, tcp_position=torch.tensor([0.0, 0.0, 0.2]),
         ...     tcp_orientation=torch.tensor([0.0, 1, 0, 0]), gripper_opening=torch.tensor([0.08]))
         >>> graph = SceneGraph.from_scene(scene, [Relation("grasped", "cube")])
-        >>> objectives = scene_graph_objectives(graph, lambda z: z, lambda x0: [7])
+        >>> objectives = scene_graph_objectives(graph, PlanScorer(), lambda z: z, lambda x0: [7])
         >>> objectives.reward_fn(torch.zeros(3, 16, 8)).shape
         torch.Size([3])
     """
     weights = weights or ObjectiveWeights()
-    scorer = _SegmentScorer(graph, denormalize, boundaries_fn, weights)
-    ranking = graph if ranking_graph is None else ranking_graph
+    heuristics = _SegmentScorer(graph, scorer, denormalize, boundaries_fn, weights)
+    ranking = scorer if ranker is None else ranker
 
     def reward_fn(x0_hat: torch.Tensor):
         joints = denormalize(x0_hat)
-        ret = scoring.plan_return(ranking, joints)
-        return (ret, scoring.score_terms(ranking, joints)) if breakdown else ret
+        ret = ranking.plan_return(graph, joints)
+        return (ret, ranking.score_terms(graph, joints)) if breakdown else ret
 
     return PlanObjectives(
         reward_fn=reward_fn,
-        potential_fn=lambda x0_hat: scoring.potential(graph, denormalize(x0_hat)),
-        prior_fn=lambda state, actions: scorer(state, actions)[0],
-        fast_reward_fn=lambda state, actions: scorer(state, actions)[1],
+        potential_fn=lambda x0_hat: scorer.potential(graph, denormalize(x0_hat)),
+        prior_fn=lambda state, actions: heuristics(state, actions)[0],
+        fast_reward_fn=lambda state, actions: heuristics(state, actions)[1],
     )

@@ -126,7 +126,7 @@ class PartialDenoise(nn.Module):
             (the arm joints; the gripper keeps its sampled command). ``None``: all. Defaults to ``7``.
         refine_max_step (float, optional): the most any entry of a plan may move in one refinement
             step (standardized units); a larger step is scaled down as a whole, keeping its
-            direction. A potential summed over many tokens (``ScoreWeights.wall``, ``approach``)
+            direction. A potential summed over many tokens (the ``Approach`` score term)
             otherwise takes steps of whole standard deviations and throws the plan off (PegInsertionSide,
             docs/results.md); capped, it still raised the approach term there, which
             ``refine_mode="normalized"`` lowers. ``None``: unbounded. Only for

@@ -1,15 +1,15 @@
-"""How one env's plan window is re-planned: the policy variants' planning strategies.
+"""How one env's plan window is re-planned: the policy's planners.
 
 Every strategy takes the window at a replan (token 0 = the current step) and returns it with the
 first ``n_exec`` tokens (those the policy executes next) clean:
 
-- :class:`FullSequenceReplanner` (``"diffusion_policy"``): a fresh window, plain DDIM (``eta = 0``)
-  over all tokens from ``T`` to 0; no search, no guidance;
+- :class:`FullSequenceReplanner` (``"diffusion_policy"``): a fresh window, DDIM over all tokens
+  from ``T`` to 0 at its sampler's ``eta``; no search, no guidance;
 - :class:`StageReplanner` (``"df"``): Diffusion-Forcing partial denoising, one segment at a time
   from the first noisy token to the next predicted stage boundary; greedy, one candidate,
   optional guidance;
-- :class:`SearchReplanner` (``"mctd"``, ``"mctd_no_scene_graph"``): MCTD decisions (each commits the
-  best root child of one search) until the executed tokens are clean.
+- :class:`SearchReplanner` (``"mctd"``, with a scorer or without one): MCTD decisions (each commits
+  the best root child of one search) until the executed tokens are clean.
 """
 from __future__ import annotations
 

@@ -1,8 +1,35 @@
-"""ForgeTreePolicy: the TorchRL policy that encodes, plans and executes."""
+"""ForgeTreePolicy, the TorchRL policy that encodes, plans and executes: a planner, a scorer and a list
+of execution rules, configured by a few option groups."""
 
-from forge_tree.modules.policy.policy import ForgeTreePolicy, VARIANTS
+from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions, WHOLE_WINDOW_GRID
+from forge_tree.modules.policy.planners import PLANNERS, make_replanner
+from forge_tree.modules.policy.policy import ForgeTreePolicy, SceneBuilder
+from forge_tree.modules.policy.rules import (
+    CommitThroughRelease,
+    CommitToGoal,
+    ExecutionRule,
+    HoldWhenSatisfied,
+    NewPlan,
+    Observed,
+    RULES,
+)
+from forge_tree.modules.policy.stats import EpisodeStats
 
 __all__ = [
+    "CommitThroughRelease",
+    "CommitToGoal",
+    "EpisodeStats",
+    "ExecutionOptions",
+    "ExecutionRule",
     "ForgeTreePolicy",
-    "VARIANTS",
+    "HoldWhenSatisfied",
+    "NewPlan",
+    "Observed",
+    "PLANNERS",
+    "RULES",
+    "SamplingOptions",
+    "SceneBuilder",
+    "SearchOptions",
+    "WHOLE_WINDOW_GRID",
+    "make_replanner",
 ]

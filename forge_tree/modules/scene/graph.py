@@ -1,9 +1,10 @@
 """Scene graph: objects, gripper and table with their poses, and the goal relations between them.
 
 The graph is built from the privileged ``scene`` TensorDict (``docs/interfaces.md``) and a list of
-:class:`Relation`. It evaluates the relations on the current scene (:meth:`SceneGraph.violations`,
-:meth:`SceneGraph.satisfaction`); :mod:`forge_tree.modules.scene.scoring` scores candidate plans of
-joint tokens against it through forward kinematics (potential, return and the fast heuristics).
+:class:`Relation`. It holds the scene and the goal only: the tolerances its relations are judged
+with are an argument of :meth:`SceneGraph.violations` and :meth:`SceneGraph.satisfaction`, and a
+:class:`~forge_tree.modules.scene.scorer.PlanScorer` scores candidate plans of joint tokens against it
+(with its own tolerances, collision geometry, rollout dynamics and robot model).
 
 Node names: every object sub-TensorDict of the scene is a node under its own key; ``"gripper"`` is the
 TCP (position, orientation, finger gap), ``"goal"`` the scene's ``goal_position`` where there is one,
@@ -11,21 +12,19 @@ and ``"table"`` the plane ``z = 0``.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Protocol, Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
-from forge_tree.modules.scene import predicates as P
-from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.modules.robot.rotations import quaternion_to_matrix
-from forge_tree.modules.scene.options import CollisionOptions, PredicateOptions, ScoreWeights
+from forge_tree.modules.scene import predicates as P
+from forge_tree.modules.scene.options import PredicateOptions
 
 __all__ = [
     "GOAL",
     "GRIPPER",
-    "KinematicsLike",
     "RELATION_KINDS",
     "Relation",
     "SceneGraph",
@@ -82,14 +81,6 @@ class Relation(NamedTuple):
     b: str | None = None
 
 
-class KinematicsLike(Protocol):
-    """What the graph needs from a robot model (:class:`~forge_tree.modules.robot.kinematics.PandaKinematics`)."""
-
-    def tcp_position(self, joints: Tensor) -> Tensor: ...
-
-    def link_capsules(self, joints: Tensor) -> tuple[Tensor, Tensor, Tensor]: ...
-
-
 class SceneState(NamedTuple):
     """The moving part of a scene: what a plan changes. Sizes stay in the graph.
 
@@ -116,6 +107,11 @@ def _check_finite(name: str, key: str, value: Tensor) -> None:
 class SceneGraph:
     """Objects, gripper and table with poses and sizes, and the task's goal relations.
 
+    The graph is the scene and the goal, nothing else: the tolerances of its relations are passed to
+    :meth:`violations` (:class:`~forge_tree.modules.scene.options.PredicateOptions`), and plans are
+    scored by a :class:`~forge_tree.modules.scene.scorer.PlanScorer`, so ranking by another score is
+    another scorer over the same graph.
+
     Args:
         objects: TensorDict of batch ``[*S, N]`` with ``position [3]``, ``orientation [4]`` (wxyz)
             and ``half_size [3]``; ``S`` is the scene batch (``[]`` for one scene).
@@ -126,15 +122,9 @@ class SceneGraph:
 
     Keyword Args:
         goal_position: ``[*S, 3]``, the ``"goal"`` node.
-        kinematics: robot model for plan scoring; default
-            :class:`~forge_tree.modules.robot.kinematics.PandaKinematics` in the scene's dtype, built on first use.
-        predicates: :class:`~forge_tree.modules.scene.options.PredicateOptions`.
-        collisions: :class:`~forge_tree.modules.scene.options.CollisionOptions`.
-        weights: :class:`~forge_tree.modules.scene.options.ScoreWeights` of the potential and return.
-        closed_threshold: gripper commands below this count as closed (``pd_joint_pos``: 1 open,
-            -1 closed).
 
-    Plans are joint tokens ``[*S, *B, L, 8]``: the scene batch dims lead and the plan may add more.
+    Scene tensors are ``[*S, ...]``; states judged against the graph may add batch dims after the
+    scene's (``[*S, *B, ...]``, e.g. the tokens of candidate plans).
 
     Examples:
         >>> import torch
@@ -145,7 +135,7 @@ class SceneGraph:
         ...     tcp_position=torch.tensor([0.0, 0.0, 0.2]), tcp_orientation=torch.tensor([0.0, 1, 0, 0]),
         ...     gripper_opening=torch.tensor([0.08]))
         >>> graph = SceneGraph.from_scene(scene, [Relation("on_top", "cubeA", "cubeB")])
-        >>> graph.violations()  # 14.14 cm apart (2 cm tolerated) + 4 cm too low (1 cm tolerated)
+        >>> graph.violations(PredicateOptions())  # 14.14 cm apart (2 cm tolerated) + 4 cm too low (1 cm tolerated)
         tensor([0.1514])
     """
 
@@ -157,11 +147,6 @@ class SceneGraph:
         relations: Sequence[Relation],
         *,
         goal_position: Tensor | None = None,
-        kinematics: KinematicsLike | None = None,
-        predicates: PredicateOptions | None = None,
-        collisions: CollisionOptions | None = None,
-        weights: ScoreWeights | None = None,
-        closed_threshold: float = 0.0,
     ) -> None:
         self.object_names = tuple(object_names)
         for reserved in (GRIPPER, GOAL, TABLE):
@@ -176,52 +161,27 @@ class SceneGraph:
         self.gripper = gripper
         self.goal_position = goal_position
         self.relations = tuple(Relation(*r) for r in relations)
-        self.predicate_options = predicates or PredicateOptions()
-        self.collision_options = collisions or CollisionOptions()
-        self.weights = weights or ScoreWeights()
-        self.closed_threshold = closed_threshold
-        self._kinematics = kinematics
         self._index = {name: i for i, name in enumerate(self.object_names)}
         for relation in self.relations:
             self._validate(relation)
         self.object_rotation = quaternion_to_matrix(objects["orientation"])
         self.tcp_rotation = quaternion_to_matrix(gripper["orientation"])
         self.object_half_height = P.vertical_half_extent(self.object_rotation, objects["half_size"])
-        self.closed_width = 2.0 * objects["half_size"].min(-1).values + self.predicate_options.grasp_slack
         self.grasp_axis = P.grasp_axis(self.object_rotation, objects["half_size"])
         named = {name for r in self.relations for name in (r.a, r.b)}
-        self.related_objects = torch.tensor(
-            [name in named for name in self.object_names], dtype=torch.bool, device=objects.device
-        )
-        unknown = set(self.collision_options.open_objects) - set(self.object_names)
-        if unknown:
-            raise ValueError(
-                f"CollisionOptions.open_objects names {sorted(unknown)}, not objects of this scene: {list(self.object_names)}"
-            )
-        self.open_objects = torch.tensor(
-            [name in self.collision_options.open_objects for name in self.object_names],
-            dtype=torch.bool,
-            device=objects.device,
-        )
+        self.related_objects = self.object_mask(named & set(self.object_names))
 
     @classmethod
     def from_scene(
         cls,
         scene: TensorDictBase,
         relations: Sequence[Relation],
-        *,
-        kinematics: KinematicsLike | None = None,
-        predicates: PredicateOptions | None = None,
-        collisions: CollisionOptions | None = None,
-        weights: ScoreWeights | None = None,
-        closed_threshold: float = 0.0,
     ) -> SceneGraph:
         """Build the graph from a ``scene`` TensorDict (format in ``docs/interfaces.md``).
 
         Every sub-TensorDict of ``scene`` is an object; ``tcp_position``, ``tcp_orientation`` and
         ``gripper_opening`` (and, optionally, the arm's ``arm_joints [7]``) make the gripper node;
-        ``goal_position`` (optional) the goal node. The
-        keyword arguments are those of :class:`SceneGraph`.
+        ``goal_position`` (optional) the goal node.
 
         Raises:
             KeyError: a required entry is missing, or a relation names a node the scene lacks.
@@ -281,18 +241,7 @@ class SceneGraph:
         if "goal_position" in scene.keys():
             goal = scene.get("goal_position").to(dtype)
             _check_finite(GOAL, "position", goal)
-        return cls(
-            objects,
-            gripper,
-            names,
-            relations,
-            goal_position=goal,
-            kinematics=kinematics,
-            predicates=predicates,
-            collisions=collisions,
-            weights=weights,
-            closed_threshold=closed_threshold,
-        )
+        return cls(objects, gripper, names, relations, goal_position=goal)
 
     # ----------------------------------------------------------------------------------- validation
     def _node_type(self, name: str | None) -> str:
@@ -324,15 +273,6 @@ class SceneGraph:
             raise ValueError(f"relation {relation} relates a node to itself")
 
     # -------------------------------------------------------------------------------------- access
-    @property
-    def kinematics(self) -> KinematicsLike:
-        """The robot model (a default :class:`PandaKinematics` is built on first use)."""
-        if self._kinematics is None:
-            self._kinematics = PandaKinematics(dtype=self.objects["position"].dtype).to(
-                self.objects["position"].device
-            )
-        return self._kinematics
-
     def index(self, name: str) -> int:
         """Index of an object node in the ``N`` dimension."""
         if name not in self._index:
@@ -357,57 +297,48 @@ class SceneGraph:
         """The scene's current :class:`SceneState`."""
         return SceneState(self.objects["position"], self.gripper["position"], self.gripper["opening"])
 
-    def held_objects(self, state: SceneState | None = None) -> Tensor:
-        """``[..., N]`` bool: the one object (at most) that ``grasped`` holds in ``state``.
-
-        With the attach model's drag on (``PredicateOptions.drag_height > 0``) an object also needs
-        the finger gap wider than half its thinnest width: fingers closed past it press on it, empty,
-        and drag it rather than hold it.
-        """
-        state = self.state() if state is None else state
-        ndim = state.tcp_position.dim() - 1
-        tcp = state.tcp_position.unsqueeze(-2)
-        reach_point = P.grasp_point(state.object_position, self.align(self.grasp_axis, ndim), tcp)
-        closed_width = self.align(self.closed_width, ndim)
-        opening = state.gripper_opening.unsqueeze(-1)
-        phi = P.grasped_violation(
-            reach_point, tcp, opening, closed_width, radius=self.predicate_options.grasp_radius
+    def object_mask(self, names: Sequence[str] | set[str]) -> Tensor:
+        """``[N]`` bool, True on the objects named (every name must be an object of the scene)."""
+        unknown = set(names) - set(self.object_names)
+        if unknown:
+            raise ValueError(f"{sorted(unknown)} are not objects of this scene: {list(self.object_names)}")
+        return torch.tensor(
+            [name in names for name in self.object_names], dtype=torch.bool, device=self.objects.device
         )
-        if self.predicate_options.drag_height > 0.0:
-            empty = opening <= (closed_width - self.predicate_options.grasp_slack) / 2.0
-            phi = torch.where(empty, torch.full_like(phi, float("inf")), phi)
-        distance = (reach_point - tcp).norm(dim=-1)
-        candidate = torch.where(phi <= 0, distance, torch.full_like(distance, float("inf")))
-        nearest = candidate.argmin(-1, keepdim=True)
-        one_hot = torch.arange(len(self.object_names), device=phi.device) == nearest
-        return one_hot & (phi <= 0).any(-1, keepdim=True)
+
+    def closed_width(self, tolerances: PredicateOptions) -> Tensor:
+        """``[*S, N]`` the finger gap (m) below which a gripper on an object holds it (``grasped``)."""
+        return 2.0 * self.objects["half_size"].min(-1).values + tolerances.grasp_slack
 
     # ---------------------------------------------------------------------------------- relations
-    def violations(self, state: SceneState | None = None) -> Tensor:
+    def violations(self, tolerances: PredicateOptions, state: SceneState | None = None) -> Tensor:
         """``phi_r >= 0`` of every relation, ``[..., R]`` (zero where a relation holds).
 
         Args:
+            tolerances: what each relation tolerates (:class:`~forge_tree.modules.scene.options.PredicateOptions`).
             state: the state to judge, batch ``[*S, *B]``; default the current scene.
         """
         state = self.state() if state is None else state
         if not self.relations:
             return state.tcp_position.new_zeros(state.tcp_position.shape[:-1] + (0,))
-        return torch.stack([self._violation(relation, state) for relation in self.relations], dim=-1)
+        return torch.stack([self._violation(relation, tolerances, state) for relation in self.relations], dim=-1)
 
-    def wall_violation(self, state: SceneState | None = None) -> Tensor:
+    def wall_violation(self, tolerances: PredicateOptions, state: SceneState | None = None) -> Tensor:
         """``[...]`` :func:`~forge_tree.modules.scene.predicates.wall_violation` summed over ``inserted`` relations.
 
-        Zero without one; ``PredicateOptions.inserted_slack`` widens the clearance as for ``inserted``.
+        Zero without one; ``tolerances.inserted_slack`` widens the clearance as for ``inserted``.
         """
-        return self._inserted_bars(P.wall_violation, state)
+        return self._inserted_bars(P.wall_violation, state, slack=tolerances.inserted_slack)
 
-    def approach_violation(self, state: SceneState | None = None) -> Tensor:
+    def approach_violation(self, tolerances: PredicateOptions, state: SceneState | None = None) -> Tensor:
         """``[...]`` :func:`~forge_tree.modules.scene.predicates.approach_violation` summed over ``inserted``
-        relations, ``PredicateOptions.approach_standoff`` before each hole's face.
+        relations, ``tolerances.approach_standoff`` before each hole's face.
 
-        Zero without one; ``PredicateOptions.inserted_slack`` widens the clearance as for ``inserted``.
+        Zero without one; ``tolerances.inserted_slack`` widens the clearance as for ``inserted``.
         """
-        return self._inserted_bars(P.approach_violation, state, standoff=self.predicate_options.approach_standoff)
+        return self._inserted_bars(
+            P.approach_violation, state, slack=tolerances.inserted_slack, standoff=tolerances.approach_standoff
+        )
 
     def insertion_depth(self, state: SceneState | None = None) -> Tensor:
         """``[..., K]`` :func:`~forge_tree.modules.scene.predicates.insertion_depth` of each of the ``K``
@@ -421,9 +352,7 @@ class SceneGraph:
     def _inserted_bars(self, predicate, state: SceneState | None, **options) -> Tensor:
         state = self.state() if state is None else state
         total = state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
-        for value in self._per_inserted_bar(
-            predicate, state, slack=self.predicate_options.inserted_slack, **options
-        ):
+        for value in self._per_inserted_bar(predicate, state, **options):
             total = total + value
         return total
 
@@ -442,13 +371,13 @@ class SceneGraph:
             for _, a, b in (r for r in self.relations if r.kind == "inserted")
         ]
 
-    def satisfaction(self, state: SceneState | None = None) -> Tensor:
+    def satisfaction(self, tolerances: PredicateOptions, state: SceneState | None = None) -> Tensor:
         """``sat_r = 2 sigmoid(-gamma phi_r)`` in ``(0, 1]`` of every relation, ``[..., R]``."""
-        return P.satisfaction(self.violations(state), self.gammas())
+        return P.satisfaction(self.violations(tolerances, state), self.gammas(tolerances))
 
-    def gammas(self) -> Tensor:
+    def gammas(self, tolerances: PredicateOptions) -> Tensor:
         """``[R]`` sharpness of each relation (angular ones use ``angular_gamma``)."""
-        options = self.predicate_options
+        options = tolerances
         dtype = self.objects["position"].dtype
         return torch.tensor(
             [options.angular_gamma if r.kind in _ANGULAR else options.gamma for r in self.relations],
@@ -485,8 +414,7 @@ class SceneGraph:
         half_size = self._object_static(self.objects["half_size"], name, ndim)
         return P.vertical_half_extent(self._rotation(name, state, ndim), half_size)
 
-    def _violation(self, relation: Relation, state: SceneState) -> Tensor:
-        options = self.predicate_options
+    def _violation(self, relation: Relation, options: PredicateOptions, state: SceneState) -> Tensor:
         ndim = state.tcp_position.dim() - 1
         kind, a, b = relation
         if kind == "grasped":
@@ -494,7 +422,7 @@ class SceneGraph:
                 self._grasp_point(a, state, ndim),
                 state.tcp_position,
                 state.gripper_opening,
-                self._object_static(self.closed_width, a, ndim),
+                self._object_static(self.closed_width(options), a, ndim),
                 radius=options.grasp_radius,
             )
         if kind == "released":
@@ -502,7 +430,7 @@ class SceneGraph:
                 self._grasp_point(a, state, ndim),
                 state.tcp_position,
                 state.gripper_opening,
-                self._object_static(self.closed_width, a, ndim),
+                self._object_static(self.closed_width(options), a, ndim),
                 radius=options.grasp_radius,
             )
         if kind == "aligned_with":

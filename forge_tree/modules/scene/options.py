@@ -1,13 +1,15 @@
-"""Options of the scene graph and of plan scoring, as frozen dataclasses of plain numbers.
+"""What plan scoring assumes besides the scene: tolerances, collision geometry and rollout dynamics.
 
-Recipes build them from hydra groups (``PredicateOptions(**cfg.predicates)``); the library itself only
-sees the dataclasses.
+Frozen dataclasses of plain numbers. Recipes build them from hydra groups
+(``PredicateOptions(**cfg.predicates)``); the library itself only sees the dataclasses. None of them
+lives in the scene graph: a :class:`~forge_tree.modules.scene.scorer.PlanScorer` holds them, and
+the graph's relation methods take the tolerances as an argument.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["CollisionOptions", "PredicateOptions", "ScoreWeights"]
+__all__ = ["CollisionOptions", "PredicateOptions", "RolloutDynamics"]
 
 
 @dataclass(frozen=True)
@@ -38,18 +40,6 @@ class PredicateOptions:
             further off (PegInsertionSide demos, tests/envs/test_scenes.py).
         approach_standoff: ``approach``: how far before a hole's face the inserted bar must be
             lined up with its axis (m; the motion planner's pre-insertion pose is 1 cm before it).
-        attach_rotation: the attach model moves a held object rigidly with the plan's TCP pose, so
-            turning the wrist turns it (and swings a peg held near its end); ``False``: held
-            objects only translate with the TCP and keep their orientation (sessions 1-9).
-        tracking_gain: the joint controller as the plan rollout sees it: each token's arm joints
-            move ``g`` of the way from the last ones to the token's targets, from the scene's
-            observed ``arm_joints`` (``q_t = q_{t-1} + g (a_t - q_{t-1})``). ManiSkill's Panda under
-            ``pd_joint_pos`` follows that with ``g`` about 0.4 (about 1.5 steps behind a ramp;
-            tests/envs/test_joint_tracking.py). ``1.0``: the arm reaches every target at once.
-        drag_radius: the attach model's drag (:func:`~forge_tree.modules.scene.attach.attach_rollout`):
-            a closed gripper holding nothing drags an object whose centre is this close to the TCP
-            horizontally (m).
-        drag_height: ... and less than this below the TCP (m); ``0`` (the default): no dragging.
 
     Examples:
         >>> PredicateOptions(on_top_horizontal_tolerance=0.01).gamma
@@ -71,19 +61,48 @@ class PredicateOptions:
     inserted_depth: float = 0.015
     inserted_slack: float = 0.001
     approach_standoff: float = 0.01
-    attach_rotation: bool = True
+
+
+@dataclass(frozen=True)
+class RolloutDynamics:
+    """What a plan does to the scene beyond the attach model's grasp (:mod:`forge_tree.modules.scene.rollout`).
+
+    Held objects always move rigidly with the plan's TCP pose (turning the wrist turns them) where the
+    robot model gives the TCP's orientation.
+
+    Attributes:
+        tracking_gain: the joint controller as the plan rollout sees it: each token's arm joints
+            move ``g`` of the way from the last ones to the token's targets, from the scene's
+            observed ``arm_joints`` (``q_t = q_{t-1} + g (a_t - q_{t-1})``). ManiSkill's Panda under
+            ``pd_joint_pos`` follows that with ``g`` about 0.4 (about 1.5 steps behind a ramp;
+            tests/envs/test_joint_tracking.py). ``1.0``: the arm reaches every target at once.
+        drag_radius: the attach model's drag (:func:`~forge_tree.modules.scene.attach.attach_rollout`):
+            a closed gripper holding nothing drags an object whose centre is this close to the TCP
+            horizontally (m).
+        drag_height: ... and less than this below the TCP (m); ``0`` (the default): no dragging.
+
+    Examples:
+        >>> RolloutDynamics(drag_height=0.03).drags
+        True
+    """
+
     tracking_gain: float = 1.0
     drag_radius: float = 0.02
     drag_height: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 < float(self.tracking_gain) <= 1.0:
-            raise ValueError(f"PredicateOptions.tracking_gain must be in (0, 1], got {self.tracking_gain}")
+            raise ValueError(f"RolloutDynamics.tracking_gain must be in (0, 1], got {self.tracking_gain}")
         if float(self.drag_height) < 0.0 or float(self.drag_radius) <= 0.0:
             raise ValueError(
-                "PredicateOptions.drag_height must be >= 0 and drag_radius > 0, "
+                "RolloutDynamics.drag_height must be >= 0 and drag_radius > 0, "
                 f"got {self.drag_height} and {self.drag_radius}"
             )
+
+    @property
+    def drags(self) -> bool:
+        """Whether a closed, empty gripper drags what it presses on."""
+        return float(self.drag_height) > 0.0
 
 
 @dataclass(frozen=True)
@@ -126,64 +145,3 @@ class CollisionOptions:
     tcp_table_clearance: float = 0.0
     iterations: int = 14
     open_objects: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class ScoreWeights:
-    """Weights of the plan potential ``U`` and return ``R`` (:mod:`forge_tree.modules.scene.scoring`).
-
-    Attributes:
-        terminal: final TCP vs ``final_goal`` (m^2).
-        stage: TCP at stage ends vs ``stage_goal`` (m^2).
-        reach: soft minimum TCP distance (m^2) to objects that unmet relations need moved.
-        relation: sum of ``phi_r`` on the final state (``U`` only).
-        path: mean over the plan's tokens of ``sum_r phi_r`` at each token (``U`` only; off by
-            default): a pull towards the goal along the whole plan, not at its end alone (a peg
-            must be on the hole's axis before it reaches the hole).
-        wall: :func:`~forge_tree.modules.scene.predicates.wall_violation` of every ``inserted`` relation,
-            summed over the plan's tokens (m; ``U`` and ``R``, off by default): a held bar that
-            sweeps through the wall around its hole, which a simulated peg cannot.
-        approach: :func:`~forge_tree.modules.scene.predicates.approach_violation` of every ``inserted``
-            relation, summed over the plan's tokens (m; ``U`` and ``R``, off by default): a held
-            bar that nears its hole's face off the axis, where a plan can still line it up.
-        retreat: depth lost by an entered bar from token to token, summed (m; ``U`` and ``R``, off by
-            default): a plan that pulls an inserted peg back out to push it in again, which nothing
-            else scores while its end is in the hole (PegInsertionSide traces, docs/results.md).
-        overlap: boxes of two objects (but open ones) overlapping, summed over the plan's tokens
-            and the pairs (m; ``U`` and ``R``, off by default): the smallest axis overlap of their
-            world-aligned bounding boxes, so a held cube dragged across or pressed into the cube it
-            is placed on counts, and one resting on it does not (StackCube traces, docs/results.md).
-        settle: how far each object a plan lets go moved over the ``settle_tokens`` tokens before
-            the release, summed (m; ``U`` and ``R``, off by default): the simulated arm lags its
-            joint targets by a few tokens, so a cube let go while still moving drops where the arm
-            was, not where the plan put it (StackCube traces, docs/results.md).
-        settle_tokens: the window of ``settle`` (tokens).
-        satisfaction: mean ``sat_r`` on the final state (``R`` only).
-        collision: link/object/table penalties (m^2, summed over tokens).
-        roughness: second difference of the arm joints at segment boundaries (rad^2, ``R`` only).
-        reach_temperature: soft-minimum temperature of ``reach`` (m).
-
-    Examples:
-        >>> ScoreWeights(collision=50.0).collision
-        50.0
-    """
-
-    terminal: float = 1.0
-    stage: float = 1.0
-    reach: float = 1.0
-    relation: float = 1.0
-    path: float = 0.0
-    wall: float = 0.0
-    approach: float = 0.0
-    retreat: float = 0.0
-    overlap: float = 0.0
-    settle: float = 0.0
-    settle_tokens: int = 8
-    satisfaction: float = 1.0
-    collision: float = 10.0
-    roughness: float = 0.1
-    reach_temperature: float = 0.01
-
-    def __post_init__(self) -> None:
-        if int(self.settle_tokens) < 1:
-            raise ValueError(f"ScoreWeights.settle_tokens must be at least 1, got {self.settle_tokens}")

@@ -294,8 +294,7 @@ def insertion_depth(
     """``d(A, B) = e_x + h_B^x``: how far bar A's end is past hole B's face (m; negative before it).
 
     ``e`` is the end of A nearer B's centre in B's frame, and the face lies at ``x = -h_B^x``, as in
-    :func:`wall_violation`. A plan's ``retreat`` term (:mod:`~forge_tree.modules.scene.scoring`)
-    sums how much this falls from token to token once the bar is in.
+    :func:`wall_violation`. The evaluation reports it as how far a peg went in.
 
     Examples:
         >>> hole = (torch.zeros(3), torch.eye(3), torch.tensor([0.1, 0.023, 0.023]))

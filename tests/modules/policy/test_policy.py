@@ -13,14 +13,27 @@ from forge_tree.modules.diffusion.transformer import DiffusionHead
 from forge_tree.modules.diffusion.encoders import StateEncoder
 from forge_tree.modules.planning.meta_actions import MetaAction, MetaActionSpace
 from forge_tree.modules.planning.plan_window import PlanWindow, predicted_boundaries, shift_window
-from forge_tree.modules.policy.policy import VARIANTS, ForgeTreePolicy
+from forge_tree.modules.policy import (
+    CommitThroughRelease,
+    CommitToGoal,
+    ExecutionOptions,
+    ExecutionRule,
+    ForgeTreePolicy,
+    HoldWhenSatisfied,
+    SamplingOptions,
+    SearchOptions,
+    make_replanner,
+)
 from forge_tree.modules.scene.graph import Relation, SceneGraph
-from forge_tree.modules.scene.options import PredicateOptions, ScoreWeights
+from forge_tree.modules.scene.options import PredicateOptions
+from forge_tree.modules.scene.scorer import PlanScorer
 from forge_tree.modules.diffusion.schedules import CosineSchedule
-from forge_tree.modules.scene import scoring
 
 D_OBS, L, N_EXEC, STEPS = 10, 32, 4, 8
 HOME = (0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8, 0.0)
+# the evaluation's variants as the policy's parts: a planner, and a scorer where one guides
+VARIANTS = ("diffusion_policy", "df", "mctd", "mctd_no_scene_graph")
+GRID = MetaActionSpace(lengths=(8,), strides=(4,), guidance=(0.0, 1.0), start_window=8)
 
 
 def tiny_head(seed: int = 0, context_dim: int = D_OBS) -> DiffusionHead:
@@ -46,17 +59,30 @@ def pick_scene_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
     return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal")])
 
 
-def make_policy(variant: str = "df", *, head: nn.Module | None = None, **overrides) -> ForgeTreePolicy:
-    options = dict(
-        variant=variant, scene_graph_fn=pick_scene_graph, n_exec=N_EXEC, num_inference_steps=STEPS, stride=2,
-        num_simulations=2, max_children=4, seed=0,
-        meta_actions=MetaActionSpace(lengths=(8,), strides=(4,), guidance=(0.0, 1.0), start_window=8),
+def make_policy(
+    variant: str = "df",
+    *,
+    head: nn.Module | None = None,
+    normalizer_: Normalizer | None = None,
+    execution: dict | None = None,
+    sampling: dict | None = None,
+    search: dict | None = None,
+    **options,
+) -> ForgeTreePolicy:
+    """A small policy of ``variant`` (:data:`VARIANTS`): a few tokens per replan, a small grid."""
+    sampling = {"num_inference_steps": STEPS, "stride": 2, **(sampling or {})}
+    scored = variant == "mctd" or (variant == "df" and sampling.get("guidance", 0.0) != 0)
+    options.setdefault("scorer", PlanScorer() if scored else None)
+    options.setdefault("scene_builder", pick_scene_graph)
+    options.setdefault("seed", 0)
+    return ForgeTreePolicy(
+        head if head is not None else tiny_head(), StateEncoder(D_OBS), normalizer_ or normalizer(),
+        planner=options.pop("planner", "mctd" if variant.startswith("mctd") else variant),
+        execution={"n_exec": N_EXEC, "warm_start_level": 600, **(execution or {})},
+        sampling=sampling,
+        search={"num_simulations": 2, "max_children": 4, "meta_actions": GRID, **(search or {})},
+        **options,
     )
-    if variant == "mctd_no_scene_graph":
-        options["meta_actions"] = MetaActionSpace(lengths=(8,), strides=(4,), guidance=(0.0,), start_window=8)
-    options.update(overrides)
-    normalizer_ = options.pop("normalizer", normalizer())
-    return ForgeTreePolicy(head if head is not None else tiny_head(), StateEncoder(D_OBS), normalizer_, **options)
 
 
 def observation_td(batch: tuple[int, ...], seed: int = 0) -> TensorDict:
@@ -122,7 +148,7 @@ def test_committed_tokens_do_not_change_until_the_next_replan(variant):
 
 def test_replan_warm_starts_from_the_remaining_tokens():
     generator = torch.Generator().manual_seed(5)
-    policy = make_policy("df", generator=generator, seed=None, warm_start_level=600)
+    policy = make_policy("df", generator=generator, seed=None, execution={"warm_start_level": 600})
     td = observation_td((1,))
     for _ in range(N_EXEC):
         policy(td.clone())
@@ -147,7 +173,9 @@ def test_replan_warm_starts_from_the_remaining_tokens():
 
 def test_warm_start_level_zero_carries_the_previous_plan_over():
     # segments of 2 * n_exec: the first replan leaves tokens n_exec..2 n_exec clean for the next one
-    policy = make_policy("df", warm_start_level=0, segment_lengths=(2 * N_EXEC, 2 * N_EXEC))
+    policy = make_policy(
+        "df", execution={"warm_start_level": 0}, sampling={"segment_lengths": (2 * N_EXEC, 2 * N_EXEC)}
+    )
     td = observation_td((1,))
     for _ in range(N_EXEC):
         policy(td.clone())
@@ -181,12 +209,13 @@ def test_predicted_boundaries_are_last_tokens_before_gripper_switches():
 @pytest.mark.parametrize(
     "variant, options",
     [
-        ("df", dict(guidance=1e4, temperature=10.0)),
-        ("mctd", dict(meta_actions=MetaActionSpace(lengths=(8,), strides=(4,), guidance=(1e4,), temperatures=(10.0,)))),
+        ("df", dict(sampling=dict(guidance=1e4, temperature=10.0))),
+        ("mctd", dict(search=dict(meta_actions=MetaActionSpace(lengths=(8,), strides=(4,), guidance=(1e4,),
+                                                                temperatures=(10.0,))))),
     ],
 )
 def test_actions_stay_inside_joint_limits_under_extreme_guidance(variant, options):
-    policy = make_policy(variant, normalizer=normalizer(std=2.0), **options)
+    policy = make_policy(variant, normalizer_=normalizer(std=2.0), **options)
     low, high = policy.action_low, policy.action_high
     raw = []
     for step in range(2 * N_EXEC):
@@ -229,7 +258,7 @@ def test_nfe_accounting_matches_network_calls(variant):
 
 @pytest.mark.parametrize("stride, steps", [(1, STEPS), (2, STEPS // 2)])
 def test_diffusion_policy_spends_one_evaluation_per_ddim_step(stride, steps):
-    policy = make_policy("diffusion_policy", stride=stride)
+    policy = make_policy("diffusion_policy", sampling={"stride": stride})
     for _ in range(N_EXEC + 1):
         policy(observation_td((1,)))
     assert policy.stats()[0]["replan_nfe"] == [steps, steps]
@@ -259,7 +288,7 @@ def test_nan_observation_is_refused_naming_the_key():
 
 def test_context_of_the_wrong_width_is_refused():
     with pytest.raises(ValueError, match="context_dim=12"):
-        ForgeTreePolicy(tiny_head(context_dim=12), StateEncoder(D_OBS), normalizer(), variant="df")
+        ForgeTreePolicy(tiny_head(context_dim=12), StateEncoder(D_OBS), normalizer(), planner="df")
 
     class Misdeclared(nn.Module):  # declares the right width but returns another: caught at the first call
         context_dim = D_OBS
@@ -267,43 +296,77 @@ def test_context_of_the_wrong_width_is_refused():
         def forward(self, observation, instruction=None):
             return observation[:, :3]
 
-    policy = ForgeTreePolicy(tiny_head(), Misdeclared(), normalizer(), variant="df")
+    policy = ForgeTreePolicy(tiny_head(), Misdeclared(), normalizer(), planner="df")
     with pytest.raises(ValueError, match=r"context of shape \(1, 3\)"):
         policy(observation_td((1,)))
 
 
 def test_bad_options_are_refused():
     with pytest.raises(ValueError, match="budget"):
-        make_policy("mctd", num_simulations=0)
-    with pytest.raises(ValueError, match="unknown variant"):
+        make_policy("mctd", search={"num_simulations": 0})
+    with pytest.raises(ValueError, match="unknown planner"):
         make_policy("beam_search")
-    with pytest.raises(ValueError, match="scene_graph_fn"):
-        make_policy("mctd", scene_graph_fn=None)
+    with pytest.raises(ValueError, match="give a scene_builder"):
+        make_policy("mctd", scene_builder=None)
     with pytest.raises(ValueError, match="n_exec"):
-        make_policy("df", n_exec=L + 1)
+        make_policy("df", execution={"n_exec": L + 1})
+    with pytest.raises(ValueError, match="are not SamplingOptions options"):
+        make_policy("df", sampling={"refine_mode": "smoothed"})  # one refinement now: normalized steps
+    with pytest.raises(ValueError, match="never reads a scorer"):
+        make_policy("diffusion_policy", scorer=PlanScorer())  # the baseline plans without one
+    with pytest.raises(ValueError, match="df' with guidance != 0 needs a scorer"):
+        make_policy("df", sampling={"guidance": 1.0}, scorer=None)
+    with pytest.raises(TypeError, match="ExecutionRule instances"):
+        make_policy("df", rules=[lambda plan: None])
 
 
 def test_meta_actions_from_a_config_mapping():
     # what hydra passes: whole-window edits from the frontier, so one decision leaves the window clean
-    policy = make_policy("mctd", meta_actions={"lengths": [L], "strides": [4], "guidance": [0.0, 1.0], "start_window": 0})
+    grid = {"lengths": [L], "strides": [4], "guidance": [0.0, 1.0], "start_window": 0}
+    policy = make_policy("mctd", search={"meta_actions": grid})
     assert policy.replanner.planner.meta_actions.lengths == (L,)
     policy(observation_td((1,)))
     window = policy.plan_window(0)
     assert (window.t == 0).all() and policy.stats()[0]["replan_nfe"][0] > 0
     with pytest.raises(ValueError, match="not MetaActionSpace options"):
-        make_policy("mctd", meta_actions={"lenghts": [8]})
-    with pytest.raises(ValueError, match="no potential"):
-        make_policy("mctd_no_scene_graph", meta_actions={"guidance": [1.0]})
-    no_graph = make_policy("mctd_no_scene_graph", meta_actions={"lengths": [8]})
-    assert no_graph.replanner.planner.meta_actions.guidance == (0.0,)
+        make_policy("mctd", search={"meta_actions": {"lenghts": [8]}})
+    # a search without a scorer has no potential: every guidance weight is 0, as many children
+    no_graph = make_policy("mctd_no_scene_graph", search={"meta_actions": {"lengths": [8], "guidance": [0.0, 1.0]}})
+    assert no_graph.replanner.planner.meta_actions.guidance == (0.0, 0.0)
+    assert make_policy("mctd_no_scene_graph").replanner.planner.meta_actions.guidance == (0.0, 0.0)
+    assert grid["guidance"] == [0.0, 1.0]  # the caller's options are not modified
+    with pytest.raises(ValueError, match="no potential to guide with"):
+        make_policy("mctd_no_scene_graph", search={"meta_actions": [MetaAction(0, 8, 4, 1.0)]})
 
 
-def test_widening_through_planner_options_spends_the_budget_on_new_candidates():
-    whole_window = {"lengths": [L], "strides": [4], "guidance": [0.0], "start_window": 0}
+def test_the_library_defaults_are_the_measured_ones():
+    policy = ForgeTreePolicy(tiny_head(), StateEncoder(D_OBS), normalizer(), planner="mctd", scorer=PlanScorer(),
+                             scene_builder=pick_scene_graph)
+    assert (policy.n_exec, policy.warm_start_level) == (min(32, L), 1000)
+    planner = policy.replanner.planner
+    assert planner.meta_actions.lengths == (64,) and planner.meta_actions.start_window == 0
+    assert planner.meta_actions.temperatures == (1.0, 0.75, 0.5, 0.25) and planner.max_children == 8
+    assert planner.denoiser.eta == 1.0 and planner.denoiser.refine_mode == "normalized"
+    assert policy.replanner.completion.stride == 4 and policy.rules == ()
+
+
+def test_a_replanner_built_by_hand_is_a_planner_too():
+    """Options the groups do not carry (MCTDPlanner's widening, ...) come with a planner built by hand."""
+    from forge_tree.modules.planning.mctd import MCTDPlanner
+    from forge_tree.modules.planning.partial_denoise import PartialDenoise
+    from forge_tree.modules.planning.replanners import SearchReplanner, StageReplanner
+
+    whole_window = MetaActionSpace(lengths=(L,), strides=(4,), guidance=(0.0,), start_window=0)
     nfe = {}
     for widen in (False, True):
-        policy = make_policy("mctd", meta_actions=whole_window, num_simulations=3, planner_options={"widen": widen})
-        assert policy.replanner.planner.widen is widen
+        head = tiny_head()
+        denoiser = PartialDenoise(head, num_inference_steps=STEPS)
+        search = SearchReplanner(
+            MCTDPlanner(denoiser, meta_actions=whole_window, num_simulations=3, widen=widen), StageReplanner(denoiser),
+            uses_scene=True,
+        )
+        policy = make_policy("mctd", head=head, planner=search)
+        assert policy.replanner is search
         policy(observation_td((1,)))
         nfe[widen] = policy.stats()[0]["replan_nfe"][0]
     # one whole-window child (guidance 0, temperature 1): without widening the budget re-scores it,
@@ -313,7 +376,7 @@ def test_widening_through_planner_options_spends_the_budget_on_new_candidates():
 
 def test_planner_fallback_warns_and_keeps_the_plan(caplog):
     # the only meta-action edits tokens 16..23; once they are clean no candidate is left
-    policy = make_policy("mctd_no_scene_graph", meta_actions=[MetaAction(16, 8, 4)])
+    policy = make_policy("mctd_no_scene_graph", search={"meta_actions": [MetaAction(16, 8, 4)]})
     with caplog.at_level(logging.WARNING):
         action = policy(observation_td((1,)))["action"]
     assert any("no candidate" in r.getMessage() for r in caplog.records)
@@ -324,7 +387,7 @@ def test_planner_fallback_warns_and_keeps_the_plan(caplog):
 
 
 def test_reset_is_init_and_step_count_start_new_episodes():
-    policy = make_policy("diffusion_policy", n_exec=8)
+    policy = make_policy("diffusion_policy", execution={"n_exec": 8})
     td = observation_td((2, 1))
     policy(td.clone())
     policy(td.clone())
@@ -359,8 +422,10 @@ def _maniskill_policy(env, **overrides) -> ForgeTreePolicy:
     d_obs = env.observation_spec["observation"].shape[-1]
     head = DiffusionHead(context_dim=d_obs, horizon=L, width=32, depth=1, num_heads=2)
     options = dict(
-        variant="mctd", scene_graph_fn=pick_scene_graph, n_exec=8, num_inference_steps=STEPS, num_simulations=2,
-        max_children=4, seed=0, meta_actions=MetaActionSpace(lengths=(8, 16), strides=(4,), guidance=(0.0, 1.0)),
+        planner="mctd", scene_builder=pick_scene_graph, scorer=PlanScorer(), execution={"n_exec": 8},
+        sampling={"num_inference_steps": STEPS}, seed=0,
+        search={"num_simulations": 2, "max_children": 4,
+                "meta_actions": MetaActionSpace(lengths=(8, 16), strides=(4,), guidance=(0.0, 1.0))},
     )
     options.update(overrides)
     return ForgeTreePolicy(head, StateEncoder(d_obs), normalizer(), **options)
@@ -390,11 +455,34 @@ def test_policy_runs_inside_a_torchrl_collector():
     assert int(batch["planner_nfe"].sum()) == stats["nfe"] > 0
 
 
+def _make_pick():
+    from forge_tree.envs.maniskill import ManiSkillEnv
+
+    return ManiSkillEnv("PickCube-v1")
+
+
+@pytest.mark.sim
+def test_policy_drives_a_parallel_env_with_its_scorer_and_rules():
+    from torchrl.envs import ParallelEnv
+
+    penv = ParallelEnv(2, _make_pick, mp_start_method="spawn")
+    try:
+        policy = _maniskill_policy(penv, rules=[CommitThroughRelease(), HoldWhenSatisfied()])
+        penv.set_seed(0)
+        rollout = penv.rollout(3, policy=policy)  # a batch of [2, 1] envs: one plan per env
+    finally:
+        penv.close()
+    assert rollout.batch_size == torch.Size([2, 1, 3])
+    assert ((rollout["action"] >= policy.action_low) & (rollout["action"] <= policy.action_high)).all()
+    assert (rollout["planner_nfe"][:, :, 0] > 0).all() and (rollout["planner_nfe"][:, :, 1:] == 0).all()
+    assert [s["actions"] for s in policy.stats()] == [3, 3]
+
+
 def test_rollout_with_init_tracker_resets_the_plan(pick_env):
     from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
 
     env = TransformedEnv(pick_env, Compose(InitTracker(), StepCounter()))
-    policy = _maniskill_policy(env, variant="df")
+    policy = _maniskill_policy(env, planner="df", scorer=None)
     td = env.reset()
     for _ in range(3):
         td = env.step(policy(td))["next"]
@@ -424,7 +512,8 @@ def test_relative_replan_keeps_the_plan_in_joint_space():
     # warm start at level 0 with 2 n_exec clean tokens: the replan spends no NFE, so the tokens after
     # it are the old plan moved to the new reference, i.e. the same joint targets as before
     policy = make_policy(
-        "df", action_frame="relative", warm_start_level=0, segment_lengths=(2 * N_EXEC, 2 * N_EXEC)
+        "df", action_frame="relative", execution={"warm_start_level": 0},
+        sampling={"segment_lengths": (2 * N_EXEC, 2 * N_EXEC)},
     )
     first = _small_joint_observations(0)
     for _ in range(N_EXEC):
@@ -443,34 +532,6 @@ def test_relative_replan_keeps_the_plan_in_joint_space():
 def test_unknown_action_frame_is_refused():
     with pytest.raises(ValueError, match="action_frame"):
         make_policy("df", action_frame="delta")
-
-
-def test_typicality_term_against_a_hand_computation():
-    from forge_tree.modules.planning.objectives import plan_typicality
-
-    schedule = CosineSchedule()
-    plans = torch.randn(3, 8, 4, generator=torch.Generator().manual_seed(1))
-    scores = plan_typicality(lambda x, t, c: x, schedule, torch.zeros(2), plans, levels=(300,), seed=5)
-    noise = torch.randn(8, 4, generator=torch.Generator().manual_seed(5))
-    abar = schedule.abar(torch.tensor(300), plans)
-    x_t = abar.sqrt() * plans + (1 - abar).sqrt() * noise
-    assert torch.allclose(scores, -(x_t - noise).square().mean((-1, -2)), atol=1e-6)
-
-
-def test_typicality_weight_reaches_the_return_and_its_breakdown():
-    head = CountingHead(tiny_head())
-    plain = make_policy("mctd", head=head, trace=True)
-    typical = make_policy("mctd", head=head, trace=True, objective_weights={"typicality": 5.0})
-    for policy in (plain, typical):
-        policy(observation_td((1,)))
-    plain_children = plain.stats()[0]["traces"][0]["decisions"][0]["children"]
-    children = typical.stats()[0]["traces"][0]["decisions"][0]["children"]
-    for base, child in zip(plain_children, children):  # same seed: same plans, return + 5 * typicality
-        score = child["breakdown"]["typicality"]
-        assert child["return"] == pytest.approx(base["return"] + 5.0 * score, abs=1e-5)
-        assert score < 0
-    with pytest.raises(ValueError, match="not ObjectiveWeights fields"):
-        make_policy("mctd", objective_weights={"typicallity": 1.0})
 
 
 class FixedPlanHead(nn.Module):
@@ -501,10 +562,19 @@ def _calls_until_replan(policy: ForgeTreePolicy, td: TensorDict | None = None, l
     raise AssertionError("the policy never replanned")
 
 
+def _fixed_plan_policy(plan: torch.Tensor, **options) -> ForgeTreePolicy:
+    """The Diffusion Policy's sampler at eta 0 over a head whose clean estimate is always ``plan``."""
+    schedule = CosineSchedule()
+    return make_policy(
+        "diffusion_policy", head=FixedPlanHead(plan, schedule), schedule=schedule, execution={"horizon": L},
+        sampling={"eta": 0.0}, **options,
+    )
+
+
 @pytest.mark.parametrize(
-    ("commit", "closed_from", "closed_until", "expected"),
+    ("extra", "closed_from", "closed_until", "expected"),
     [
-        (None, 0, 20, N_EXEC),  # off: always n_exec
+        (None, 0, 20, N_EXEC),  # no rule: always n_exec
         (2, 0, 20, 23),  # holding, release at token 20: execute tokens 0..22
         (0, 0, 20, 21),  # through the first open token
         (2, 0, 2, N_EXEC),  # release inside the first n_exec tokens anyway
@@ -513,26 +583,23 @@ def _calls_until_replan(policy: ForgeTreePolicy, td: TensorDict | None = None, l
         (40, 0, 20, L),  # capped at the horizon
     ],
 )
-def test_commit_to_release_executes_through_a_planned_release(commit, closed_from, closed_until, expected):
-    schedule = CosineSchedule()
-    head = FixedPlanHead(_release_plan(closed_until=closed_until, closed_from=closed_from), schedule)
-    policy = make_policy("diffusion_policy", head=head, schedule=schedule, horizon=L, commit_to_release=commit)
+def test_commit_through_release_executes_through_a_planned_release(extra, closed_from, closed_until, expected):
+    rules = [] if extra is None else [CommitThroughRelease(extra=extra)]
+    policy = _fixed_plan_policy(_release_plan(closed_until=closed_until, closed_from=closed_from), rules=rules)
     assert _calls_until_replan(policy) == expected
 
 
-def test_commit_to_release_stops_at_the_first_noisy_token():
-    schedule = CosineSchedule()
-    head = FixedPlanHead(_release_plan(closed_until=20), schedule)
-    policy = make_policy("diffusion_policy", head=head, schedule=schedule, horizon=L, commit_to_release=2)
+def test_commit_through_release_stops_at_the_first_noisy_token():
+    policy = _fixed_plan_policy(_release_plan(closed_until=20), rules=[CommitThroughRelease(extra=2)])
     t = torch.zeros(L, dtype=torch.long)
     t[12:] = 500
     window = PlanWindow(_release_plan(closed_until=20), t)
     assert policy._commit_length(window) == 12
 
 
-def test_negative_commit_to_release_is_refused():
-    with pytest.raises(ValueError, match="commit_to_release"):
-        make_policy("diffusion_policy", commit_to_release=-1)
+def test_negative_extra_tokens_are_refused():
+    with pytest.raises(ValueError, match="CommitThroughRelease: extra must be >= 0"):
+        CommitThroughRelease(extra=-1)
 
 
 _REACH_JOINTS = torch.tensor([0.4, 0.6, -0.2, -1.6, 0.1, 2.4, 0.6])  # a pose the TCP reaches ~20 cm from HOME's
@@ -562,12 +629,9 @@ def _reach_goal() -> torch.Tensor:
     return PandaKinematics().tcp_position(_REACH_JOINTS.unsqueeze(0))[0]
 
 
-def _goal_policy(plan: torch.Tensor, *, goal: torch.Tensor | None = None, **options) -> ForgeTreePolicy:
-    schedule = CosineSchedule()
-    return make_policy(
-        "diffusion_policy", head=FixedPlanHead(plan, schedule), schedule=schedule, horizon=L,
-        scene_graph_fn=_tcp_goal_graph_fn(_reach_goal() if goal is None else goal), **options,
-    )
+def _goal_policy(plan: torch.Tensor, *, goal: torch.Tensor | None = None, rules=()) -> ForgeTreePolicy:
+    return _fixed_plan_policy(plan, scene_builder=_tcp_goal_graph_fn(_reach_goal() if goal is None else goal),
+                              rules=rules)
 
 
 def _goal_calls_until_replan(policy: ForgeTreePolicy) -> int:
@@ -575,9 +639,9 @@ def _goal_calls_until_replan(policy: ForgeTreePolicy) -> int:
 
 
 @pytest.mark.parametrize(
-    ("commit", "at", "expected"),
+    ("extra", "at", "expected"),
     [
-        (None, 20, N_EXEC),  # off
+        (None, 20, N_EXEC),  # no rule
         (2, 20, 23),  # the TCP reaches the goal at token 20: execute tokens 0..22
         (0, 20, 21),
         (2, 2, N_EXEC),  # reached within the first n_exec tokens anyway
@@ -585,45 +649,73 @@ def _goal_calls_until_replan(policy: ForgeTreePolicy) -> int:
         (40, 20, L),  # capped at the horizon
     ],
 )
-def test_commit_to_goal_executes_through_the_plans_nearest_approach(commit, at, expected):
-    policy = _goal_policy(_reach_plan(at=at), commit_to_goal=commit)
-    assert _goal_calls_until_replan(policy) == expected
+def test_commit_to_goal_executes_through_the_plans_nearest_approach(extra, at, expected):
+    rules = [] if extra is None else [CommitToGoal(extra=extra)]
+    assert _goal_calls_until_replan(_goal_policy(_reach_plan(at=at), rules=rules)) == expected
 
 
-def test_commit_to_goal_ignores_progress_below_goal_progress():
+def test_commit_to_goal_ignores_progress_below_its_progress():
     goal = _reach_goal()
     plan = _reach_plan(at=20)
     # the drop from token n_exec - 1 (HOME) to token 20 is |tcp_home - goal| - radius, about 0.2 m
-    assert _goal_calls_until_replan(_goal_policy(plan, goal=goal, commit_to_goal=2, goal_progress=0.05)) == 23
-    assert _goal_calls_until_replan(_goal_policy(plan, goal=goal, commit_to_goal=2, goal_progress=5.0)) == N_EXEC
+    assert _goal_calls_until_replan(_goal_policy(plan, goal=goal, rules=[CommitToGoal(extra=2, progress=0.05)])) == 23
+    assert _goal_calls_until_replan(_goal_policy(plan, goal=goal, rules=[CommitToGoal(extra=2, progress=5.0)])) == N_EXEC
 
 
-def test_commit_to_goal_and_to_release_take_the_later_token():
+def test_commit_to_goal_judges_with_its_scorer_s_tolerances():
+    from forge_tree.modules.robot.kinematics import PandaKinematics
+
+    far = _reach_goal() + torch.tensor([0.0, 0.0, 0.04])  # 4 cm above where token 20 takes the TCP
+    home = (PandaKinematics().tcp_position(torch.tensor(HOME[:7]).unsqueeze(0))[0] - far).norm().item()
+    # the drop from HOME's violation to token 20's: home - 0.04 under near's 2.5 cm, home - 0.05 under 5 cm
+    progress = home - 0.045
+    tight = [CommitToGoal(extra=2, progress=progress)]
+    loose = [CommitToGoal(extra=2, progress=progress, scorer=PlanScorer(tolerances=PredicateOptions(near_radius=0.05)))]
+    plan = _reach_plan(at=20)
+    assert _goal_calls_until_replan(_goal_policy(plan, goal=far, rules=tight)) == 23
+    assert _goal_calls_until_replan(_goal_policy(plan, goal=far, rules=loose)) == N_EXEC
+
+
+def test_the_rules_take_the_latest_end():
     plan = _reach_plan(at=10)
     plan[:20, -1] = -1.0  # holding, released at token 20
-    policy = _goal_policy(plan, commit_to_goal=1, commit_to_release=2)
-    assert _goal_calls_until_replan(policy) == 23
+    rules = [CommitToGoal(extra=1), CommitThroughRelease(extra=2)]
+    assert _goal_calls_until_replan(_goal_policy(plan, rules=rules)) == 23
     plan = _reach_plan(at=25)
     plan[:20, -1] = -1.0
-    assert _goal_calls_until_replan(_goal_policy(plan, commit_to_goal=1, commit_to_release=2)) == 27
+    assert _goal_calls_until_replan(_goal_policy(plan, rules=rules)) == 27
+    assert _goal_calls_until_replan(_goal_policy(plan, rules=rules[::-1])) == 27  # in any order
 
 
 def test_commit_to_goal_is_validated():
-    with pytest.raises(ValueError, match="commit_to_goal needs a scene_graph_fn"):
-        make_policy("diffusion_policy", scene_graph_fn=None, commit_to_goal=2)
-    with pytest.raises(ValueError, match="commit_to_goal must be >= 0"):
-        make_policy("diffusion_policy", commit_to_goal=-1)
-    with pytest.raises(ValueError, match="goal_progress"):
-        make_policy("diffusion_policy", commit_to_goal=2, goal_progress=-0.1)
-    assert "scene" in make_policy("diffusion_policy", commit_to_goal=2).in_keys
+    with pytest.raises(ValueError, match="CommitToGoal judge.* give a scene_builder"):
+        make_policy("diffusion_policy", scene_builder=None, rules=[CommitToGoal(extra=2)])
+    with pytest.raises(ValueError, match="CommitToGoal: extra must be >= 0"):
+        CommitToGoal(extra=-1)
+    with pytest.raises(ValueError, match="CommitToGoal: progress must be >= 0"):
+        CommitToGoal(extra=2, progress=-0.1)
+    assert "scene" in make_policy("diffusion_policy", rules=[CommitToGoal(extra=2)]).in_keys
+    assert "scene" not in make_policy("diffusion_policy", rules=[CommitThroughRelease()]).in_keys
 
 
-def test_diffusion_policy_eta_makes_the_baseline_stochastic():
+def test_a_rule_of_ones_own_joins_the_others():
+    class ExecuteWholePlans(ExecutionRule):
+        """Execute every plan through its clean prefix."""
+
+        def commit_end(self, plan):
+            return plan.limit
+
+    policy = _fixed_plan_policy(_release_plan(closed_until=L), rules=[ExecuteWholePlans()])
+    assert _calls_until_replan(policy) == L
+    assert "ExecuteWholePlans()" == repr(ExecuteWholePlans())
+
+
+def test_eta_makes_the_baseline_stochastic():
     def policy_with(eta: float) -> ForgeTreePolicy:
-        return make_policy("diffusion_policy", diffusion_policy_eta=eta, seed=0)
+        return make_policy("diffusion_policy", sampling={"eta": eta}, seed=0)
 
-    assert policy_with(0.0).replanner.denoiser.eta == 0.0  # the default baseline: deterministic DDIM
-    assert make_policy("diffusion_policy").replanner.denoiser.eta == 0.0
+    assert policy_with(0.0).replanner.denoiser.eta == 0.0  # deterministic DDIM
+    assert make_policy("diffusion_policy").replanner.denoiser.eta == 1.0  # the default: as stochastic as DF / MCTD
     assert policy_with(1.0).replanner.denoiser.eta == 1.0
     td = observation_td((2,))
     deterministic, stochastic = policy_with(0.0)(td.clone())["action"], policy_with(1.0)(td.clone())["action"]
@@ -638,16 +730,24 @@ def _with_cube_at_goal(td: TensorDict, at_goal: bool) -> TensorDict:
     return td
 
 
+def _observed_hold(action: torch.Tensor, td: TensorDict, policy: ForgeTreePolicy) -> torch.Tensor:
+    """What a hold that starts on ``td`` sends after ``action``: the observed arm, the gripper as sent."""
+    expected = action.clone()
+    expected[..., :7] = td["observation"][..., :7]
+    return policy.clip(expected)
+
+
 @pytest.mark.parametrize("variant", ["diffusion_policy", "mctd"])
-def test_hold_when_satisfied_repeats_the_last_action_and_replans_when_a_relation_breaks(variant):
-    policy = make_policy(variant, hold_when_satisfied=True, hold_target="last_action")
+def test_hold_when_satisfied_repeats_its_first_targets_and_replans_when_a_relation_breaks(variant):
+    policy = make_policy(variant, rules=[HoldWhenSatisfied()])
     assert ("scene" in policy.in_keys) and ("instruction" in policy.in_keys)
     td = observation_td((2,))
     first = policy(_with_cube_at_goal(td, False))
     assert first["planner_nfe"].flatten().tolist() == [policy.stats()[0]["replan_nfe"][0]] * 2
     held = [policy(_with_cube_at_goal(td, True)) for _ in range(3)]
-    for out in held:  # the goal holds: the last joint targets again, no planning
-        assert torch.equal(out["action"], first["action"])
+    assert torch.equal(held[0]["action"], _observed_hold(first["action"], td, policy))
+    for out in held:  # the goal holds: the same joint targets again, no planning
+        assert torch.equal(out["action"], held[0]["action"])
         assert out["planner_nfe"].sum() == 0
     assert [s["held_steps"] for s in policy.stats()] == [3, 3]
     assert all(policy.plan_window(i) is None for i in range(2))
@@ -656,141 +756,176 @@ def test_hold_when_satisfied_repeats_the_last_action_and_replans_when_a_relation
     assert [len(s["replan_nfe"]) for s in policy.stats()] == [2, 2]
 
 
-def test_hold_target_observed_freezes_the_arm_where_it_was_at_the_hold_start():
-    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
-    assert policy.hold_target == "observed"  # the default
+def test_a_hold_freezes_the_arm_where_it_was_at_the_hold_start():
+    policy = make_policy("diffusion_policy", rules=[HoldWhenSatisfied()])
     td = observation_td((2,))
     first = policy(_with_cube_at_goal(td, False))["action"]
     start = _with_cube_at_goal(observation_td((2,), seed=1), True)
     held = policy(start.clone())["action"]
-    expected = first.clone()
-    expected[..., :7] = start["observation"][..., :7]  # the observed arm joints; the gripper command as sent
-    assert torch.equal(held, policy.clip(expected))
+    assert torch.equal(held, _observed_hold(first, start, policy))  # the observed arm joints; the gripper as sent
     later = _with_cube_at_goal(observation_td((2,), seed=2), True)  # the arm moved during the hold
     assert torch.equal(policy(later)["action"], held)  # the targets of the hold's first step, not a drift
     policy(_with_cube_at_goal(td, False))  # the relation broke: plan again
     restart = policy(later.clone())["action"]  # a new hold starts from where the arm is now
-    expected[..., :7] = later["observation"][..., :7]
-    assert torch.equal(restart[..., :7], policy.clip(expected)[..., :7])
-
-
-def test_unknown_hold_target_is_refused():
-    with pytest.raises(ValueError, match="unknown hold_target 'current'"):
-        make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="current")
+    assert torch.equal(restart[..., :7], policy.clip(later["observation"][..., :8])[..., :7])
 
 
 def test_hold_when_satisfied_plans_at_an_episode_start_even_at_the_goal():
-    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
+    policy = make_policy("diffusion_policy", rules=[HoldWhenSatisfied()])
     out = policy(_with_cube_at_goal(observation_td((1,)), True))  # nothing to repeat yet
     assert (out["planner_nfe"] > 0).all() and policy.stats()[0]["held_steps"] == 0
 
 
-def test_hold_when_satisfied_without_a_scene_graph_or_scene_is_refused():
-    with pytest.raises(ValueError, match="hold_when_satisfied needs a scene_graph_fn"):
-        make_policy("diffusion_policy", hold_when_satisfied=True, scene_graph_fn=None)
-    policy = make_policy("diffusion_policy", hold_when_satisfied=True)
+def test_hold_when_satisfied_without_a_scene_builder_or_scene_is_refused():
+    with pytest.raises(ValueError, match="HoldWhenSatisfied judge.* give a scene_builder"):
+        make_policy("diffusion_policy", rules=[HoldWhenSatisfied()], scene_builder=None)
+    policy = make_policy("diffusion_policy", rules=[HoldWhenSatisfied()])
     td = observation_td((1,))
     del td["scene"]
-    with pytest.raises(KeyError, match="hold_when_satisfied .* no 'scene' entry"):
+    with pytest.raises(KeyError, match="HoldWhenSatisfied judge.* no 'scene' entry"):
         policy(td)
 
 
-def test_hold_scene_graph_fn_judges_the_hold_while_the_planner_keeps_its_own_graph():
-    def loose(scene_td: TensorDict, instruction: str) -> SceneGraph:  # near within 5 cm, not 2.5
-        return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal")],
-                                     predicates=PredicateOptions(near_radius=0.05))
-
+def test_the_hold_judges_with_its_own_tolerances_while_the_planner_keeps_its_scorer_s():
+    loose = PredicateOptions(near_radius=0.05)  # near within 5 cm, not 2.5
     td = observation_td((1,))
     first_off_goal = _with_cube_at_goal(td, False)
     near = _with_cube_at_goal(td, True)
     near["scene", "cube", "position"] = near["scene", "goal_position"] + torch.tensor([0.035, 0.0, 0.0])
-    assert pick_scene_graph(near["scene"][0], "").violations().item() > 0  # the planner's graph: not there
-    assert loose(near["scene"][0], "").violations().item() <= 0
-    for hold_fn, planned in ((None, True), (loose, False)):
-        policy = make_policy("mctd", hold_when_satisfied=True, hold_scene_graph_fn=hold_fn)
+    graph = pick_scene_graph(near["scene"][0], "")
+    assert graph.violations(PredicateOptions()).item() > 0  # the planner's tolerances: not there
+    assert graph.violations(loose).item() <= 0
+    for tolerances, planned in ((None, True), (loose, False)):
+        scorer = PlanScorer()
+        policy = make_policy("mctd", scorer=scorer, rules=[HoldWhenSatisfied(tolerances=tolerances)])
         policy(first_off_goal)
         policy(near)
         assert policy.stats()[0]["held_steps"] == (0 if planned else 1)
-        assert policy.scene_graph_fn is pick_scene_graph
-    policy = make_policy("diffusion_policy", hold_when_satisfied=True, scene_graph_fn=None, hold_scene_graph_fn=loose)
+        assert policy.scorer is scorer and scorer.tolerances == PredicateOptions()
+    policy = make_policy("diffusion_policy", rules=[HoldWhenSatisfied(tolerances=loose)])
     policy(first_off_goal)
     policy(near)
-    assert policy.stats()[0]["held_steps"] == 1  # a baseline without a planner graph holds by the loose one
+    assert policy.stats()[0]["held_steps"] == 1  # a baseline without a scorer holds by the loose tolerances
 
 
 def test_hold_opens_the_gripper_where_the_goal_asks_for_a_release():
     def place_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
         return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal"), Relation("released", "cube")])
 
-    policy = make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="last_action", scene_graph_fn=place_graph)
+    policy = make_policy("diffusion_policy", rules=[HoldWhenSatisfied()], scene_builder=place_graph)
     td = observation_td((1,))
     first = policy(_with_cube_at_goal(td, False))["action"]
     held = policy(_with_cube_at_goal(td, True))["action"]  # the scene's gripper is open: released holds
-    assert torch.equal(held[..., :7], first[..., :7])
+    assert torch.equal(held[..., :7], _observed_hold(first, td, policy)[..., :7])
     assert held[..., 7].item() == 1.0  # the env's open command, whatever the last one was
-    no_release = make_policy("diffusion_policy", hold_when_satisfied=True, hold_target="last_action")
+    no_release = make_policy("diffusion_policy", rules=[HoldWhenSatisfied()])
     first = no_release(_with_cube_at_goal(td, False))["action"]
-    assert torch.equal(no_release(_with_cube_at_goal(td, True))["action"], first)  # near only: gripper as it was
+    assert no_release(_with_cube_at_goal(td, True))["action"][..., 7].item() == first[..., 7].item()  # as it was
 
 
 def test_refine_options_reach_the_guided_samplers_only():
-    mctd = make_policy("mctd", refine_steps=3, refine_rate=0.2, refine_max_step=0.05)
+    mctd = make_policy("mctd", sampling={"refine_steps": 3, "refine_rate": 0.2})
     denoiser = mctd.replanner.planner.denoiser
-    assert (denoiser.refine_steps, denoiser.refine_rate, denoiser.refine_max_step) == (3, 0.2, 0.05)
-    assert make_policy("mctd", refine_mode="normalized").replanner.planner.denoiser.refine_mode == "normalized"
-    assert make_policy("df", refine_steps=3).replanner.denoiser.refine_steps == 3
-    assert make_policy("diffusion_policy", refine_steps=3).replanner.denoiser.refine_steps == 0  # no potential
+    assert (denoiser.refine_steps, denoiser.refine_rate, denoiser.refine_mode) == (3, 0.2, "normalized")
+    assert make_policy("df", sampling={"refine_steps": 3}).replanner.denoiser.refine_steps == 3
+    assert make_policy("diffusion_policy", sampling={"refine_steps": 3}).replanner.denoiser.refine_steps == 0  # no potential
     with pytest.raises(ValueError, match="refine_steps"):
-        make_policy("mctd", refine_steps=-1)
+        make_policy("mctd", sampling={"refine_steps": -1})
 
 
-def _reach_only_graph(scene_td: TensorDict, instruction: str) -> SceneGraph:
-    """The pick graph without its collision and roughness terms: another return over the same plans."""
-    return SceneGraph.from_scene(scene_td, [Relation("near", "cube", "goal")],
-                                 weights=ScoreWeights(collision=0.0, roughness=0.0))
+REACH_ONLY = PlanScorer.from_weights({"collision": 0.0, "roughness": 0.0})  # another return over the same plans
 
 
-def test_scene_graph_objectives_rank_by_the_ranking_graph_and_guide_by_their_own():
+def test_scene_graph_objectives_rank_by_the_ranker_and_guide_by_the_scorer():
     from forge_tree.modules.planning.objectives import scene_graph_objectives
 
     scene_td = scene(1)[0]
-    graph, ranking = pick_scene_graph(scene_td, ""), _reach_only_graph(scene_td, "")
+    graph, scorer = pick_scene_graph(scene_td, ""), PlanScorer()
     plans = torch.randn(3, L, 8, generator=torch.Generator().manual_seed(0)) * 0.3 + torch.tensor(HOME)
-    same = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2])
-    ranked = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2], ranking_graph=ranking)
-    assert torch.equal(ranked.reward_fn(plans), scoring.plan_return(ranking, plans))
-    assert torch.equal(same.reward_fn(plans), scoring.plan_return(graph, plans))
+    same = scene_graph_objectives(graph, scorer, lambda z: z, lambda x0: [L // 2])
+    ranked = scene_graph_objectives(graph, scorer, lambda z: z, lambda x0: [L // 2], ranker=REACH_ONLY)
+    assert torch.equal(ranked.reward_fn(plans), REACH_ONLY.plan_return(graph, plans))
+    assert torch.equal(same.reward_fn(plans), scorer.plan_return(graph, plans))
     assert not torch.allclose(ranked.reward_fn(plans), same.reward_fn(plans))
-    assert torch.equal(ranked.potential_fn(plans), same.potential_fn(plans))  # guidance: the planner's graph
-    traced = scene_graph_objectives(graph, lambda z: z, lambda x0: [L // 2], ranking_graph=ranking, breakdown=True)
+    assert torch.equal(ranked.potential_fn(plans), same.potential_fn(plans))  # guidance: the planner's scorer
+    traced = scene_graph_objectives(graph, scorer, lambda z: z, lambda x0: [L // 2], ranker=REACH_ONLY, breakdown=True)
     returns, terms = traced.reward_fn(plans)
-    assert torch.equal(returns, scoring.plan_return(ranking, plans)) and terms.keys() == scoring.score_terms(ranking, plans).keys()
+    assert torch.equal(returns, REACH_ONLY.plan_return(graph, plans))
+    assert terms.keys() == REACH_ONLY.score_terms(graph, plans).keys()
 
 
-def test_ranking_scene_graph_fn_changes_the_kept_plan_and_the_planner_graph_as_ranking_changes_nothing():
+def test_a_ranker_changes_the_kept_plan_and_the_planner_s_scorer_as_ranker_changes_nothing():
     calls = []
 
-    def counted(fn):
-        def wrapped(scene_td, instruction):
-            calls.append(instruction)
-            return fn(scene_td, instruction)
-        return wrapped
+    def counted(scene_td, instruction):
+        calls.append(instruction)
+        return pick_scene_graph(scene_td, instruction)
 
     td = observation_td((1,))
-    options = dict(num_simulations=4, meta_actions=MetaActionSpace(lengths=(L,), strides=(4,), guidance=(0.0, 1.0),
-                                                                     temperatures=(1.0, 0.5), start_window=0))
-    default = make_policy("mctd", **options)(td.clone())["action"]
-    same = make_policy("mctd", ranking_scene_graph_fn=counted(pick_scene_graph), **options)(td.clone())["action"]
-    assert torch.equal(same, default) and len(calls) == 1  # one ranking graph per replan
-    other = make_policy("mctd", ranking_scene_graph_fn=_reach_only_graph, **options)(td.clone())["action"]
+    search = dict(num_simulations=4, meta_actions=MetaActionSpace(lengths=(L,), strides=(4,), guidance=(0.0, 1.0),
+                                                                  temperatures=(1.0, 0.5), start_window=0))
+    scorer = PlanScorer()
+    default = make_policy("mctd", scorer=scorer, search=search)(td.clone())["action"]
+    same = make_policy("mctd", scorer=scorer, ranker=scorer, scene_builder=counted, search=search)(td.clone())["action"]
+    assert torch.equal(same, default) and len(calls) == 1  # one scene graph per replan serves both
+    other = make_policy("mctd", scorer=scorer, ranker=REACH_ONLY, search=search)(td.clone())["action"]
     assert not torch.equal(other, default)
-    # budget 1 keeps the best child by r_fast, which reads the planner's graph: the ranking cannot act
-    options["num_simulations"] = 1
-    greedy = make_policy("mctd", **options)(td.clone())["action"]
-    assert torch.equal(make_policy("mctd", ranking_scene_graph_fn=_reach_only_graph, **options)(td.clone())["action"], greedy)
+    # budget 1 keeps the best child by r_fast, which reads the planner's scorer: the ranker cannot act
+    search["num_simulations"] = 1
+    greedy = make_policy("mctd", search=search)(td.clone())["action"]
+    assert torch.equal(make_policy("mctd", ranker=REACH_ONLY, search=search)(td.clone())["action"], greedy)
 
 
 @pytest.mark.parametrize("variant", ["diffusion_policy", "df", "mctd_no_scene_graph"])
-def test_ranking_scene_graph_fn_outside_mctd_is_refused(variant):
-    with pytest.raises(ValueError, match=f"ranking_scene_graph_fn .* variant '{variant}' ranks none"):
-        make_policy(variant, ranking_scene_graph_fn=pick_scene_graph)
+def test_a_ranker_outside_a_scored_search_is_refused(variant):
+    with pytest.raises(ValueError, match="a ranker ranks MCTD's candidates"):
+        make_policy(variant, ranker=REACH_ONLY)
+
+
+class _HistoryEncoder(nn.Module):
+    """Encodes a stacked history ``[B, H, d]`` by its mean over frames (what a head trained on H frames sees)."""
+
+    context_dim = D_OBS
+
+    def forward(self, observation, instruction=None):
+        assert observation.dim() == 3, "the history reaches the encoder as stacked"
+        return observation.mean(-2)
+
+
+def _history_td(frames: int, seed: int = 0) -> TensorDict:
+    td = observation_td((2,), seed=seed)
+    older = 0.05 * torch.randn(2, frames - 1, D_OBS, generator=torch.Generator().manual_seed(seed + 100))
+    td["observation"] = torch.cat([older, 0.05 * td["observation"].unsqueeze(-2)], dim=-2)  # [2, H, d], oldest first
+    return td
+
+
+def test_a_stacked_history_reaches_the_encoder_and_the_current_frame_is_the_last():
+    policy = ForgeTreePolicy(tiny_head(), _HistoryEncoder(), normalizer(), planner="diffusion_policy",
+                             action_frame="relative", execution={"n_exec": N_EXEC},
+                             sampling={"num_inference_steps": STEPS}, seed=0)
+    flat = ForgeTreePolicy(tiny_head(), StateEncoder(D_OBS), normalizer(), planner="diffusion_policy",
+                           execution={"n_exec": N_EXEC}, sampling={"num_inference_steps": STEPS}, seed=0)
+    td = _history_td(3)
+    context = td["observation"].mean(-2)
+    relative = policy(td.clone())["action"]
+    absolute = flat(TensorDict(observation=context, batch_size=[2]))["action"]  # the same context, no frame
+    expected = absolute + torch.cat([td["observation"][:, -1, :7], torch.zeros(2, 1)], dim=-1)
+    torch.testing.assert_close(relative, flat.clip(expected))
+
+
+def test_a_hold_freezes_the_arm_of_the_history_s_last_frame():
+    policy = ForgeTreePolicy(tiny_head(), _HistoryEncoder(), normalizer(), planner="diffusion_policy",
+                             scene_builder=pick_scene_graph, rules=[HoldWhenSatisfied()],
+                             execution={"n_exec": N_EXEC}, sampling={"num_inference_steps": STEPS}, seed=0)
+    first = policy(_with_cube_at_goal(_history_td(2), False))["action"]
+    start = _with_cube_at_goal(_history_td(2, seed=1), True)
+    held = policy(start)["action"]
+    expected = first.clone()
+    expected[..., :7] = start["observation"][:, -1, :7]
+    assert torch.equal(held, policy.clip(expected))
+
+
+def test_an_observation_of_another_rank_is_refused():
+    policy = make_policy("diffusion_policy")
+    with pytest.raises(ValueError, match=r"expected \[d_obs\] or a history \[H, d_obs\]"):
+        policy(TensorDict(observation=torch.zeros(2, 1, 3, D_OBS), batch_size=[2]))

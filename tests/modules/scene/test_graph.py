@@ -7,7 +7,10 @@ import torch
 from tensordict import TensorDict
 
 from forge_tree.modules.scene.graph import Relation, SceneGraph
-from forge_tree.modules.scene.options import PredicateOptions
+from forge_tree.modules.scene.options import PredicateOptions, RolloutDynamics
+from forge_tree.modules.scene.rollout import held_objects
+
+TOL = PredicateOptions()
 
 
 def _box(position, half=0.02, orientation=(1.0, 0.0, 0.0, 0.0)):
@@ -54,8 +57,8 @@ class TestFromScene:
         relations = [Relation("on_top", "cubeA", "cubeB"), Relation("released", "cubeA")]
         closed = _scene(tcp=(0.0, 0.0, 0.06), opening=0.04, cubeA=(0.0, 0.0, 0.06), cubeB=(0.0, 0.0, 0.02))
         opened = _scene(tcp=(0.0, 0.0, 0.06), opening=0.08, cubeA=(0.0, 0.0, 0.06), cubeB=(0.0, 0.0, 0.02))
-        held = SceneGraph.from_scene(closed, relations).violations()
-        let_go = SceneGraph.from_scene(opened, relations).violations()
+        held = SceneGraph.from_scene(closed, relations).violations(TOL)
+        let_go = SceneGraph.from_scene(opened, relations).violations(TOL)
         assert held[0] == 0.0 and held[1] > 0.0
         assert torch.equal(let_go, torch.zeros(2))
         with pytest.raises(ValueError, match="released"):
@@ -141,24 +144,24 @@ class TestRelationsOnTheScene:
                 0.0,
             ]
         )
-        assert torch.allclose(graph.violations(), expected, atol=1e-6)
-        sat = graph.satisfaction()
+        assert torch.allclose(graph.violations(TOL), expected, atol=1e-6)
+        sat = graph.satisfaction(TOL)
         assert torch.equal(sat == 1.0, expected == 0.0)
-        assert torch.equal(graph.held_objects(), torch.tensor([True, False]))
+        assert torch.equal(held_objects(graph, TOL), torch.tensor([True, False]))
 
     def test_angular_relations_use_their_own_gamma(self):
         tilted = (math.cos(0.25), math.sin(0.25), 0.0, 0.0)  # 0.5 rad about x
         scene = _scene(cubeA=((0.1, 0.0, 0.02), 0.02, tilted), cubeB=(0.0, 0.1, 0.02))
         options = PredicateOptions(angular_gamma=2.0, aligned_tolerance=0.0)
-        graph = SceneGraph.from_scene(scene, [Relation("aligned_with", "cubeA", "cubeB")], predicates=options)
-        assert graph.violations().item() == pytest.approx(0.5, abs=1e-6)
-        assert graph.satisfaction().item() == pytest.approx(2 * torch.sigmoid(torch.tensor(-1.0)).item(), abs=1e-6)
+        graph = SceneGraph.from_scene(scene, [Relation("aligned_with", "cubeA", "cubeB")])
+        assert graph.violations(options).item() == pytest.approx(0.5, abs=1e-6)
+        assert graph.satisfaction(options).item() == pytest.approx(2 * torch.sigmoid(torch.tensor(-1.0)).item(), abs=1e-6)
 
     def test_tipped_object_uses_its_vertical_extent(self):
         tipped = (math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0)  # y up
         scene = _scene(peg=((0.0, 0.0, 0.01), (0.05, 0.01, 0.03), tipped))
         graph = SceneGraph.from_scene(scene, [Relation("on_top", "peg", "table")])
-        assert graph.violations().item() == pytest.approx(0.0, abs=1e-6)
+        assert graph.violations(TOL).item() == pytest.approx(0.0, abs=1e-6)
 
     def test_batched_scene_matches_single_scenes(self):
         scenes = [
@@ -168,9 +171,9 @@ class TestRelationsOnTheScene:
         relations = [Relation("on_top", "cubeA", "cubeB"), Relation("left_of", "cubeA", "cubeB")]
         batched = SceneGraph.from_scene(torch.stack(scenes), relations)
         assert batched.batch_size == torch.Size([2])
-        single = torch.stack([SceneGraph.from_scene(s, relations).violations() for s in scenes])
-        assert torch.allclose(batched.violations(), single)
-        assert batched.violations()[1, 0] == 0.0
+        single = torch.stack([SceneGraph.from_scene(s, relations).violations(TOL) for s in scenes])
+        assert torch.allclose(batched.violations(TOL), single)
+        assert batched.violations(TOL)[1, 0] == 0.0
 
     def test_repr_lists_objects_and_relations(self):
         graph = SceneGraph.from_scene(_scene(cube=(0.1, 0.0, 0.02)), [Relation("grasped", "cube")])
@@ -182,13 +185,21 @@ def test_an_empty_closed_gripper_on_a_cube_holds_it_only_without_the_drag(openin
     """StackPyramid's push: the closed fingers on cubeA's top, the TCP 2.9 cm above its centre (within
     the 3 cm grasp radius). With the drag on, fingers closed past half the cube's width hold nothing."""
     scene = _scene(tcp=(0.0, 0.0, 0.049), opening=opening, cubeA=(0.0, 0.0, 0.02))
-    plain = SceneGraph.from_scene(scene, [])
-    dragging = SceneGraph.from_scene(scene, [], predicates=PredicateOptions(drag_height=0.03))
-    assert bool(plain.held_objects()[0]) is held_without_drag
-    assert bool(dragging.held_objects()[0]) is held_with_drag
+    graph = SceneGraph.from_scene(scene, [])
+    assert bool(held_objects(graph, TOL, RolloutDynamics())[0]) is held_without_drag
+    assert bool(held_objects(graph, TOL, RolloutDynamics(drag_height=0.03))[0]) is held_with_drag
 
 
 @pytest.mark.parametrize("options", [{"drag_height": -0.01}, {"drag_radius": 0.0}])
 def test_bad_drag_options_name_the_field(options):
     with pytest.raises(ValueError, match="drag_height must be >= 0 and drag_radius > 0"):
-        PredicateOptions(**options)
+        RolloutDynamics(**options)
+
+
+def test_the_graph_holds_no_tolerances_they_are_the_callers():
+    """One graph, two judges: the same scene under two ``near`` radii."""
+    scene = _scene(cube=(0.1, 0.0, 0.02), goal=(0.14, 0.0, 0.02))
+    graph = SceneGraph.from_scene(scene, [Relation("near", "cube", "goal")])
+    assert graph.violations(PredicateOptions(near_radius=0.025)).item() == pytest.approx(0.015, abs=1e-6)
+    assert graph.violations(PredicateOptions(near_radius=0.05)).item() == 0.0
+    assert not hasattr(graph, "predicate_options") and not hasattr(graph, "weights")

@@ -1,0 +1,23 @@
+# PegInsertionSide-v1: its motion-planner demonstrations (recipes/df_train.py task=peg_insertion_side) and the
+# evaluation settings chosen on its tuning seeds (recipes/evaluate.py task=peg_insertion_side; docs/results.md)
+name: PegInsertionSide-v1
+kind: demos
+demo_dir: data/demos/PegInsertionSide-v1
+label_missing: false
+min_valid: null
+stride: 1
+action_frame: absolute
+observation_history: 1
+max_episodes: null
+evaluate:
+  heads:
+    mctd: full_sequence
+  rules:
+    commit_to_goal: {}    # execute a plan through its nearest approach to the goal: the push into the hole
+                          # comes after token 32 (the Diffusion Policy 0 to 7 insertions of 100, session 9)
+  policy:
+    sampling:
+      refine_steps: 15    # normalized refinement with the approach term: MCTD b16 18 of 100, the Diffusion
+                          # Policy 6 (session 12)
+  weights:
+    approach: 10.0        # the held peg on the hole's axis once its end is within 1 cm of the face (session 12)

@@ -1,0 +1,13 @@
+# PlugCharger-v1: its motion-planner demonstrations (recipes/df_train.py task=plug_charger). No head is shipped and
+# no policy was evaluated on it (docs/results.md, session 14): recipes/evaluate.py task=plug_charger
+# checkpoint_dir=... runs the library's defaults.
+name: PlugCharger-v1
+kind: demos
+demo_dir: data/demos/PlugCharger-v1
+label_missing: false
+min_valid: null
+stride: 1
+action_frame: absolute
+observation_history: 1
+max_episodes: null
+evaluate: {}

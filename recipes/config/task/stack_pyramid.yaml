@@ -1,0 +1,19 @@
+# StackPyramid-v1: its motion-planner demonstrations (recipes/df_train.py task=stack_pyramid) and the evaluation
+# settings chosen for it (recipes/evaluate.py task=stack_pyramid; docs/results.md). The task's planner drags the
+# cube its closed fingers press on (forge_tree/envs/task_scenes.py: dynamics.drag_height 0.03).
+name: StackPyramid-v1
+kind: demos
+demo_dir: data/demos/StackPyramid-v1
+label_missing: false
+min_valid: null
+stride: 1
+action_frame: absolute
+observation_history: 1
+max_episodes: null
+evaluate:
+  checkpoint_dir: checkpoints/StackPyramid-v1/demos205   # the head trained on 205 demonstrations (session 16)
+  heads:
+    mctd: full_sequence
+  policy:
+    sampling:
+      refine_steps: 15    # normalized refinement: MCTD b16 with the drag 15 of 100, the Diffusion Policy 3 (session 17)

@@ -1,0 +1,122 @@
+"""The evaluation's configs: one source of defaults (the library), each task's chosen settings in its
+task file, the command line over both. No simulator: the configs are composed, not run."""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import re
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from forge_tree.evaluation.factory import make_rules
+from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions
+from forge_tree.modules.scene.options import PredicateOptions, RolloutDynamics
+from forge_tree.modules.scene.scorer import DEFAULT_WEIGHTS, PlanScorer
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG_DIR = ROOT / "recipes" / "config"
+TASK_FILES = sorted((CONFIG_DIR / "task").glob("*.yaml"))
+EVALUATED = ("stack_cube", "stack_pyramid", "peg_insertion_side", "plug_charger", "pick_cube")
+
+
+def _evaluate_module():
+    name = "forge_tree_evaluate_recipe"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / "evaluate.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)  # stores the library's defaults in hydra's ConfigStore
+    return sys.modules[name]
+
+
+def _config(*overrides: str):
+    """The settings evaluate.py runs with for these command-line overrides."""
+    recipe = _evaluate_module()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose(config_name="evaluate", overrides=list(overrides))
+    keys = [o.split("=", 1)[0].lstrip("+~") for o in overrides if not o.startswith("task=")]
+    return recipe.with_task_settings(cfg, keys)
+
+
+def test_every_task_has_a_file_for_training_and_evaluation():
+    names = {path.stem for path in TASK_FILES}
+    assert set(EVALUATED) <= names
+    for stem in EVALUATED:
+        task = OmegaConf.load(CONFIG_DIR / "task" / f"{stem}.yaml")
+        assert task.kind == "demos" and task.demo_dir == f"data/demos/{task.name}"  # what df_train reads
+        assert "evaluate" in task
+
+
+def test_the_policy_s_defaults_are_the_library_s_and_no_config_restates_them():
+    cfg = _config("task=plug_charger")  # a task file that changes nothing
+    assert OmegaConf.to_container(cfg.policy.execution) == dataclasses.asdict(ExecutionOptions())
+    assert OmegaConf.to_container(cfg.policy.sampling) == {
+        k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(SamplingOptions()).items()
+    }
+    search = OmegaConf.to_container(cfg.policy.search)
+    assert search["num_simulations"] == SearchOptions().num_simulations and search["meta_actions"]["lengths"] == [64]
+    assert OmegaConf.to_container(cfg.weights) == DEFAULT_WEIGHTS
+    evaluate_yaml = OmegaConf.load(CONFIG_DIR / "evaluate.yaml")
+    assert set(evaluate_yaml.policy) == {"seed"} and "weights" not in evaluate_yaml  # the library's, not restated
+    for path in TASK_FILES:  # a task file states only what its task chose differently
+        settings = OmegaConf.load(path).get("evaluate") or {}
+        for group, cls in (("execution", ExecutionOptions), ("sampling", SamplingOptions), ("search", SearchOptions)):
+            chosen = (settings.get("policy") or {}).get(group) or {}
+            for key, value in chosen.items():
+                assert value != getattr(cls(), key), f"{path.name}: policy.{group}.{key} restates the default"
+
+
+@pytest.mark.parametrize("stem", EVALUATED)
+def test_each_task_s_settings_are_options_the_library_knows(stem):
+    name = OmegaConf.load(CONFIG_DIR / "task" / f"{stem}.yaml").name
+    cfg = _config(f"task={stem}")
+    recipe = _evaluate_module()
+    assert cfg.env_id == name
+    for variant in cfg.variants:
+        options = recipe._policy_options(cfg, variant)
+        ExecutionOptions(**options["execution"]), SamplingOptions(**options["sampling"])
+        SearchOptions(**options["search"])
+    PredicateOptions(**cfg.predicates), RolloutDynamics(**cfg.dynamics)
+    scorer = PlanScorer.from_weights(OmegaConf.to_container(cfg.weights))
+    make_rules(OmegaConf.to_container(cfg.rules), scorer=scorer)
+
+
+def test_a_task_brings_its_chosen_settings():
+    pyramid = _config("task=stack_pyramid")
+    assert pyramid.env_id == "StackPyramid-v1" and pyramid.checkpoint_dir == "checkpoints/StackPyramid-v1/demos205"
+    assert pyramid.heads.mctd == "full_sequence" and pyramid.heads.diffusion_policy == "full_sequence"
+    assert pyramid.policy.sampling.refine_steps == 15 and pyramid.policy.sampling.eta == 1.0
+    assert pyramid.rules.commit_to_goal is None and pyramid.rules.hold_when_satisfied == {}
+    peg = _config("env_id=PegInsertionSide-v1")  # env_id finds the task's file
+    assert peg.rules.commit_to_goal == {} and peg.weights.approach == 10.0 and peg.policy.sampling.refine_steps == 15
+    assert peg.checkpoint_dir == "checkpoints/PegInsertionSide-v1" and peg.task.name == "PegInsertionSide-v1"
+    cube = _config("task=stack_cube")
+    assert OmegaConf.to_container(cube.ranking) == {
+        "predicates": {"on_top_horizontal_tolerance": 0.01}, "dynamics": {"tracking_gain": 0.4}, "weights": {}
+    }
+    pick = _config("task=pick_cube")
+    assert pick.rules.commit_through_release is None and pick.variant_policy.diffusion_policy.sampling.eta == 0.0
+    assert _evaluate_module()._policy_options(pick, "diffusion_policy")["sampling"]["eta"] == 0.0
+    assert _evaluate_module()._policy_options(pick, "mctd")["sampling"]["eta"] == 1.0
+
+
+def test_the_command_line_has_the_last_word():
+    cfg = _config("task=stack_cube", "policy.sampling.refine_steps=3", "+ranking.dynamics.tracking_gain=0.3",
+                  "rules.hold_when_satisfied=null", "out_dir=/tmp/x")
+    assert cfg.policy.sampling.refine_steps == 3 and cfg.ranking.dynamics.tracking_gain == 0.3
+    assert cfg.ranking.predicates.on_top_horizontal_tolerance == 0.01  # the task's, where the command line says nothing
+    assert cfg.rules.hold_when_satisfied is None and cfg.out_dir == "/tmp/x"
+    with pytest.raises(ValueError, match="env_id=PickCube-v1 is not the task file's StackCube-v1"):
+        _config("task=stack_cube", "env_id=PickCube-v1")
+
+
+def test_make_demo_needs_at_most_two_overrides():
+    makefile = (ROOT / "Makefile").read_text()
+    (line,) = [line for line in makefile.splitlines() if "recipes/evaluate.py" in line and "demo" in line]
+    overrides = [arg for arg in line.split("recipes/evaluate.py", 1)[1].split() if "=" in arg]
+    assert "task=stack_cube" in overrides and len([o for o in overrides if not o.startswith("task=")]) <= 2
+    assert not re.search(r"policy\.|ranking\.|heads\.", line)  # the task's file carries its settings
