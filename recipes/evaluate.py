@@ -173,7 +173,8 @@ def main(cfg: DictConfig) -> None:
     histories = {}  # observations per encoder input, as each variant's head was trained
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints and bad policy options
         _policy_options(cfg, variant)
-        _, ckpt = load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim)
+        _, ckpt = load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
+                            expect=_head_expectation(cfg, _policy_options(cfg, variant)))
         histories[variant] = int(ckpt.get("encoder", {}).get("history", 1))
     out_dir = Path(to_absolute_path(cfg.out_dir))
     metrics_fn = task_progress(cfg.env_id)
@@ -187,6 +188,7 @@ def main(cfg: DictConfig) -> None:
             variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
             scene_builder=adapter, scorer=scorer, ranker=ranker, rules=rules, execution=options["execution"],
             sampling=options["sampling"], search=options["search"], seed=options["seed"],
+            expect=_head_expectation(cfg, options),
         )
         identity = {
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
@@ -241,6 +243,17 @@ def main(cfg: DictConfig) -> None:
     plot_success(rows, out_dir / "success.png")
     print(table)
     print(f"\nwrote {out_dir}/summary.md, summary.json, success.png and one json/csv per run")
+
+
+def _head_expectation(cfg: DictConfig, options: dict) -> dict:
+    """What the run's settings require of every head: the task file's training recipe (its
+    ``observation_history`` and ``action_frame``) and ``policy.execution.horizon``; ``None`` where unset."""
+    task = cfg.get("task") or {}
+    return {
+        "observation_history": task.get("observation_history"),
+        "action_frame": task.get("action_frame"),
+        "horizon": (options.get("execution") or {}).get("horizon"),
+    }
 
 
 def _write_summary(out_dir: Path, rows: list[dict]) -> None:

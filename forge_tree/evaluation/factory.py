@@ -16,7 +16,16 @@ from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.modules.scene.scorer import PlanScorer
 from forge_tree.training.checkpoint import load_diffusion_head
 
-__all__ = ["EVALUATION_VARIANTS", "EvaluationVariant", "HEAD_FOR_VARIANT", "load_head", "make_policy", "make_rules"]
+__all__ = [
+    "EVALUATION_VARIANTS",
+    "EvaluationVariant",
+    "HEAD_FOR_VARIANT",
+    "HEAD_SETTINGS",
+    "head_settings",
+    "load_head",
+    "make_policy",
+    "make_rules",
+]
 
 
 class EvaluationVariant(NamedTuple):
@@ -42,8 +51,31 @@ class CheckpointError(ValueError):
     """A checkpoint is missing or does not fit the task / variant."""
 
 
-def load_head(path: str | os.PathLike, *, env_id: str, observation_dim: int) -> tuple[Any, dict[str, Any]]:
-    """Load a trained head and check it was trained for ``env_id`` with this action/observation space."""
+HEAD_SETTINGS = ("observation_history", "horizon", "action_frame")
+"""What a policy's settings may require of a head: its observation history, window length and action frame."""
+
+
+def head_settings(head: Any, ckpt: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's :data:`HEAD_SETTINGS`, as it was trained."""
+    return {
+        "observation_history": int(ckpt.get("encoder", {}).get("history", 1)),
+        "horizon": int(head.config.horizon),
+        "action_frame": str(ckpt.get("action_frame", "absolute")),
+    }
+
+
+def load_head(
+    path: str | os.PathLike,
+    *,
+    env_id: str,
+    observation_dim: int,
+    expect: Mapping[str, Any] | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """Load a trained head and check it was trained for ``env_id`` with this action/observation space.
+
+    ``expect`` holds what the policy's settings require of the head (any of :data:`HEAD_SETTINGS`;
+    ``None`` values are not checked): a head trained otherwise is refused, naming both.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(
@@ -64,6 +96,17 @@ def load_head(path: str | os.PathLike, *, env_id: str, observation_dim: int) -> 
     obs_dim = ckpt["normalization"]["observation"]["mean"].numel()
     if obs_dim != observation_dim:
         raise CheckpointError(f"{path} expects {obs_dim}-D observations, {env_id} gives {observation_dim}")
+    expect = {k: v for k, v in (expect or {}).items() if v is not None}
+    unknown = sorted(set(expect) - set(HEAD_SETTINGS))
+    if unknown:
+        raise ValueError(f"unknown head setting(s) {unknown}; the settings are {list(HEAD_SETTINGS)}")
+    trained = head_settings(head, ckpt)
+    differ = [k for k in HEAD_SETTINGS if k in expect and expect[k] != trained[k]]
+    if differ:
+        raise CheckpointError(
+            f"{path} was trained with " + ", ".join(f"{k}={trained[k]!r}" for k in differ)
+            + "; the policy's settings ask for " + ", ".join(f"{k}={expect[k]!r}" for k in differ)
+        )
     return head, ckpt
 
 
@@ -112,6 +155,7 @@ def make_policy(
     search: SearchOptions | Mapping[str, Any] | None = None,
     seed: int | None = 0,
     kinematics: PandaKinematics | None = None,
+    expect: Mapping[str, Any] | None = None,
 ) -> ForgeTreePolicy:
     """A :class:`ForgeTreePolicy` for an evaluation ``variant`` (see :data:`EVALUATION_VARIANTS`).
 
@@ -120,7 +164,8 @@ def make_policy(
     ``"mctd_no_stage"``, and ``"df"`` where ``sampling.guidance != 0``), ``ranker`` ranks instead where
     they search; the others get neither (``"mctd_no_scene_graph"``: MCTD with every guidance weight 0
     and a scene-free return). Every variant gets the same ``rules`` and, where the scorer or a rule
-    reads the scene, ``scene_builder``.
+    reads the scene, ``scene_builder``. A checkpoint whose head differs from ``expect`` (see
+    :func:`load_head`) or from ``execution.horizon`` is refused before the policy is built.
     """
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
@@ -134,7 +179,9 @@ def make_policy(
             f"variant {variant!r} plans with a scorer: give scorer= and scene_builder= "
             "('mctd_no_scene_graph' searches without one)."
         )
-    head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim)
+    execution = options_from(ExecutionOptions, execution)
+    expect = {"horizon": execution.horizon, **(expect or {})}
+    head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim, expect=expect)
     norm = ckpt["normalization"]
     history = int(ckpt.get("encoder", {}).get("history", 1))
     reads_scene = scored or any(rule.needs_scene for rule in rules)

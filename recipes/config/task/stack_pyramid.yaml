@@ -7,7 +7,7 @@ demo_dir: data/demos/StackPyramid-v1
 label_missing: false
 min_valid: null
 stride: 1
-action_frame: absolute
+action_frame: relative  # joint targets minus the window's first joint positions (absolute: the targets)
 observation_history: 1
 max_episodes: null
 evaluate:

@@ -1,0 +1,58 @@
+"""The evaluation factory refuses a head its settings cannot run, before any episode."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from forge_tree.evaluation.factory import CheckpointError, head_settings, load_head, make_policy
+from forge_tree.modules.diffusion.heads import build_head, head_config
+from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.training.checkpoint import save_checkpoint
+
+
+def _checkpoint(tmp_path, *, history=2, frame="relative", horizon=16):
+    head = build_head({"kind": "unet", "context_dim": 48 * history, "horizon": horizon, "widths": [8, 16]})
+    stats = Normalizer(torch.zeros(8), torch.ones(8)).state_dict()
+    obs = Normalizer(torch.zeros(48), torch.ones(48)).state_dict()
+    return save_checkpoint(tmp_path / "head.pt", {
+        "model": head.state_dict(), "model_config": head_config(head), "action_frame": frame,
+        "normalization": {"action": stats, "observation": obs},
+        "encoder": {"kind": "state", "observation_dim": 48, "history": history},
+        "config": {"task": {"name": "StackCube-v1"}},
+    })
+
+
+def test_a_head_trained_as_the_settings_ask_loads(tmp_path):
+    path = _checkpoint(tmp_path)
+    head, ckpt = load_head(path, env_id="StackCube-v1", observation_dim=48,
+                           expect={"observation_history": 2, "action_frame": "relative", "horizon": 16})
+    assert head_settings(head, ckpt) == {"observation_history": 2, "horizon": 16, "action_frame": "relative"}
+    load_head(path, env_id="StackCube-v1", observation_dim=48, expect={"horizon": None})  # None: not checked
+
+
+@pytest.mark.parametrize(
+    "expect, message",
+    [
+        ({"observation_history": 1}, "trained with observation_history=2; the policy's settings ask for observation_history=1"),
+        ({"action_frame": "absolute"}, "action_frame='relative'; the policy's settings ask for action_frame='absolute'"),
+        ({"horizon": 64, "observation_history": 2}, "horizon=16; the policy's settings ask for horizon=64"),
+    ],
+)
+def test_a_head_trained_otherwise_is_refused_naming_both(tmp_path, expect, message):
+    path = _checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match=str(path).replace(".", r"\.") + " was .*" + message.replace("(", r"\(")):
+        load_head(path, env_id="StackCube-v1", observation_dim=48, expect=expect)
+
+
+def test_make_policy_checks_the_execution_horizon_before_building(tmp_path):
+    path = _checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match="horizon=16; the policy's settings ask for horizon=32"):
+        make_policy("diffusion_policy", path, env_id="StackCube-v1", observation_dim=48, execution={"horizon": 32, "n_exec": 8})
+    policy = make_policy("diffusion_policy", path, env_id="StackCube-v1", observation_dim=48,
+                         execution={"n_exec": 8}, expect={"observation_history": 2})
+    assert policy.encoder.context_dim == 96
+
+
+def test_an_unknown_head_setting_is_named(tmp_path):
+    with pytest.raises(ValueError, match=r"unknown head setting\(s\) \['history'\]"):
+        load_head(_checkpoint(tmp_path), env_id="StackCube-v1", observation_dim=48, expect={"history": 2})
