@@ -1,0 +1,134 @@
+"""Success of the plain sampler against training minutes, beside ManiSkill's Diffusion Policy baseline.
+
+    # train for 60 minutes with checkpoints at 15, 30 and 45, then evaluate each (about 2 hours on 2 cores)
+    .venv/bin/python benchmarks/success_vs_training_time.py --train runs/curve/stack_cube --task stack_cube
+    # evaluate the minute checkpoints of a run that exists
+    .venv/bin/python benchmarks/success_vs_training_time.py runs/curve/stack_cube --episodes 100 --seed 100000
+
+With ``--train`` the run is ``recipes/df_train.py`` with the task's training recipe (``--train-args``,
+default :data:`RECIPE`) and ``train.max_minutes`` / ``train.checkpoint_minutes``: time it alone on the
+machine, the minutes are wall-clock minutes of training. Each checkpoint then runs through
+``recipes/evaluate.py task=<task> variants=[diffusion_policy]`` (the task's chosen execution
+settings) on ``--episodes`` evaluation episodes; the table gives success at any step with its 95%
+Wilson interval, and ``--plot`` writes the curve. ManiSkill's own Diffusion Policy
+(``examples/baselines/diffusion_policy``, 100 StackCube demonstrations, ``pd_ee_delta_pos``, batch
+256) was measured on a machine of the same kind (2 CPU cores), 50 episodes of 200 steps:
+:data:`MANISKILL_DP_STACKCUBE`; its figures are quoted, not rerun.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+from forge_tree.evaluation.metrics import wilson_interval
+from forge_tree.training.checkpoint import export_inference_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+MANISKILL_DP_STACKCUBE = ((17, 0.42), (33, 0.54), (50, 0.70), (67, 0.70))
+"""(training minutes, success) of ManiSkill's Diffusion Policy on StackCube-v1 from 100 demonstrations."""
+MINUTES = (15, 30, 45, 60)
+RECIPE = (
+    "model=unet", "loss=full_sequence", "task.observation_history=2", "task.action_frame=relative",
+    "task.max_episodes=100", "train.batch_size=256", "train.lr=1e-4", "train.weight_decay=1e-6",
+    "train.warmup_steps=500", "train.steps=14000", "train.num_threads=2",
+)
+"""The plain sampler's training recipe (the StackCube head of docs/results.md)."""
+
+
+def _table(rows: list[dict]) -> str:
+    keys = list(rows[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    return "\n".join(lines + ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows])
+
+
+def _train(run: Path, task: str, minutes: tuple[int, ...], extra: list[str]) -> None:
+    marks = ",".join(str(m) for m in minutes[:-1])
+    cmd = [
+        sys.executable, str(ROOT / "recipes" / "df_train.py"), f"task={task}", *RECIPE, *extra,
+        f"train.max_minutes={minutes[-1]}", f"train.checkpoint_minutes=[{marks}]", "train.checkpoint_every=1000000",
+        "train.keep_checkpoints=100", "train.progress=false", f"out_dir={run}",
+    ]
+    subprocess.run(cmd, cwd=ROOT, check=True)
+
+
+def _evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, extra: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        export_inference_checkpoint(ckpt, Path(tmp) / "head.pt")
+        cmd = [
+            sys.executable, str(ROOT / "recipes" / "evaluate.py"), f"task={task}", "variants=[diffusion_policy]",
+            f"checkpoint_dir={tmp}", "checkpoints.full_sequence=head.pt", f"episodes={episodes}", f"seed={seed}",
+            f"out_dir={out}", "progress=false", *extra,
+        ]
+        subprocess.run(cmd, cwd=ROOT, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    (row,) = json.loads((out / "summary.json").read_text())
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="a df_train out_dir (with --train: where to train)")
+    parser.add_argument("--task", default="stack_cube")
+    parser.add_argument("--train", action="store_true", help="train first (time it alone)")
+    parser.add_argument("--train-args", nargs="*", default=[], help="df_train overrides after the recipe's")
+    parser.add_argument("--minutes", type=int, nargs="+", default=list(MINUTES))
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=100000)
+    parser.add_argument("--eval-args", nargs="*", default=[], help="evaluate.py overrides")
+    parser.add_argument("--plot", type=Path, default=None)
+    args = parser.parse_args()
+    if args.train:
+        _train(args.run, args.task, tuple(args.minutes), args.train_args)
+    found = sorted((args.run / "checkpoints").glob("step_*.pt"))
+    if not found:
+        raise SystemExit(f"no checkpoints under {args.run / 'checkpoints'}")
+    rows = []
+    for ckpt in found:
+        meta = torch.load(ckpt, map_location="cpu", weights_only=True)
+        minutes = float(meta.get("train_seconds", float("nan"))) / 60
+        out = args.run / "curve" / f"{ckpt.stem}_seed{args.seed}_n{args.episodes}"
+        row = json.loads((out / "summary.json").read_text())[0] if (out / "summary.json").is_file() else None
+        if row is None:
+            row = _evaluate(ckpt, args.task, args.episodes, args.seed, out, args.eval_args)
+        successes = round(row["success"] * row["episodes"])
+        lo, hi = wilson_interval(successes, row["episodes"])
+        rows.append({"minutes": minutes, "step": int(meta["step"]), "episodes": row["episodes"],
+                     "success": row["success"], "low": lo, "high": hi, "replan_ms": 1000 * row["plan_time_mean_s"]})
+    table = [{"training minutes": f"{r['minutes']:.1f}", "steps": r["step"], "episodes": r["episodes"],
+              "success": f"{r['success']:.0%}", "95% interval": f"[{r['low']:.0%}, {r['high']:.0%}]",
+              "ms / replan": f"{r['replan_ms']:.0f}"} for r in rows]
+    print(_table(table))
+    print()
+    print(_table([{"training minutes": m, "ManiSkill Diffusion Policy (quoted)": f"{s:.0%}"}
+                  for m, s in MANISKILL_DP_STACKCUBE]))
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5.5, 3.6))
+        ax.errorbar([r["minutes"] for r in rows], [100 * r["success"] for r in rows],
+                    yerr=[[100 * (r["success"] - r["low"]) for r in rows], [100 * (r["high"] - r["success"]) for r in rows]],
+                    marker="o", capsize=3, label=f"forge-tree plain sampler ({rows[0]['episodes']} episodes)")
+        ax.plot(*zip(*[(m, 100 * s) for m, s in MANISKILL_DP_STACKCUBE]), marker="s", ls="--",
+                label="ManiSkill Diffusion Policy (quoted, 50 episodes)")
+        ax.set_xlabel("training minutes on 2 CPU cores")
+        ax.set_ylabel("success at any step (%)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.plot, dpi=130)
+        print(f"\nwrote {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
