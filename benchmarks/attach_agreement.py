@@ -6,7 +6,7 @@ rollout (:meth:`~forge_tree.modules.scene.scorer.PlanScorer.rollout`) from the f
 task's scorer counts the peg held, and compares the modelled peg with ManiSkill's: position error (mm) and
 rotation error (rad) up to the first frame ManiSkill counts inserted, once with the held peg turning
 with the wrist (from the TCP's orientation) and once translating only (a robot model that gives no
-orientation: the attach model of sessions 1-9); then
+orientation: the attach model before commit 21a1672); then
 the largest rotation error inside the hole, where the box pushes the peg in the grasp and no attach
 model follows. ``tests/envs/test_scenes.py`` asserts the same bounds on a fresh demo.
 

@@ -6,7 +6,7 @@ within 9 cm and 5 cm of the target (``best_terminal_error``), and the seeds that
 of runs, over their common seeds: the episodes only one of them solved, and the exact two-sided
 sign test on those.
 
-    .venv/bin/python recipes/compare_runs.py results/PegInsertionSide-v1/session9/{dp_eta1,mctd_b16}
+    .venv/bin/python recipes/compare_runs.py results/PegInsertionSide-v1/{dp_eta1,mctd_b16_approach}_2026-12-17
 """
 from __future__ import annotations
 

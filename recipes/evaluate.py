@@ -91,7 +91,7 @@ def _checkpoint(cfg: DictConfig, variant: str) -> Path:
 
 def _make_env_fn(task: str, max_steps: int, video: bool, reconfigure: bool, history: int = 1):
     # The evaluation reads success, never the reward: a sparse reward spares ManiSkill's dense one,
-    # three quarters of a PegInsertionSide step on the CPU backend (docs/results.md, session 8).
+    # three quarters of a PegInsertionSide step on the CPU backend (commit 28e4ea1, 2026-12-16).
     def make_env():
         env = ManiSkillEnv(task, max_episode_steps=max_steps, terminate_on_success=False, reward_mode="sparse",
                            render_mode="rgb_array" if video else None, reconfigure_on_reset=reconfigure)

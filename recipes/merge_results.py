@@ -8,7 +8,9 @@ the runs must agree on what decides their episodes (task, variant, budget, check
 recorded ``options``: policy options, step limits, seeding), except for policy options their
 variant does not read (``diffusion_policy_eta`` for any variant but the Diffusion Policy).
 
-    .venv/bin/python recipes/merge_results.py results/StackCube-v1/session5/{a,b} --out results/StackCube-v1/session5
+    R=results/StackCube-v1/mctd_b16_ranking
+    .venv/bin/python recipes/merge_results.py ${R}_2026-12-17 ${R}_seeds100100-100199_2026-12-17 \
+        --out ${R}_seeds100000-100199_2026-12-17
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from pathlib import Path
 from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import plot_success, summary_markdown, write_run
 
-_RUN_KEYS = ("task", "variant", "budget", "checkpoint", "options")  # options: absent before session 6
+_RUN_KEYS = ("task", "variant", "budget", "checkpoint", "options")  # options: absent before commit 074d07d (2026-12-16)
 # policy options that only some variants read: runs of another variant may differ in them
 _VARIANT_ONLY_OPTIONS = {"diffusion_policy_eta": {"diffusion_policy"}}
 

@@ -84,8 +84,8 @@ class ManiSkillEnv(EnvBase):
         reconfigure_on_reset: rebuild the simulated scene at every full reset (ManiSkill's
             ``reconfigure`` option, about 0.3 s on the CPU backend). Without it an episode's dynamics
             can depend on the episodes before it in the same env, not only on its seed: on StackCube
-            the same seed and actions gave different trajectories after a grasp (docs/results.md,
-            session 7). Partial resets (``_reset`` masks) never reconfigure.
+            the same seed and actions gave different trajectories after a grasp (commit a1dd270,
+            tests/envs/test_maniskill_env.py). Partial resets (``_reset`` masks) never reconfigure.
         device: device of the output tensors; defaults to the simulator's.
 
     Examples:

@@ -48,10 +48,10 @@ success_hold_steps: 10
 reseed_policy_each_episode: true  # the policy's generator restarts at every episode from its seed + policy.seed:
                           # runs that differ in one option are paired episode by episode, and a run split
                           # over seed ranges equals the whole run. false: one stream over all episodes
-                          # (sessions 1-5 ran that way; docs/results.md)
+                          # (runs before commit 9a64437, 2026-12-16, ran that way; docs/results.md)
 reconfigure_each_episode: true  # rebuild the ManiSkill scene at every episode reset: without it an episode's
-                          # dynamics depend on the episodes before it in the env (StackCube, docs/results.md,
-                          # session 7), so split and paired runs were not exact. false: sessions 1-6
+                          # dynamics depend on the episodes before it in the env (StackCube, commit a1dd270),
+                          # so split and paired runs were not exact. false: the runs before a1dd270 (2026-12-16)
 out_dir: results/${env_id}
 video: false              # record the first episode of each run (needs rendering)
 progress: true

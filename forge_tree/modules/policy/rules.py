@@ -120,7 +120,7 @@ class CommitThroughRelease(ExecutionRule):
 
     Without it a head that always places its release more than ``n_exec`` tokens ahead never
     releases: every replan pushes the release back (StackCube went from 0% to 15-41% with it,
-    docs/results.md, session 5).
+    docs/results.md, 2026-12-15).
 
     Keyword Args:
         extra (int, optional): tokens executed after the release. Defaults to ``4``.
@@ -159,7 +159,7 @@ class CommitToGoal(ExecutionRule):
     (:meth:`~forge_tree.modules.scene.scorer.PlanScorer.token_violations`, summed over relations). A head
     that plans the decisive motion in the second half of its window (PegInsertionSide: the push into
     the hole) otherwise replans before it every time (the Diffusion Policy: 0 to 7 insertions in 100
-    episodes with it, docs/results.md, session 9).
+    episodes with it, docs/results.md, 2026-12-16).
 
     Keyword Args:
         extra (int, optional): tokens executed after the nearest approach. Defaults to ``4``.
@@ -195,7 +195,7 @@ class HoldWhenSatisfied(ExecutionRule):
 
     A head trained on demos that end at the goal keeps moving after it and can undo the success
     (StackCube: it re-grasped the stacked cube; success at the end went from 0% to 24-35% with the
-    hold, docs/results.md, session 6). The arm's targets are its joints observed at the hold's first
+    hold, docs/results.md, 2026-12-16). The arm's targets are its joints observed at the hold's first
     step (sending the last targets instead kept a hand pressing on the placed cube, which then
     jittered); the gripper command stays, and opens where the goal asks for a ``released`` object (a
     gripper closed on a cube turned between its fingers measures wider than the cube, which

@@ -125,7 +125,7 @@ def tracked_joints(graph: SceneGraph, joints: Tensor, *, gain: float) -> Tensor:
     if "arm_joints" not in graph.gripper.keys():
         raise KeyError(
             f"tracking_gain={gain} starts the arm at the scene's observed joints, but the scene has no "
-            "'arm_joints' entry (ManiSkillEnv writes it; recorded scenes from before session 14 lack it)"
+            "'arm_joints' entry (ManiSkillEnv writes it; scenes recorded before commit ea8233b lack it)"
         )
     length = joints.shape[-2]
     steps = torch.arange(length, device=joints.device, dtype=joints.dtype)

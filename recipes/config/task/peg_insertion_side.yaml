@@ -14,10 +14,10 @@ evaluate:
     mctd: full_sequence
   rules:
     commit_to_goal: {}    # execute a plan through its nearest approach to the goal: the push into the hole
-                          # comes after token 32 (the Diffusion Policy 0 to 7 insertions of 100, session 9)
+                          # comes after token 32 (the Diffusion Policy 0 to 7 insertions of 100, 2026-12-16)
   policy:
     sampling:
       refine_steps: 15    # normalized refinement with the approach term: MCTD b16 18 of 100, the Diffusion
-                          # Policy 6 (session 12)
+                          # Policy 6 (2026-12-17)
   weights:
-    approach: 10.0        # the held peg on the hole's axis once its end is within 1 cm of the face (session 12)
+    approach: 10.0        # the held peg on the hole's axis once its end is within 1 cm of the face (2026-12-17)

@@ -1,5 +1,5 @@
 # PickCube-v1: its motion-planner demonstrations (recipes/df_train.py task=pick_cube) and the evaluation settings
-# its runs chose (recipes/evaluate.py task=pick_cube; docs/results.md, sessions 3-5: measured before the
+# its runs chose (recipes/evaluate.py task=pick_cube; docs/results.md: measured 2026-12-15, before the
 # execution rules and today's defaults, not rerun since)
 name: PickCube-v1
 kind: demos
@@ -12,11 +12,11 @@ observation_history: 1
 max_episodes: null
 evaluate:
   heads:
-    mctd: full_sequence   # MCTD b16 26 of 100 with it, 12 with the stage head (session 4)
-    df: random_all        # DF 46 of 100 on the noise-only random_all head, the best PickCube row (session 4)
+    mctd: full_sequence   # MCTD b16 26 of 100 with it, 12 with the stage head (2026-12-15)
+    df: random_all        # DF 46 of 100 on the noise-only random_all head, the best PickCube row (2026-12-15)
   rules:
-    commit_through_release: null  # PickCube's goal is a lift: no release to run through (session 5 ran without)
+    commit_through_release: null  # PickCube's goal is a lift: no release to run through (its 2026-12-15 runs ran without)
   variant_policy:
     diffusion_policy:
       sampling:
-        eta: 0.0          # the baseline samples deterministically here: 39 of 100, 29 at eta 1 (sessions 3 and 5)
+        eta: 0.0          # the baseline samples deterministically here: 39 of 100, 29 at eta 1 (2026-12-15)

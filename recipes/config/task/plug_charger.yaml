@@ -1,5 +1,5 @@
 # PlugCharger-v1: its motion-planner demonstrations (recipes/df_train.py task=plug_charger). No head is shipped and
-# no policy was evaluated on it (docs/results.md, session 14): recipes/evaluate.py task=plug_charger
+# no policy was evaluated on it (docs/results.md): recipes/evaluate.py task=plug_charger
 # checkpoint_dir=... runs the library's defaults.
 name: PlugCharger-v1
 kind: demos

@@ -10,12 +10,12 @@ observation_history: 1  # observations per window, up to its first step (H > 1: 
 max_episodes: null    # train on the demos of the lowest seeds only (null: all)
 evaluate:             # recipes/evaluate.py task=stack_cube (or env_id=StackCube-v1): the settings chosen here
   heads:
-    mctd: full_sequence   # MCTD searches with the Diffusion Policy's head (the stage heads never stack, sessions 6-7)
+    mctd: full_sequence   # MCTD searches with the Diffusion Policy's head (the stage heads never stack, docs/results.md)
   policy:
     sampling:
-      refine_steps: 15    # normalized refinement of guided plans: b16 38 of 100 against 36 unrefined (session 13)
+      refine_steps: 15    # normalized refinement of guided plans: b16 38 of 100 against 36 unrefined (2026-12-17)
   ranking:                # rank the candidates with the arm's lag modelled and a 10 mm on_top tolerance:
-    predicates:           # MCTD b16 42 of 100 on seeds 100000-100099, 38 without (session 15)
+    predicates:           # MCTD b16 42 of 100 on seeds 100000-100099, 38 without (2026-12-17)
       on_top_horizontal_tolerance: 0.01
     dynamics:
       tracking_gain: 0.4

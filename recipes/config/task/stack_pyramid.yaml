@@ -11,9 +11,9 @@ action_frame: relative  # joint targets minus the window's first joint positions
 observation_history: 1
 max_episodes: null
 evaluate:
-  checkpoint_dir: checkpoints/StackPyramid-v1/demos205   # the head trained on 205 demonstrations (session 16)
+  checkpoint_dir: checkpoints/StackPyramid-v1/demos205   # the head trained on 205 demonstrations (2026-12-17)
   heads:
     mctd: full_sequence
   policy:
     sampling:
-      refine_steps: 15    # normalized refinement: MCTD b16 with the drag 15 of 100, the Diffusion Policy 3 (session 17)
+      refine_steps: 15    # normalized refinement: MCTD b16 with the drag 15 of 100, the Diffusion Policy 3 (2026-12-18)
