@@ -75,8 +75,8 @@ class _ResidualBlock(nn.Module):
 
 
 def _pool(cond: torch.Tensor, length: int) -> torch.Tensor:
-    """Per-token conditioning ``[B, L, C]`` averaged down to ``length`` tokens."""
-    if cond.shape[1] == length:
+    """Per-token conditioning ``[B, L, C]`` averaged down to ``length`` tokens (``[B, 1, C]``: shared by all)."""
+    if cond.shape[1] in (1, length):
         return cond
     return F.adaptive_avg_pool1d(cond.transpose(1, 2), length).transpose(1, 2)
 
@@ -204,6 +204,8 @@ class UNetHead(nn.Module):
         length = x_t.shape[-2]
         if length != self.config.horizon:
             raise ValueError(f"UNetHead plans windows of exactly {self.config.horizon} tokens, got {length}.")
+        if self.stage_embedding is None and bool((timestep == timestep[:, :1]).all()):
+            timestep = timestep[:, :1]  # one level per window: the conditioning is the same for every token
         cond = [self.time_mlp(timestep_embedding(timestep, self.config.time_dim)),
                 context.unsqueeze(-2).expand(*timestep.shape, context.shape[-1])]
         if self.stage_embedding is not None:

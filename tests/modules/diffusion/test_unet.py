@@ -142,3 +142,13 @@ def test_it_learns_the_noise_of_a_fixed_window():
     with torch.no_grad():
         after = sum(loss() for _ in range(8)) / 8
     assert after < 0.5 * before
+
+
+def test_one_level_per_window_takes_the_shared_conditioning_and_gives_the_per_token_result():
+    head = _head()
+    x, t, c = _inputs(batch=2)
+    t[0] = 321  # row 0: one level for its window; row 1 keeps per-token levels, so the batch goes per token
+    with torch.no_grad():
+        per_token = head(x, t, c)[0]
+        shared = head(x[:1], t[:1], c[:1])[0]  # every row one level: the conditioning is computed once per row
+    torch.testing.assert_close(shared, per_token, atol=1e-5, rtol=1e-5)
