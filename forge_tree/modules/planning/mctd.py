@@ -11,9 +11,10 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from forge_tree.modules.planning.lockstep import Denoise, Planning, Predict, run_one
 from forge_tree.modules.planning.meta_actions import MetaAction, MetaActionSpace
 from forge_tree.modules.planning.search_tree import SearchNode, rollout_probabilities
-from forge_tree.modules.planning.partial_denoise import PartialDenoise, PotentialFn, segment_mask
+from forge_tree.modules.planning.partial_denoise import DenoiseRequest, PartialDenoise, PotentialFn, segment_mask
 
 __all__ = ["MCTDPlanner", "PlanOutput", "PlanState"]
 
@@ -69,6 +70,7 @@ class PlanOutput:
         path (list of MetaAction): the most visited line of play from the root.
         nfe (int): batched network evaluations spent.
         num_simulations (int): simulations run.
+        plan_nfe (int): network evaluations counted per plan (a batched call on ``B`` plans counts ``B``).
         fallback (bool): True when no meta-action applied and the input plan came back.
         trace (list of dict, optional): one entry per root child when requested: its
             meta-action fields, ``chosen``, ``visits``, ``q``, ``prior``, ``r_fast``, ``return``,
@@ -104,6 +106,7 @@ class PlanOutput:
     num_simulations: int = 0
     fallback: bool = False
     trace: list[dict] | None = None
+    plan_nfe: int = 0
 
 
 @dataclass
@@ -121,6 +124,7 @@ class _Search:
     generator: torch.Generator | None
     choice_generator: torch.Generator | None
     nfe: int = 0
+    plan_nfe: int = 0
     best_ret: float = -math.inf
     best_x0_hat: torch.Tensor | None = None
 
@@ -271,8 +275,14 @@ class MCTDPlanner(nn.Module):
         """Same as :meth:`plan`."""
         return self.plan(*args, **kwargs)
 
-    @torch.no_grad()
-    def plan(
+    def plan(self, *args, **kwargs) -> PlanOutput:
+        """Searches segment edits of one env's plan and returns the best root child.
+
+        Takes the arguments of :meth:`plan_steps` (see there), whose network requests it answers alone.
+        """
+        return run_one(self.plan_steps(*args, **kwargs))
+
+    def plan_steps(
         self,
         x: torch.Tensor,
         t: torch.Tensor,
@@ -289,8 +299,10 @@ class MCTDPlanner(nn.Module):
         num_simulations: int | None = None,
         generator: torch.Generator | None = None,
         trace: bool = False,
-    ) -> PlanOutput:
-        """Searches segment edits of one env's plan and returns the best root child.
+    ) -> Planning[PlanOutput]:
+        """The search as a planning coroutine (:mod:`~forge_tree.modules.planning.lockstep`): it yields
+        its network requests, so :func:`~forge_tree.modules.planning.lockstep.run_lockstep` can run the
+        searches of several envs side by side, their expansions in one network call.
 
         Args:
             x (torch.Tensor): current plan ``[L, D]`` (or ``[1, L, D]``), normalized.
@@ -344,14 +356,14 @@ class MCTDPlanner(nn.Module):
             f is not None for f in (fast_reward_fn, prior_fn, likelihood_fn)
         ) or callable(boundaries)
         if x0_hat is None and needs_prediction:
-            x0_hat = self._predict(x, t, search)
+            x0_hat = yield from self._predict(x, t, search)
         root = SearchNode(x, t, x0_hat)
-        if not self._expand(root, search):
-            return self._fallback(root, search, trace)
+        if not (yield from self._expand(root, search)):
+            return (yield from self._fallback(root, search, trace))
 
         done = 0
         while done < budget:
-            self._simulate(root, search)
+            yield from self._simulate(root, search)
             done += 1
             if self.max_time_s is not None and time.perf_counter() - start_time >= self.max_time_s:
                 break
@@ -393,11 +405,11 @@ class MCTDPlanner(nn.Module):
             raise ValueError("the executed prefix (tokens before prefix_len) must be clean, t == 0.")
         return x, t, context
 
-    def _predict(self, x: torch.Tensor, t: torch.Tensor, search: _Search) -> torch.Tensor:
-        eps = self.denoiser.eps_fn(x.unsqueeze(0), t.unsqueeze(0), search.context.unsqueeze(0))
+    def _predict(self, x: torch.Tensor, t: torch.Tensor, search: _Search) -> Planning[torch.Tensor]:
+        x0_hat = yield Predict(self.denoiser, x, t, search.context)
         search.nfe += 1
-        x0_hat = self.denoiser.schedule.predict_x0(x, t, eps[0], clip_x0=self.denoiser.clip_x0)
-        return torch.where((t == 0).unsqueeze(-1), x, x0_hat)
+        search.plan_nfe += 1
+        return x0_hat
 
     def _candidates(self, node: SearchNode, search: _Search) -> list[MetaAction]:
         boundaries = search.boundaries
@@ -454,21 +466,21 @@ class MCTDPlanner(nn.Module):
             )
         return torch.nan_to_num(ret, nan=-math.inf), breakdown
 
-    def _expand(self, node: SearchNode, search: _Search) -> bool:
+    def _expand(self, node: SearchNode, search: _Search) -> Planning[bool]:
         """Creates all children of ``node`` in one batched denoising call; False if none applies."""
-        children = self._children(node, search)
+        children = yield from self._children(node, search)
         if children is None:
             return False
         node.expand(**children)
         return True
 
-    def _widen(self, node: SearchNode, search: _Search) -> None:
+    def _widen(self, node: SearchNode, search: _Search) -> Planning[None]:
         """Appends one more batch of children of the node's meta-actions (see ``widen``)."""
-        children = self._children(node, search)
+        children = yield from self._children(node, search)
         if children is not None:
             node.add_children(**children)
 
-    def _children(self, node: SearchNode, search: _Search) -> dict | None:
+    def _children(self, node: SearchNode, search: _Search) -> Planning[dict | None]:
         """The keyword arguments of :meth:`SearchNode.expand` for ``node``'s children, or None."""
         actions = self._candidates(node, search)
         if not actions:
@@ -482,16 +494,11 @@ class MCTDPlanner(nn.Module):
         x, t = node.x, node.t
         if self.fresh_noise:
             x, t = self._fresh_noise(node, actions, search), t.expand(len(actions), -1)
-        out = self.denoiser(
-            x,
-            t,
-            search.context,
-            actions,
-            prefix_len=search.prefix_len,
-            potential_fn=search.potential_fn,
-            generator=search.generator,
-        )
+        out = yield Denoise(self.denoiser, DenoiseRequest(
+            x, t, search.context, actions, search.prefix_len, search.potential_fn, search.generator
+        ))
         search.nfe += out.nfe
+        search.plan_nfe += out.plan_nfe
         ret, breakdown = self._returns(out.x0_hat, search)
         terminal = ~(out.t[:, search.prefix_len :] > 0).any(-1).cpu()
         if self.max_depth is not None and node.depth + 1 >= self.max_depth:
@@ -520,21 +527,21 @@ class MCTDPlanner(nn.Module):
         )
         return torch.where(redraw.unsqueeze(-1), noise, node.x)
 
-    def _simulate(self, root: SearchNode, search: _Search) -> None:
+    def _simulate(self, root: SearchNode, search: _Search) -> Planning[None]:
         node, path = root, []
         while True:
             if self.widen and bool(node.terminal.all()) and bool((node.child_visits > 0).all()):
-                self._widen(node, search)
+                yield from self._widen(node, search)
             index = node.select(c_puct=self.c_puct)
             path.append((node, index))
             if bool(node.terminal[index]):
                 value, x0_hat = float(node.ret[index]), node.child_x0[index]
                 break
             if int(node.child_visits[index]) == 0:
-                value, x0_hat = self._leaf_value(node, index, search)
+                value, x0_hat = yield from self._leaf_value(node, index, search)
                 break
             child = node.child(index)
-            if not child.expanded and not self._expand(child, search):
+            if not child.expanded and not (yield from self._expand(child, search)):
                 node.terminal[index] = True
                 value, x0_hat = float(node.ret[index]), node.child_x0[index]
                 break
@@ -544,7 +551,7 @@ class MCTDPlanner(nn.Module):
         for visited, index in path:
             visited.update(index, value, backup=self.backup)
 
-    def _leaf_value(self, node: SearchNode, index: int, search: _Search) -> tuple[float, torch.Tensor]:
+    def _leaf_value(self, node: SearchNode, index: int, search: _Search) -> Planning[tuple[float, torch.Tensor]]:
         """Return of a first-visited child (after the optional rollout) and the plan it scored."""
         if self.rollout_depth == 0:
             return float(node.ret[index]), node.child_x0[index]
@@ -556,16 +563,12 @@ class MCTDPlanner(nn.Module):
             _, r_fast = self._action_scores(rollout, actions, search)
             probs = rollout_probabilities(r_fast, temperature=self.rollout_temperature)
             choice = int(torch.multinomial(probs, 1, generator=search.choice_generator))
-            out = self.denoiser(
-                rollout.x,
-                rollout.t,
-                search.context,
-                [actions[choice]],
-                prefix_len=search.prefix_len,
-                potential_fn=search.potential_fn,
-                generator=search.generator,
-            )
+            out = yield Denoise(self.denoiser, DenoiseRequest(
+                rollout.x, rollout.t, search.context, [actions[choice]], search.prefix_len, search.potential_fn,
+                search.generator,
+            ))
             search.nfe += out.nfe
+            search.plan_nfe += out.plan_nfe
             rollout = SearchNode(out.x[0], out.t[0], out.x0_hat[0], depth=rollout.depth + 1)
         return float(self._returns(rollout.x0_hat.unsqueeze(0), search)[0][0]), rollout.x0_hat
 
@@ -610,6 +613,7 @@ class MCTDPlanner(nn.Module):
             nfe=search.nfe,
             num_simulations=done,
             trace=self._trace(root, index) if trace else None,
+            plan_nfe=search.plan_nfe,
         )
 
     def _trace(self, root: SearchNode, chosen: int) -> list[dict]:
@@ -631,12 +635,12 @@ class MCTDPlanner(nn.Module):
             )
         return entries
 
-    def _fallback(self, root: SearchNode, search: _Search, trace: bool) -> PlanOutput:
+    def _fallback(self, root: SearchNode, search: _Search, trace: bool) -> Planning[PlanOutput]:
         logger.warning(
             "MCTDPlanner: no meta-action applies to the current plan (no noisy token after the "
             "executed prefix, or none the meta-action set covers); falling back to the current plan."
         )
-        x0_hat = root.x0_hat if root.x0_hat is not None else self._predict(root.x, root.t, search)
+        x0_hat = root.x0_hat if root.x0_hat is not None else (yield from self._predict(root.x, root.t, search))
         ret = float(self._returns(x0_hat.unsqueeze(0), search)[0][0])
         return PlanOutput(
             x=root.x,
@@ -652,6 +656,7 @@ class MCTDPlanner(nn.Module):
             num_simulations=0,
             fallback=True,
             trace=[] if trace else None,
+            plan_nfe=search.plan_nfe,
         )
 
 

@@ -9,7 +9,7 @@ from torch import nn
 from forge_tree.modules.planning.meta_actions import MetaAction, MetaActionBatch
 from forge_tree.modules.diffusion.schedules import CosineSchedule
 
-__all__ = ["PartialDenoise", "PartialDenoiseOutput", "denoising_grid", "segment_mask"]
+__all__ = ["DenoiseRequest", "PartialDenoise", "PartialDenoiseOutput", "denoising_grid", "segment_mask"]
 
 EpsFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 PotentialFn = Callable[[torch.Tensor], torch.Tensor]
@@ -61,6 +61,8 @@ class PartialDenoiseOutput(NamedTuple):
             tokens where ``t == 0``, elsewhere the network's prediction at the candidate's last step.
         nfe (int): batched network calls spent (each evaluates all ``B`` candidates).
         steps (torch.Tensor): ``[B]`` number of those calls in which each candidate moved.
+        plan_nfe (int): network evaluations counted per plan: ``nfe * B``, the compute of ``nfe``
+            calls on one plan each.
 
     Examples:
         >>> import torch
@@ -68,8 +70,8 @@ class PartialDenoiseOutput(NamedTuple):
         >>> from forge_tree.modules.planning.partial_denoise import PartialDenoise
         >>> sampler = PartialDenoise(lambda x, t, c: torch.zeros_like(x))
         >>> out = sampler(torch.randn(16, 8), torch.full((16,), 1000), torch.zeros(1), [MetaAction(0, 4, 8)])
-        >>> out.x0_hat.shape, out.nfe
-        (torch.Size([1, 16, 8]), 4)
+        >>> out.x0_hat.shape, out.nfe, out.plan_nfe
+        (torch.Size([1, 16, 8]), 4, 4)
     """
 
     x: torch.Tensor
@@ -77,6 +79,39 @@ class PartialDenoiseOutput(NamedTuple):
     x0_hat: torch.Tensor
     nfe: int
     steps: torch.Tensor
+    plan_nfe: int = 0
+
+
+class DenoiseRequest(NamedTuple):
+    """One problem of a batched :meth:`PartialDenoise.denoise_batch` call: the arguments of
+    :meth:`PartialDenoise.forward` (see there).
+
+    Examples:
+        >>> import torch
+        >>> from forge_tree.modules.planning.meta_actions import MetaAction
+        >>> from forge_tree.modules.planning.partial_denoise import DenoiseRequest
+        >>> request = DenoiseRequest(torch.zeros(16, 8), torch.full((16,), 1000), torch.zeros(2), [MetaAction(0, 4, 8)])
+        >>> request.prefix_len, request.generator
+        (0, None)
+    """
+
+    x: torch.Tensor
+    t: torch.Tensor
+    context: torch.Tensor
+    actions: MetaActionBatch | Sequence[MetaAction]
+    prefix_len: int | torch.Tensor = 0
+    potential_fn: PotentialFn | None = None
+    generator: torch.Generator | None = None
+
+
+class _Prepared(NamedTuple):
+    x: torch.Tensor
+    t: torch.Tensor
+    context: torch.Tensor
+    actions: MetaActionBatch
+    prefix_len: int | torch.Tensor
+    potential_fn: PotentialFn | None
+    generator: torch.Generator | None
 
 
 class PartialDenoise(nn.Module):
@@ -399,6 +434,11 @@ class PartialDenoise(nn.Module):
         Returns:
             a :class:`PartialDenoiseOutput`.
         """
+        request = DenoiseRequest(x, t, context, actions, prefix_len, potential_fn, generator)
+        return self.denoise_batch([request])[0]
+
+    def _prepare(self, request: DenoiseRequest) -> _Prepared:
+        x, t, context, actions, prefix_len, potential_fn, generator = request
         actions = self._as_batch(actions, x.device)
         batch = actions.num_candidates
         if x.dim() == 2:
@@ -410,39 +450,150 @@ class PartialDenoise(nn.Module):
         self._check_inputs(x, t, context, prefix_len)
         if x.shape[0] != batch:
             raise ValueError(f"got {x.shape[0]} plans for {batch} meta-actions.")
+        return _Prepared(x, t, context, actions, prefix_len, potential_fn, generator)
 
+    def predict_batch(
+        self, plans: Sequence[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+    ) -> list[torch.Tensor]:
+        """Clean predictions ``[L, D]`` of plans ``(x [L, D], t [L], context [d_c])``, in one network call.
+
+        Clean tokens (``t == 0``) are returned as they are; one network row per plan.
+
+        Examples:
+            >>> import torch
+            >>> from forge_tree.modules.planning.partial_denoise import PartialDenoise
+            >>> sampler = PartialDenoise(lambda x, t, c: torch.zeros_like(x))
+            >>> t = torch.tensor([0, 1000])
+            >>> [p[:, 0].tolist() for p in sampler.predict_batch([(torch.ones(2, 1), t, torch.zeros(1))] * 2)]
+            [[1.0, 3.0], [1.0, 3.0]]
+
+        (The noisy token's estimate is clipped to ``clip_x0``.)
+        """
+        x = torch.stack([p[0] for p in plans])
+        t = torch.stack([p[1] for p in plans])
+        context = torch.stack([p[2].reshape(-1) for p in plans])
+        with torch.no_grad():
+            eps = self.eps_fn(x, t, context)
+        x0_hat = self.schedule.predict_x0(x, t, eps, clip_x0=self.clip_x0)
+        return list(torch.where((t == 0).unsqueeze(-1), x, x0_hat).unbind(0))
+
+    def denoise_batch(self, requests: Sequence[DenoiseRequest]) -> list[PartialDenoiseOutput]:
+        """Several independent problems (e.g. one per env) in one network call per denoising step.
+
+        Each request is what :meth:`forward` takes; its output is what :meth:`forward` returns for
+        it alone: its own generator draws its noise (in the same order, of the same shapes), its own
+        potential guides and refines its candidates, its ``nfe`` counts the calls it needed, and a
+        request whose segments are clean drops out of the later calls. Only the network sees the
+        candidates of every request at once (so a head that is not bit-for-bit batch-invariant
+        may differ in the last bits from separate calls).
+
+        Examples:
+            >>> import torch
+            >>> from forge_tree.modules.planning.meta_actions import MetaAction
+            >>> from forge_tree.modules.planning.partial_denoise import DenoiseRequest, PartialDenoise
+            >>> calls = []
+            >>> sampler = PartialDenoise(lambda x, t, c: calls.append(len(x)) or torch.zeros_like(x))
+            >>> x, t = torch.randn(16, 8), torch.full((16,), 1000)
+            >>> outs = sampler.denoise_batch([
+            ...     DenoiseRequest(x, t, torch.zeros(1), [MetaAction(0, 16, 8)] * 3, generator=torch.Generator()),
+            ...     DenoiseRequest(x, t, torch.zeros(1), [MetaAction(0, 16, 16)], generator=torch.Generator()),
+            ... ])
+            >>> [o.nfe for o in outs], [o.plan_nfe for o in outs], calls  # the second is done after 2 calls
+            ([4, 2], [12, 2], [4, 4, 3, 3])
+        """
+        if not requests:
+            return []
+        problems = [self._prepare(r) for r in requests]
+        sizes = [p.x.shape[0] for p in problems]
+        bounds = [0]
+        for size in sizes:
+            bounds.append(bounds[-1] + size)
+        if len(problems) == 1:
+            (problem,) = problems
+            x, t, context, actions, prefix_len = problem[:5]
+        else:
+            x = torch.cat([p.x for p in problems])
+            t = torch.cat([p.t for p in problems])
+            context = torch.cat([p.context for p in problems])
+            actions = MetaActionBatch(*(torch.cat(fields) for fields in zip(*(p.actions for p in problems))))
+            prefix_len = torch.cat([
+                torch.as_tensor(p.prefix_len, device=x.device).reshape(-1).expand(size)
+                for p, size in zip(problems, sizes)
+            ])
         horizon = x.shape[1]
         segment = segment_mask(actions.start, actions.length, horizon, prefix_len=prefix_len)
-        guided = potential_fn is not None and bool((actions.guidance != 0).any())
         stochastic = self.update == "renoise" or self.eta > 0
-        groups = _temperature_groups(actions.temperature) if stochastic else [(1.0, None)]
+        guided = [p.potential_fn is not None and bool((p.actions.guidance != 0).any()) for p in problems]
+        groups = [_temperature_groups(p.actions.temperature) if stochastic else [(1.0, None)] for p in problems]
+        slices = [slice(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:])]
 
-        steps = torch.zeros(batch, dtype=torch.int64, device=x.device)
+        steps = torch.zeros(x.shape[0], dtype=torch.int64, device=x.device)
+        nfe = [0] * len(problems)
+        live = list(range(len(problems)))  # the problems still denoising (all, on the first call)
         x0_hat = None
-        nfe = 0
         while True:
             t_to = torch.where(segment, self.next_levels(t, actions.stride), t)
             moving = t_to != t
             active = moving.any(-1)
-            if x0_hat is not None and not bool(active.any()):
-                break
+            if len(problems) == 1:
+                moves = [bool(active.any())]
+            else:
+                moves = torch.stack([active[s].any() for s in slices]).tolist()
+            if x0_hat is not None:
+                live = [i for i in live if moves[i]]
+                if not live:
+                    break
+            rows = None
+            if len(live) < len(problems):
+                rows = torch.cat([torch.arange(bounds[i], bounds[i + 1], device=x.device) for i in live])
             with torch.no_grad():
-                eps = self.eps_fn(x, t, context)
-            nfe += 1
-            x0_pred = self.schedule.predict_x0(x, t, eps, clip_x0=self.clip_x0)
-            x0_hat = x0_pred if x0_hat is None else torch.where(active.view(-1, 1, 1), x0_pred, x0_hat)
-            if not bool(active.any()):
+                eps_all = self.eps_fn(x, t, context) if rows is None else self.eps_fn(x[rows], t[rows], context[rows])
+            for i in live:
+                nfe[i] += 1
+            x_in = x if rows is None else x[rows]
+            t_in = t if rows is None else t[rows]
+            x0_pred = self.schedule.predict_x0(x_in, t_in, eps_all, clip_x0=self.clip_x0)
+            if x0_hat is None:
+                x0_hat = x0_pred
+            elif rows is None:
+                x0_hat = torch.where(active.view(-1, 1, 1), x0_pred, x0_hat)
+            else:
+                x0_hat = x0_hat.index_copy(0, rows, torch.where(active[rows].view(-1, 1, 1), x0_pred, x0_hat[rows]))
+            stepping = [i for i in live if moves[i]]
+            if not stepping:
                 break
-            if guided:
-                eps = eps + self.guidance_eps(x, t, eps, actions.guidance, potential_fn)
-            x_new = self._grouped_step(x, eps, t, t_to, groups, generator)
+            offsets, at = {}, 0
+            for i in live:
+                offsets[i] = slice(at, at + sizes[i])
+                at += sizes[i]
+            x_new = x if len(problems) == 1 else x.clone()
+            for i in stepping:
+                here, mine = slices[i], offsets[i]
+                x_i, t_i, eps = x[here], t[here], eps_all[mine]
+                if guided[i]:
+                    eps = eps + self.guidance_eps(x_i, t_i, eps, problems[i].actions.guidance, problems[i].potential_fn)
+                stepped = self._grouped_step(x_i, eps, t_i, t_to[here], groups[i], problems[i].generator)
+                if len(problems) == 1:
+                    x_new = stepped
+                else:
+                    x_new[here] = stepped
             x = torch.where(moving.unsqueeze(-1), x_new, x)
             t = t_to
             steps += active.to(steps.dtype)
-        if guided and self.refine_steps:
-            x = self.refine(x, segment & (t == 0), actions.guidance, potential_fn)
+        if self.refine_steps:
+            for i, problem in enumerate(problems):
+                if guided[i]:
+                    here = slices[i]
+                    clean = segment[here] & (t[here] == 0)
+                    refined = self.refine(x[here], clean, problem.actions.guidance, problem.potential_fn)
+                    x = refined if len(problems) == 1 else torch.cat([x[: here.start], refined, x[here.stop :]])
         x0_hat = torch.where((t == 0).unsqueeze(-1), x, x0_hat)
-        return PartialDenoiseOutput(x=x, t=t, x0_hat=x0_hat, nfe=nfe, steps=steps)
+        return [
+            PartialDenoiseOutput(
+                x=x[s], t=t[s], x0_hat=x0_hat[s], nfe=nfe[i], steps=steps[s], plan_nfe=nfe[i] * sizes[i]
+            )
+            for i, s in enumerate(slices)
+        ]
 
     def _grouped_step(
         self,

@@ -9,24 +9,35 @@ first ``n_exec`` tokens (those the policy executes next) clean:
   from the first noisy token to the next predicted stage boundary; greedy, one candidate,
   optional guidance;
 - :class:`SearchReplanner` (``"mctd"``, with a scorer or without one): MCTD decisions (each commits
-  the best root child of one search) until the executed tokens are clean.
+  the best root child of one search) until the executed tokens are clean;
+- :class:`BestOfNReplanner` (``"best_of_n"``, ``"random_of_n"``): the baselines a search must beat at
+  equal compute: ``N`` fresh Diffusion Policy samples, ranked by the return (or one picked at random).
+
+Each is a planning coroutine (:meth:`replan_steps`, see :mod:`~forge_tree.modules.planning.lockstep`):
+:meth:`replan` plans one env, :meth:`replan_batch` several, every denoising step of all of them (and
+of all their candidates) in one network call, each env with its own generator, so that an env's
+plan is the one it gets alone.
 """
 from __future__ import annotations
 
 import logging
+import math
 from typing import Callable, NamedTuple, Sequence
 
 import torch
 from torch import nn
 
+from forge_tree.modules.planning.lockstep import Denoise, Planning, Predict, run_lockstep, run_one
 from forge_tree.modules.planning.mctd import MCTDPlanner
 from forge_tree.modules.planning.meta_actions import MetaAction, next_boundary, plan_frontier
 from forge_tree.modules.planning.objectives import PlanObjectives
 from forge_tree.modules.planning.plan_window import PlanWindow
-from forge_tree.modules.planning.partial_denoise import PartialDenoise
+from forge_tree.modules.planning.partial_denoise import DenoiseRequest, PartialDenoise
 
 __all__ = [
+    "BestOfNReplanner",
     "FullSequenceReplanner",
+    "ReplanProblem",
     "ReplanResult",
     "SearchReplanner",
     "StageReplanner",
@@ -47,6 +58,8 @@ class ReplanResult(NamedTuple):
         decisions (int): segment edits committed.
         fallback (bool): the planner found no candidate and the current plan was kept.
         trace (list of dict): one entry per decision (filled when asked for).
+        plan_nfe (int): network evaluations counted per plan: a batched call on ``B`` plans counts
+            ``B`` (the compute that best-of-N is matched on).
 
     Examples:
         >>> import torch
@@ -62,17 +75,79 @@ class ReplanResult(NamedTuple):
     decisions: int
     fallback: bool
     trace: list[dict]
+    plan_nfe: int = 0
+
+
+class ReplanProblem(NamedTuple):
+    """One env's share of :meth:`replan_batch`: the arguments :meth:`replan` takes for it.
+
+    Examples:
+        >>> import torch
+        >>> from forge_tree.modules.planning.plan_window import fresh_window
+        >>> from forge_tree.modules.planning.replanners import ReplanProblem
+        >>> ReplanProblem(fresh_window(16, 8, 1000), torch.zeros(4)).generator is None
+        True
+    """
+
+    window: PlanWindow
+    context: torch.Tensor
+    objectives: PlanObjectives | None = None
+    boundaries_fn: BoundaryFn | None = None
+    generator: torch.Generator | None = None
 
 
 def predict_clean(denoiser: PartialDenoise, window: PlanWindow, context: torch.Tensor) -> torch.Tensor:
     """One network evaluation: the window's clean prediction ``[L, D]`` (clean tokens kept)."""
-    with torch.no_grad():
-        eps = denoiser.eps_fn(window.x.unsqueeze(0), window.t.unsqueeze(0), context.unsqueeze(0))[0]
-    x0_hat = denoiser.schedule.predict_x0(window.x, window.t, eps, clip_x0=denoiser.clip_x0)
-    return torch.where((window.t == 0).unsqueeze(-1), window.x, x0_hat)
+    return denoiser.predict_batch([(window.x, window.t, context)])[0]
 
 
-class FullSequenceReplanner(nn.Module):
+class _Replanner(nn.Module):
+    """What every replanner shares: :meth:`replan` and :meth:`replan_batch` over its :meth:`replan_steps`."""
+
+    def replan_steps(
+        self,
+        window: PlanWindow,
+        context: torch.Tensor,
+        objectives: PlanObjectives | None = None,
+        boundaries_fn: BoundaryFn | None = None,
+        *,
+        n_exec: int,
+        generator: torch.Generator | None = None,
+        trace: bool = False,
+    ) -> Planning[ReplanResult]:
+        raise NotImplementedError
+
+    def replan(
+        self,
+        window: PlanWindow,
+        context: torch.Tensor,
+        objectives: PlanObjectives | None = None,
+        boundaries_fn: BoundaryFn | None = None,
+        *,
+        n_exec: int,
+        generator: torch.Generator | None = None,
+        trace: bool = False,
+    ) -> ReplanResult:
+        """Plans one env's window until its first ``n_exec`` tokens are clean."""
+        return run_one(self.replan_steps(
+            window, context, objectives, boundaries_fn, n_exec=n_exec, generator=generator, trace=trace
+        ))
+
+    def replan_batch(
+        self, problems: Sequence[ReplanProblem], *, n_exec: int, trace: bool = False
+    ) -> list[ReplanResult]:
+        """Plans several envs' windows side by side: one network call per denoising step for all.
+
+        Each problem's result is the one :meth:`replan` gives it alone with its generator.
+        """
+        return run_lockstep([
+            self.replan_steps(p.window, p.context, p.objectives, p.boundaries_fn, n_exec=n_exec,
+                              generator=p.generator, trace=trace)
+            for p in problems
+        ])
+
+
+class FullSequenceReplanner(_Replanner):
     """Diffusion Policy: every replan samples a fresh window with DDIM from ``T`` to 0.
 
     Spends ``ceil(num_inference_steps / stride)`` network evaluations per replan. With the
@@ -104,7 +179,7 @@ class FullSequenceReplanner(nn.Module):
         self.denoiser = denoiser
         self.stride = int(stride)
 
-    def replan(
+    def replan_steps(
         self,
         window: PlanWindow,
         context: torch.Tensor,
@@ -114,15 +189,122 @@ class FullSequenceReplanner(nn.Module):
         n_exec: int,
         generator: torch.Generator | None = None,
         trace: bool = False,
-    ) -> ReplanResult:
+    ) -> Planning[ReplanResult]:
         action = MetaAction(0, window.horizon, self.stride)
-        out = self.denoiser(window.x, window.t, context, [action], generator=generator)
+        out = yield Denoise(self.denoiser, DenoiseRequest(window.x, window.t, context, [action], generator=generator))
         planned = PlanWindow(out.x[0], out.t[0], out.x0_hat[0])
         entries = [{**action.as_dict(), "nfe": out.nfe}] if trace else []
-        return ReplanResult(planned, out.nfe, 1, False, entries)
+        return ReplanResult(planned, out.nfe, 1, False, entries, out.plan_nfe)
 
 
-class StageReplanner(nn.Module):
+class BestOfNReplanner(_Replanner):
+    """Best-of-N (or random-of-N): ``N`` fresh Diffusion Policy samples of a window, one of them kept.
+
+    The baseline any search must beat at equal compute: every replan samples ``candidates`` fresh
+    windows with DDIM from ``T`` to 0 (:class:`FullSequenceReplanner`'s sampler: no guidance, no
+    search), all ``N`` in one network call per denoising step, and keeps
+
+    - ``select="best"``: the one of the highest return (``objectives.reward_fn``, the policy's ranker or
+      scorer; ties to the first), or
+    - ``select="random"``: one drawn uniformly with the env's generator (the return is not read), the
+      control that spends the same compute and gains nothing from it.
+
+    Candidate 0 is the window it is given (the policy's fresh ``N(0, I)`` window), the other ``N - 1``
+    are drawn from ``generator`` after it, so ``N = 1`` is the Diffusion Policy's sample under the
+    same generator. A replan spends ``ceil(num_inference_steps / stride)`` batched network calls and
+    ``N`` times as many plan evaluations (``plan_nfe``).
+
+    Args:
+        denoiser (PartialDenoise): the sampler (any ``eta``).
+
+    Keyword Args:
+        candidates (int): ``N >= 1``.
+        stride (int, optional): jump on the denoising grid. Defaults to ``1``.
+        select (str, optional): ``"best"`` or ``"random"``. Defaults to ``"best"``.
+
+    Examples:
+        >>> import torch
+        >>> from forge_tree.modules.planning.objectives import PlanObjectives
+        >>> from forge_tree.modules.planning.plan_window import fresh_window
+        >>> from forge_tree.modules.planning.replanners import BestOfNReplanner
+        >>> from forge_tree.modules.planning.partial_denoise import PartialDenoise
+        >>> denoiser = PartialDenoise(lambda x, t, c: torch.zeros_like(x), num_inference_steps=8)
+        >>> best = BestOfNReplanner(denoiser, candidates=4, stride=2)
+        >>> lowest_first_token = PlanObjectives(reward_fn=lambda x0: -x0[:, 0, 0])
+        >>> out = best.replan(fresh_window(16, 8, 1000), torch.zeros(1), lowest_first_token, n_exec=8,
+        ...                   generator=torch.Generator().manual_seed(0), trace=True)
+        >>> out.nfe, out.plan_nfe, out.trace[0]["chosen"] == max(range(4), key=lambda i: out.trace[0]["returns"][i])
+        (4, 16, True)
+    """
+
+    warm_start = False
+    SELECT = ("best", "random")
+
+    def __init__(self, denoiser: PartialDenoise, *, candidates: int, stride: int = 1, select: str = "best") -> None:
+        if int(candidates) < 1:
+            raise ValueError(f"candidates (N) must be >= 1, got {candidates}.")
+        if select not in self.SELECT:
+            raise ValueError(f"select must be one of {list(self.SELECT)}, got {select!r}.")
+        MetaAction(0, 1, stride)  # validates the stride
+        super().__init__()
+        self.denoiser = denoiser
+        self.candidates = int(candidates)
+        self.stride = int(stride)
+        self.select = select
+
+    @property
+    def uses_scene(self) -> bool:
+        """Best-of-N ranks by the scene graph's return; random-of-N reads no scene."""
+        return self.select == "best"
+
+    def extra_repr(self) -> str:
+        return f"candidates={self.candidates}, stride={self.stride}, select={self.select!r}"
+
+    def replan_steps(
+        self,
+        window: PlanWindow,
+        context: torch.Tensor,
+        objectives: PlanObjectives | None = None,
+        boundaries_fn: BoundaryFn | None = None,
+        *,
+        n_exec: int,
+        generator: torch.Generator | None = None,
+        trace: bool = False,
+    ) -> Planning[ReplanResult]:
+        if self.select == "best" and (objectives is None or objectives.reward_fn is None):
+            raise ValueError("BestOfNReplanner(select='best') ranks by a return: give objectives with a reward_fn.")
+        n, x = self.candidates, window.x.unsqueeze(0)
+        if n > 1:
+            more = torch.randn((n - 1, *window.x.shape), generator=generator, device=x.device, dtype=x.dtype)
+            x = torch.cat([x, more])
+        t = window.t.expand(n, -1)
+        action = MetaAction(0, window.horizon, self.stride)
+        out = yield Denoise(self.denoiser, DenoiseRequest(x, t, context, [action] * n, generator=generator))
+        returns = None
+        if self.select == "best":
+            returns = torch.as_tensor(_return_only(objectives.reward_fn(out.x0_hat))).detach().to("cpu", torch.float64)
+            returns = torch.nan_to_num(returns.flatten(), nan=-math.inf)
+            if returns.shape != (n,):
+                raise ValueError(f"reward_fn must return one return per plan ({n}), got {tuple(returns.shape)}.")
+            chosen = int(torch.argmax(returns))
+        else:
+            chosen = int(torch.randint(n, (1,), generator=generator, device=x.device)) if n > 1 else 0
+        planned = PlanWindow(out.x[chosen], out.t[chosen], out.x0_hat[chosen])
+        entries = []
+        if trace:
+            entries.append({
+                **action.as_dict(), "nfe": out.nfe, "candidates": n, "select": self.select, "chosen": chosen,
+                "returns": None if returns is None else returns.tolist(),
+            })
+        return ReplanResult(planned, out.nfe, 1, False, entries, out.plan_nfe)
+
+
+def _return_only(value):
+    """``R`` of a reward function that may also give a breakdown, ``(R, terms)``."""
+    return value[0] if isinstance(value, tuple) else value
+
+
+class StageReplanner(_Replanner):
     """Diffusion Forcing without search: denoise segment by segment along predicted stage boundaries.
 
     Each decision denoises ``[f, b + 1)`` from its levels to 0, ``f`` the first noisy token and
@@ -188,7 +370,7 @@ class StageReplanner(nn.Module):
         length = min(max(end - frontier, low), high)
         return MetaAction(frontier, length, self.stride, self.guidance, self.temperature)
 
-    def replan(
+    def replan_steps(
         self,
         window: PlanWindow,
         context: torch.Tensor,
@@ -198,29 +380,30 @@ class StageReplanner(nn.Module):
         n_exec: int,
         generator: torch.Generator | None = None,
         trace: bool = False,
-    ) -> ReplanResult:
+    ) -> Planning[ReplanResult]:
         potential_fn = objectives.potential_fn if objectives is not None and self.guidance != 0 else None
         if self.guidance != 0 and potential_fn is None:
             raise ValueError("StageReplanner: guidance != 0 needs objectives with a potential_fn.")
-        nfe, decisions, entries = 0, 0, []
+        nfe, plan_nfe, decisions, entries = 0, 0, 0, []
         while not window.committed_clean(n_exec):
             if window.x0_hat is None:
-                window = PlanWindow(window.x, window.t, predict_clean(self.denoiser, window, context))
-                nfe += 1
+                x0_hat = yield Predict(self.denoiser, window.x, window.t, context)
+                window = PlanWindow(window.x, window.t, x0_hat)
+                nfe, plan_nfe = nfe + 1, plan_nfe + 1
             boundaries = list(boundaries_fn(window.x0_hat)) if boundaries_fn is not None else []
             action = self.segment(window, boundaries)
-            out = self.denoiser(
+            out = yield Denoise(self.denoiser, DenoiseRequest(
                 window.x, window.t, context, [action], potential_fn=potential_fn, generator=generator
-            )
+            ))
             window = PlanWindow(out.x[0], out.t[0], out.x0_hat[0])
-            nfe += out.nfe
+            nfe, plan_nfe = nfe + out.nfe, plan_nfe + out.plan_nfe
             decisions += 1
             if trace:
                 entries.append({**action.as_dict(), "boundaries": boundaries, "nfe": out.nfe})
-        return ReplanResult(window, nfe, decisions, False, entries)
+        return ReplanResult(window, nfe, decisions, False, entries, plan_nfe)
 
 
-class SearchReplanner(nn.Module):
+class SearchReplanner(_Replanner):
     """MCTD decisions until the executed tokens are clean.
 
     A decision is one :meth:`MCTDPlanner.plan` search from the current window; its best root child
@@ -271,7 +454,7 @@ class SearchReplanner(nn.Module):
         self.max_decisions = max_decisions
         self.uses_scene = uses_scene
 
-    def replan(
+    def replan_steps(
         self,
         window: PlanWindow,
         context: torch.Tensor,
@@ -281,15 +464,15 @@ class SearchReplanner(nn.Module):
         n_exec: int,
         generator: torch.Generator | None = None,
         trace: bool = False,
-    ) -> ReplanResult:
+    ) -> Planning[ReplanResult]:
         if objectives is None:
             raise ValueError("SearchReplanner needs objectives (at least a reward_fn).")
         boundaries = (lambda state: list(boundaries_fn(state.x0_hat))) if boundaries_fn is not None else None
-        nfe, decisions, fallback, entries = 0, 0, False, []
+        nfe, plan_nfe, decisions, fallback, entries = 0, 0, 0, False, []
         while not window.committed_clean(n_exec):
             if self.max_decisions is not None and decisions >= self.max_decisions:
                 break
-            out = self.planner.plan(
+            out = yield from self.planner.plan_steps(
                 window.x,
                 window.t,
                 context,
@@ -302,7 +485,7 @@ class SearchReplanner(nn.Module):
                 generator=generator,
                 trace=trace,
             )
-            nfe += out.nfe
+            nfe, plan_nfe = nfe + out.nfe, plan_nfe + out.plan_nfe
             if out.fallback:
                 fallback = True
                 window = PlanWindow(window.x, window.t, out.x0_hat)
@@ -322,10 +505,10 @@ class SearchReplanner(nn.Module):
                 )
             else:
                 logger.debug("SearchReplanner: %d decisions (the cap); finishing executed tokens greedily.", decisions)
-            done = self.completion.replan(
+            done = yield from self.completion.replan_steps(
                 window, context, objectives, boundaries_fn, n_exec=n_exec, generator=generator, trace=trace
             )
-            window, nfe = done.window, nfe + done.nfe
+            window, nfe, plan_nfe = done.window, nfe + done.nfe, plan_nfe + done.plan_nfe
             decisions += done.decisions
             entries += [{"completion": entry} for entry in done.trace]
-        return ReplanResult(window, nfe, decisions, fallback, entries)
+        return ReplanResult(window, nfe, decisions, fallback, entries, plan_nfe)
