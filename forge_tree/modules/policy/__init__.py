@@ -2,8 +2,8 @@
 of execution rules, configured by a few option groups."""
 
 from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions, WHOLE_WINDOW_GRID
-from forge_tree.modules.policy.planners import PLANNERS, make_replanner
-from forge_tree.modules.policy.policy import ForgeTreePolicy, SceneBuilder
+from forge_tree.modules.policy.planners import PLANNERS, make_replanner, matched_candidates
+from forge_tree.modules.policy.policy import ForgeTreePolicy, SceneBuilder, env_seed
 from forge_tree.modules.policy.rules import (
     CommitThroughRelease,
     CommitToGoal,
@@ -31,5 +31,7 @@ __all__ = [
     "SceneBuilder",
     "SearchOptions",
     "WHOLE_WINDOW_GRID",
+    "env_seed",
     "make_replanner",
+    "matched_candidates",
 ]

@@ -1,7 +1,8 @@
 """The option groups of :class:`~forge_tree.modules.policy.policy.ForgeTreePolicy`, as frozen dataclasses.
 
 Three groups, one concern each: :class:`ExecutionOptions` (the receding horizon), :class:`SamplingOptions`
-(how plans are denoised) and :class:`SearchOptions` (MCTD's budget, grid and heuristics). Their
+(how plans are denoised) and :class:`SearchOptions` (MCTD's budget, grid and heuristics, and the N of
+its equal-compute baselines best-of-N and random-of-N). Their
 defaults are the settings measured best on this project's tasks (``docs/results.md``); the
 evaluation recipe takes them from here (``recipes/evaluate.py``), and each task's file under
 ``recipes/config/task/`` changes only what that task chose differently.
@@ -97,7 +98,7 @@ class SamplingOptions:
 
 @dataclass(frozen=True)
 class SearchOptions:
-    """MCTD: the budget, the meta-action grid and the heuristics that order its children.
+    """MCTD: the budget, the meta-action grid and the heuristics that order its children; best-of-N's N.
 
     Attributes:
         num_simulations: the budget, simulations per decision (``>= 1``).
@@ -112,6 +113,9 @@ class SearchOptions:
         max_decisions: searches per replan; ``None``: until the executed tokens are clean.
         heuristics: weights of the prior, the fast reward and the scene-free return
             (:class:`~forge_tree.modules.planning.objectives.ObjectiveWeights`).
+        candidates: ``N`` of ``"best_of_n"`` and ``"random_of_n"`` (MCTD ignores it); ``None``: the N
+            whose plan evaluations match one MCTD decision of this grid
+            (:func:`~forge_tree.modules.policy.planners.matched_candidates`: 8 for the defaults).
 
     Examples:
         >>> SearchOptions(num_simulations=4).max_children
@@ -127,10 +131,13 @@ class SearchOptions:
     max_time_s: float | None = None
     max_decisions: int | None = None
     heuristics: ObjectiveWeights = field(default_factory=ObjectiveWeights)
+    candidates: int | None = None
 
     def __post_init__(self) -> None:
         if int(self.num_simulations) < 1:
             raise ValueError(f"num_simulations (the search budget) must be >= 1, got {self.num_simulations}.")
+        if self.candidates is not None and int(self.candidates) < 1:
+            raise ValueError(f"candidates (best-of-N's N) must be >= 1, got {self.candidates}.")
         if isinstance(self.heuristics, Mapping):
             try:
                 object.__setattr__(self, "heuristics", ObjectiveWeights(**self.heuristics))

@@ -24,7 +24,7 @@ from forge_tree.modules.planning.plan_window import (
     predicted_boundaries,
     shift_window,
 )
-from forge_tree.modules.planning.replanners import SearchReplanner
+from forge_tree.modules.planning.replanners import BestOfNReplanner, ReplanProblem, SearchReplanner
 from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions, options_from
 from forge_tree.modules.policy.planners import Replanner, make_replanner
 from forge_tree.modules.policy.rules import ExecutionRule, NewPlan, Observed, clean_limit, commit_length
@@ -36,7 +36,7 @@ if TYPE_CHECKING:
     from forge_tree.modules.scene.graph import SceneGraph
     from forge_tree.modules.scene.scorer import PlanScorer
 
-__all__ = ["ForgeTreePolicy", "SceneBuilder"]
+__all__ = ["ForgeTreePolicy", "SceneBuilder", "env_seed"]
 
 logger = logging.getLogger(__name__)
 
@@ -44,6 +44,18 @@ _GRIPPER_RANGE = (-1.0, 1.0)  # the env's pd_joint_pos gripper action: -1 closed
 _GRIPPER_CLOSED_BELOW = 0.0  # de-normalized gripper commands below this are closed
 
 SceneBuilder = Callable[[TensorDictBase, str], "SceneGraph"]
+
+_ENV_SEED_STRIDE = 0x9E3779B97F4A7C15  # 2**64 / golden ratio: far-apart seeds for neighbouring envs
+
+
+def env_seed(seed: int, env: int) -> int:
+    """The seed of env ``env``'s generator in a policy seeded with ``seed`` (env 0: ``seed`` itself).
+
+    Examples:
+        >>> env_seed(7, 0), env_seed(7, 1) == (7 + 0x9E3779B97F4A7C15) % 2**64
+        (7, True)
+    """
+    return (int(seed) + int(env) * _ENV_SEED_STRIDE) % 2**64
 
 
 @dataclass
@@ -75,14 +87,15 @@ class ForgeTreePolicy(KeyedModule):
 
     - the **planner** (:data:`~forge_tree.modules.policy.planners.PLANNERS`, or a replanner object):
       ``"diffusion_policy"`` (a fresh window each replan, plain DDIM from ``T`` to 0, no search),
-      ``"df"`` (stage-aware partial denoising along predicted stage boundaries, greedy) or ``"mctd"``
-      (DF + MCTD over segment edits). Predicted stage boundaries are gripper switches of the decoded
-      plan ``x0_hat``;
+      ``"df"`` (stage-aware partial denoising along predicted stage boundaries, greedy), ``"mctd"``
+      (DF + MCTD over segment edits), or its equal-compute baselines ``"best_of_n"`` (``N`` fresh
+      Diffusion Policy samples, the highest return kept) and ``"random_of_n"`` (one of them at
+      random). Predicted stage boundaries are gripper switches of the decoded plan ``x0_hat``;
     - the **scorer** (:class:`~forge_tree.modules.scene.scorer.PlanScorer`): its potential guides and
-      refines the plans, its return ranks MCTD's candidates (a second scorer, ``ranker``, may rank
-      instead), against the scene graph that ``scene_builder`` makes of the ``scene`` entry once per
-      step and env. ``"mctd"`` without a scorer is the "no scene graph" ablation (a uniform prior, a
-      smoothness / likelihood return, no guidance);
+      refines the plans, its return ranks MCTD's and best-of-N's candidates (a second scorer,
+      ``ranker``, may rank instead), against the scene graph that ``scene_builder`` makes of the
+      ``scene`` entry once per step and env. ``"mctd"`` without a scorer is the "no scene graph"
+      ablation (a uniform prior, a smoothness / likelihood return, no guidance);
     - the **rules** (:mod:`~forge_tree.modules.policy.rules`), in the order listed: how long a plan
       runs (``CommitThroughRelease``, ``CommitToGoal``) and when to hold instead (``HoldWhenSatisfied``).
 
@@ -101,10 +114,20 @@ class ForgeTreePolicy(KeyedModule):
     between episodes (``env.rollout`` does not). A change in the number of envs resets all.
     Resetting does not reseed the generator (:meth:`manual_seed` does).
 
-    Statistics per episode and env (:meth:`stats`, :meth:`pop_stats`): NFE and wall time of every
-    replan (the planning, not the batched encoder call), decisions, fallbacks, held steps, NFE per
-    action and, with ``trace=True``, a decision trace per replan. Each call also writes the NFE it
-    spent per env under ``planner_nfe``.
+    Randomness: each env draws from a generator of its own, env 0 from the policy's (``seed`` or
+    ``generator``), env ``i > 0`` from one seeded with ``(s + i * 0x9E3779B97F4A7C15) mod 2**64``, ``s``
+    the policy's seed (or ``generator.initial_seed()``). The envs that replan on the same call are
+    planned together (:meth:`~forge_tree.modules.planning.replanners.FullSequenceReplanner.replan_batch`:
+    one network call per denoising step for all their candidates), yet each env's plan is the one a
+    policy of that env alone would make with that env's generator (up to the last bits of a head
+    that is not batch-invariant).
+
+    Statistics per episode and env (:meth:`stats`, :meth:`pop_stats`): NFE (batched network calls),
+    plan NFE (network evaluations counted per plan, the compute best-of-N is matched on) and wall
+    time of every replan (the planning of the call, shared by the envs planned together, not the
+    batched encoder call), decisions, fallbacks, held steps, NFE per action and, with
+    ``trace=True``, a decision trace per replan. Each call also writes the NFE it spent per env
+    under ``planner_nfe``.
 
     Args:
         head (callable): eps-model ``head(x_t [B, L, D], t [B, L], context [B, d_c]) -> eps``, e.g. a
@@ -125,9 +148,9 @@ class ForgeTreePolicy(KeyedModule):
             needed by a scorer and by the rules that read the scene.
         scorer (PlanScorer, optional): guides, refines and ranks the plans of ``"mctd"`` and of guided
             ``"df"``. Defaults to ``None`` (scene-free planning).
-        ranker (PlanScorer, optional): ``"mctd"`` only: ranks the candidates (the search's values and
-            the plan it keeps) instead of ``scorer``, whose potential still guides and refines them.
-            Defaults to ``None``.
+        ranker (PlanScorer, optional): ``"mctd"`` and ``"best_of_n"`` only: ranks the candidates (the
+            search's values and the plan it keeps) instead of ``scorer``, whose potential still guides
+            and refines them. Defaults to ``None``.
         rules (sequence of ExecutionRule, optional): execution rules. Defaults to ``()``.
         execution (ExecutionOptions or mapping, optional): the receding horizon.
         sampling (SamplingOptions or mapping, optional): the denoiser.
@@ -138,8 +161,8 @@ class ForgeTreePolicy(KeyedModule):
         use_instruction (bool, optional): pass instructions to the encoder. Defaults to ``False``.
         schedule (CosineSchedule, optional): noise schedule. Defaults to ``CosineSchedule()``.
         kinematics (PandaKinematics, optional): joint limits for clipping. Defaults to a new one.
-        seed (int, optional): seeds a private generator (same seed, same actions).
-        generator (torch.Generator, optional): the generator to use instead of ``seed``.
+        seed (int, optional): seeds a private generator per env (same seed, same actions).
+        generator (torch.Generator, optional): env 0's generator, instead of ``seed``.
         trace (bool, optional): keep a decision trace per replan. Defaults to ``False``.
 
     Examples:
@@ -252,6 +275,7 @@ class ForgeTreePolicy(KeyedModule):
         self.trace = trace
         self._seed = seed
         self._generator = generator
+        self._env_generators: dict[int, torch.Generator] = {}
 
         kinematics = kinematics if kinematics is not None else PandaKinematics()
         low, high = kinematics.joint_limits
@@ -263,7 +287,7 @@ class ForgeTreePolicy(KeyedModule):
         if isinstance(planner, str):
             planner = make_replanner(
                 planner, head, self.schedule, sampling=self.sampling, search=self.search,
-                context_dim=self.context_dim, scored=scorer is not None,
+                context_dim=self.context_dim, scored=scorer is not None, horizon=self.horizon,
             )
         self.replanner = planner
         self.scorer, self.ranker, self.scene_builder = scorer, ranker, scene_builder
@@ -273,8 +297,12 @@ class ForgeTreePolicy(KeyedModule):
                 f"the planner {type(planner).__name__} with these options never reads a scorer (the Diffusion "
                 "Policy plans without one, 'df' only with guidance != 0); give the rules their own."
             )
-        if ranker is not None and not (self._plans_with_scene and isinstance(planner, SearchReplanner)):
-            raise ValueError("a ranker ranks MCTD's candidates: it needs planner 'mctd' and a scorer.")
+        if ranker is not None and not (
+            self._plans_with_scene and isinstance(planner, (SearchReplanner, BestOfNReplanner))
+        ):
+            raise ValueError(
+                "a ranker ranks MCTD's candidates or best-of-N's: it needs planner 'mctd' or 'best_of_n' and a scorer."
+            )
         self._reads_scene = self._plans_with_scene or any(rule.needs_scene for rule in self.rules)
         if self._reads_scene and scene_builder is None:
             needs = ["the scorer"] if self._plans_with_scene else []
@@ -320,15 +348,24 @@ class ForgeTreePolicy(KeyedModule):
                 return tensor.device
         return self.action_low.device
 
-    def _rng(self) -> torch.Generator | None:
+    def _rng(self, env: int = 0) -> torch.Generator | None:
+        """Env ``env``'s generator (see the class docstring), made on first use on the head's device."""
         device = self.device
         if self._seed is not None and (self._generator is None or self._generator.device != device):
             self._generator = torch.Generator(device=device).manual_seed(self._seed)
-        return self._generator
+            self._env_generators = {}
+        if env == 0 or self._generator is None:
+            return self._generator
+        generator = self._env_generators.get(env)
+        if generator is None or generator.device != device:
+            base = self._seed if self._seed is not None else self._generator.initial_seed()
+            generator = torch.Generator(device=device).manual_seed(env_seed(base, env))
+            self._env_generators[env] = generator
+        return generator
 
     def manual_seed(self, seed: int) -> ForgeTreePolicy:
-        """Reseeds the policy's generator (plans already made are kept; see :meth:`reset`)."""
-        self._seed, self._generator = int(seed), None
+        """Reseeds every env's generator (plans already made are kept; see :meth:`reset`)."""
+        self._seed, self._generator, self._env_generators = int(seed), None, {}
         return self
 
     def reset(self, env_ids: int | Sequence[int] | torch.Tensor | None = None) -> None:
@@ -437,7 +474,7 @@ class ForgeTreePolicy(KeyedModule):
         if self._plans_with_scene:
             return scene_graph_objectives(
                 graph, self.scorer, denormalize, self.boundaries, weights=self.search.heuristics,
-                breakdown=self.trace, ranker=self.ranker,
+                breakdown=self.trace and isinstance(self.replanner, SearchReplanner), ranker=self.ranker,
             )
         if isinstance(self.replanner, SearchReplanner):
             return smoothness_objectives(denormalize, weights=self.search.heuristics)
@@ -477,25 +514,34 @@ class ForgeTreePolicy(KeyedModule):
         context = self._encode(
             observation[due].to(self.device), [instructions[i] for i in due] if self.use_instruction else None
         )
-        generator = self._rng()
+        start = time.perf_counter()
+        problems, references = [], []
         for row, i in enumerate(due):
-            state = self._envs[i]
-            start = time.perf_counter()
             reference = self._reference(current[i])
-            window = self._next_window(state, reference, generator)
-            scene_graph = graph(i)
-            result = self.replanner.replan(
-                window, context[row], self._objectives(scene_graph, reference), self.boundaries,
-                n_exec=self.n_exec, generator=generator, trace=self.trace,
-            )
+            generator = self._rng(i)
+            window = self._next_window(self._envs[i], reference, generator)
+            objectives = self._objectives(graph(i), reference)
+            problems.append(ReplanProblem(window, context[row], objectives, self.boundaries, generator))
+            references.append(reference)
+        if hasattr(self.replanner, "replan_batch"):
+            results = self.replanner.replan_batch(problems, n_exec=self.n_exec, trace=self.trace)
+        else:  # a replanner of one's own that plans one env at a time
+            results = [
+                self.replanner.replan(*p[:4], n_exec=self.n_exec, generator=p.generator, trace=self.trace)
+                for p in problems
+            ]
+        for i, reference, result in zip(due, references, results):
+            state = self._envs[i]
             if result.fallback:
                 logger.warning("ForgeTreePolicy: env %d kept its current plan (the planner found no candidate).", i)
             state.window = result.window
             state.window.pointer = 0
             state.reference = reference
-            state.n_commit = self._commit_length(state.window, scene_graph, reference)
-            state.episode.record(result, time.perf_counter() - start, trace=self.trace)
+            state.n_commit = self._commit_length(state.window, graph(i), reference)
             nfe[i] = result.nfe
+        seconds = time.perf_counter() - start
+        for i, result in zip(due, results):
+            self._envs[i].episode.record(result, seconds, trace=self.trace)
 
     def _graphs(self, tensordict: TensorDictBase, n: int, instructions: list[str]) -> Callable[[int], SceneGraph | None]:
         """``graph(i)``: env ``i``'s scene graph of this step, built on first use (``None`` where no part reads it)."""

@@ -22,6 +22,7 @@ class EpisodeStats:
     env: int
     actions: int = 0
     replan_nfe: list[int] = field(default_factory=list)
+    replan_plan_nfe: list[int] = field(default_factory=list)
     replan_time_s: list[float] = field(default_factory=list)
     replan_decisions: list[int] = field(default_factory=list)
     fallbacks: int = 0
@@ -29,8 +30,10 @@ class EpisodeStats:
     traces: list[dict] = field(default_factory=list)
 
     def record(self, result: ReplanResult, seconds: float, *, trace: bool) -> None:
-        """Adds one replan: its NFE, planning time, decisions, fallback and (with ``trace``) its decisions."""
+        """Adds one replan: its NFE (batched calls and per plan), planning time, decisions, fallback and
+        (with ``trace``) its decisions."""
         self.replan_nfe.append(result.nfe)
+        self.replan_plan_nfe.append(int(getattr(result, "plan_nfe", 0)))
         self.replan_time_s.append(seconds)
         self.replan_decisions.append(result.decisions)
         self.fallbacks += int(result.fallback)
@@ -39,7 +42,7 @@ class EpisodeStats:
 
     def as_dict(self) -> dict[str, Any]:
         """The statistics as plain values (what :meth:`ForgeTreePolicy.stats` returns per env)."""
-        total = sum(self.replan_nfe)
+        total, per_plan = sum(self.replan_nfe), sum(self.replan_plan_nfe)
         return {
             "env": self.env,
             "actions": self.actions,
@@ -51,6 +54,9 @@ class EpisodeStats:
             "held_steps": self.held_steps,
             "nfe": total,
             "nfe_per_action": total / self.actions if self.actions else 0.0,
+            "replan_plan_nfe": list(self.replan_plan_nfe),
+            "plan_nfe": per_plan,
+            "plan_nfe_per_action": per_plan / self.actions if self.actions else 0.0,
             "time_per_action_s": sum(self.replan_time_s) / self.actions if self.actions else 0.0,
             "traces": list(self.traces),
         }

@@ -1,7 +1,17 @@
-"""The policy's actions on a fixed seed, against those recorded before the policy became a planner, a
-scorer and a list of rules (``data/golden_policy.pt``: the flat-option ``ForgeTreePolicy`` of commit
-9580f9c, MCTD with a ranking graph and the Diffusion Policy, both with commit-to-release,
-commit-to-goal and the hold): the parts must reproduce it."""
+"""The policy's actions on a fixed seed, against recorded ones (``data/golden_policy.pt``): MCTD with a
+ranking graph and the Diffusion Policy, both with commit-to-release, commit-to-goal and the hold.
+
+- ``single``: each env alone (a one-env policy seeded with :func:`env_seed` ``(0, i)``), recorded by the
+  sequential policy of commit dfd3b4f, whose two-env actions equalled those of the flat-option policy of
+  commit 9580f9c: planning one env at a time must not change;
+- ``batched``: the two envs in one policy (planned together, one network call per denoising step,
+  each env with its own generator); recorded when planning became batched over envs. Before, the
+  envs shared one generator in turn, so env 1's draws (and env 0's after the first replan) differ
+  from that older recording. :func:`test_batched_envs_plan_as_each_alone` shows these draws are each
+  env's own: the batched actions equal the ``single`` ones.
+
+``python tests/modules/policy/test_golden.py`` records both anew (after a deliberate change).
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,6 +24,7 @@ from forge_tree.modules.diffusion.encoders import StateEncoder
 from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.diffusion.transformer import DiffusionHead
 from forge_tree.modules.planning.meta_actions import MetaActionSpace
+from forge_tree.modules.policy.policy import env_seed
 from forge_tree.modules.policy import (
     CommitThroughRelease,
     CommitToGoal,
@@ -85,15 +96,60 @@ def _policy(planner: str, golden: dict) -> ForgeTreePolicy:
     )
 
 
-@pytest.mark.parametrize("planner", ["mctd", "diffusion_policy"])
-def test_the_parts_reproduce_the_recorded_actions(planner, golden):
+PLANNERS = ("mctd", "diffusion_policy")
+
+
+def _run(planner: str, golden: dict, env: int | None = None) -> dict:
+    """The actions, NFE and held steps of both envs in one policy (``env=None``) or of env ``env`` alone."""
     policy = _policy(planner, golden)
+    if env is not None:
+        policy.manual_seed(env_seed(0, env))
     actions, nfe = [], []
     for td in _inputs():
-        out = policy(td)
+        out = policy(td if env is None else td[env : env + 1])
         actions.append(out["action"]), nfe.append(out["planner_nfe"])
-    recorded = golden[planner]
-    assert torch.equal(torch.stack(nfe), recorded["planner_nfe"])  # the same replans, the same budget spent
-    assert [s["held_steps"] for s in policy.stats()] == recorded["held_steps"] == [3, 3]
+    return {"action": torch.stack(actions), "planner_nfe": torch.stack(nfe),
+            "held_steps": [s["held_steps"] for s in policy.stats()]}
+
+
+def _assert_recorded(run: dict, recorded: dict) -> None:
+    assert torch.equal(run["planner_nfe"], recorded["planner_nfe"])  # the same replans, the same budget spent
+    assert run["held_steps"] == recorded["held_steps"]
     # bit for bit on the machine that recorded them; a tolerance for other BLAS builds
-    torch.testing.assert_close(torch.stack(actions), recorded["action"], rtol=0.0, atol=1e-6)
+    torch.testing.assert_close(run["action"], recorded["action"], rtol=0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_the_parts_reproduce_the_recorded_actions(planner, golden):
+    run = _run(planner, golden)
+    assert run["held_steps"] == [3, 3]
+    _assert_recorded(run, golden["batched"][planner])
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+@pytest.mark.parametrize("env", [0, 1])
+def test_one_env_alone_reproduces_the_sequential_policy(planner, env, golden):
+    _assert_recorded(_run(planner, golden, env), golden["single"][planner][env])
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_batched_envs_plan_as_each_alone(planner, golden):
+    """Each env's column of the batched recording is the recording of that env alone (its own draws)."""
+    batched = golden["batched"][planner]
+    for env in (0, 1):
+        alone = golden["single"][planner][env]
+        assert torch.equal(batched["planner_nfe"][:, env], alone["planner_nfe"][:, 0])
+        assert batched["held_steps"][env] == alone["held_steps"][0]
+        # the head sees 2 envs' rows at once: equal up to the last bits of its batched matmuls
+        torch.testing.assert_close(batched["action"][:, env], alone["action"][:, 0], rtol=0.0, atol=1e-6)
+
+
+if __name__ == "__main__":
+    golden = torch.load(GOLDEN, weights_only=True)
+    golden = {
+        "head": golden["head"],
+        "batched": {p: _run(p, golden) for p in PLANNERS},
+        "single": {p: [_run(p, golden, env) for env in (0, 1)] for p in PLANNERS},
+    }
+    torch.save(golden, GOLDEN)
+    print(f"recorded {GOLDEN}")

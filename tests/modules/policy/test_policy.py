@@ -14,6 +14,7 @@ from forge_tree.modules.diffusion.encoders import StateEncoder
 from forge_tree.modules.planning.meta_actions import MetaAction, MetaActionSpace
 from forge_tree.modules.planning.plan_window import PlanWindow, predicted_boundaries, shift_window
 from forge_tree.modules.policy import (
+    WHOLE_WINDOW_GRID,
     CommitThroughRelease,
     CommitToGoal,
     ExecutionOptions,
@@ -22,17 +23,20 @@ from forge_tree.modules.policy import (
     HoldWhenSatisfied,
     SamplingOptions,
     SearchOptions,
+    env_seed,
     make_replanner,
+    matched_candidates,
 )
 from forge_tree.modules.scene.graph import Relation, SceneGraph
 from forge_tree.modules.scene.options import PredicateOptions
 from forge_tree.modules.scene.scorer import PlanScorer
+from forge_tree.modules.scene.terms import ScoreTerm
 from forge_tree.modules.diffusion.schedules import CosineSchedule
 
 D_OBS, L, N_EXEC, STEPS = 10, 32, 4, 8
 HOME = (0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8, 0.0)
 # the evaluation's variants as the policy's parts: a planner, and a scorer where one guides
-VARIANTS = ("diffusion_policy", "df", "mctd", "mctd_no_scene_graph")
+VARIANTS = ("diffusion_policy", "df", "mctd", "mctd_no_scene_graph", "best_of_n", "random_of_n")
 GRID = MetaActionSpace(lengths=(8,), strides=(4,), guidance=(0.0, 1.0), start_window=8)
 
 
@@ -71,10 +75,12 @@ def make_policy(
 ) -> ForgeTreePolicy:
     """A small policy of ``variant`` (:data:`VARIANTS`): a few tokens per replan, a small grid."""
     sampling = {"num_inference_steps": STEPS, "stride": 2, **(sampling or {})}
-    scored = variant == "mctd" or (variant == "df" and sampling.get("guidance", 0.0) != 0)
+    scored = variant in ("mctd", "best_of_n") or (variant == "df" and sampling.get("guidance", 0.0) != 0)
     options.setdefault("scorer", PlanScorer() if scored else None)
     options.setdefault("scene_builder", pick_scene_graph)
     options.setdefault("seed", 0)
+    if variant in ("best_of_n", "random_of_n"):  # the small grid edits segments: N is given, not matched
+        search = {"candidates": 3, **(search or {})}
     return ForgeTreePolicy(
         head if head is not None else tiny_head(), StateEncoder(D_OBS), normalizer_ or normalizer(),
         planner=options.pop("planner", "mctd" if variant.startswith("mctd") else variant),
@@ -102,10 +108,11 @@ class CountingHead(nn.Module):
 
     def __init__(self, head: DiffusionHead) -> None:
         super().__init__()
-        self.inner, self.config, self.calls = head, head.config, 0
+        self.inner, self.config, self.calls, self.rows = head, head.config, 0, 0
 
     def forward(self, x_t, t, context):
         self.calls += 1
+        self.rows += x_t.shape[0]
         return self.inner(x_t, t, context)
 
 
@@ -252,6 +259,7 @@ def test_nfe_accounting_matches_network_calls(variant):
     stats = policy.stats()[0]
     assert stats["replans"] == 2 and stats["actions"] == 2 * N_EXEC
     assert sum(stats["replan_nfe"]) == spent == head.calls
+    assert stats["plan_nfe"] == sum(stats["replan_plan_nfe"]) == head.rows  # a call on B plans counts B
     assert stats["nfe_per_action"] == pytest.approx(head.calls / (2 * N_EXEC))
     assert len(stats["replan_time_s"]) == 2 and min(stats["replan_time_s"]) > 0
 
@@ -743,7 +751,7 @@ def test_hold_when_satisfied_repeats_its_first_targets_and_replans_when_a_relati
     assert ("scene" in policy.in_keys) and ("instruction" in policy.in_keys)
     td = observation_td((2,))
     first = policy(_with_cube_at_goal(td, False))
-    assert first["planner_nfe"].flatten().tolist() == [policy.stats()[0]["replan_nfe"][0]] * 2
+    assert first["planner_nfe"].flatten().tolist() == [s["replan_nfe"][0] for s in policy.stats()]
     held = [policy(_with_cube_at_goal(td, True)) for _ in range(3)]
     assert torch.equal(held[0]["action"], _observed_hold(first["action"], td, policy))
     for out in held:  # the goal holds: the same joint targets again, no planning
@@ -929,3 +937,135 @@ def test_an_observation_of_another_rank_is_refused():
     policy = make_policy("diffusion_policy")
     with pytest.raises(ValueError, match=r"expected \[d_obs\] or a history \[H, d_obs\]"):
         policy(TensorDict(observation=torch.zeros(2, 1, 3, D_OBS), batch_size=[2]))
+
+
+# ------------------------------------------------------------------ several envs, one batched replan
+def _envs_alone(variant: str, steps: int, n: int, **options) -> list[dict[str, torch.Tensor]]:
+    """Env ``i`` of ``n`` planned by a one-env policy of generator seed ``env_seed(0, i)``."""
+    runs = []
+    for i in range(n):
+        policy = make_policy(variant, seed=env_seed(0, i), **options)
+        outs = [policy(observation_td((n,), seed=step)[i : i + 1]) for step in range(steps)]
+        runs.append({key: torch.stack([o[key][0] for o in outs]) for key in ("action", "planner_nfe")})
+    return runs
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_envs_planned_together_plan_as_each_env_alone(variant):
+    """Three envs replanning on the same calls, planned in one batch, each with its own generator: each
+    env's actions and NFE are those of a policy of that env alone (two replans each)."""
+    steps, n = N_EXEC + 2, 3
+    policy = make_policy(variant)
+    outs = [policy(observation_td((n,), seed=step)) for step in range(steps)]
+    together = {key: torch.stack([o[key] for o in outs]) for key in ("action", "planner_nfe")}
+    for i, alone in enumerate(_envs_alone(variant, steps, n)):
+        assert torch.equal(together["planner_nfe"][:, i], alone["planner_nfe"])
+        # the head sees the envs' rows at once: equal up to the last bits of its batched matmuls
+        torch.testing.assert_close(together["action"][:, i], alone["action"], rtol=0.0, atol=1e-5)
+    assert not torch.equal(together["action"][:, 0], together["action"][:, 1])
+
+
+@pytest.mark.parametrize("variant", ["diffusion_policy", "best_of_n", "random_of_n"])
+def test_envs_planned_together_share_each_network_call(variant):
+    def calls(n: int) -> tuple[int, int]:
+        head = CountingHead(tiny_head())
+        make_policy(variant, head=head)(observation_td((n,)))
+        return head.calls, head.rows
+
+    (one, rows_one), (four, rows_four) = calls(1), calls(4)
+    assert one == four and rows_four == 4 * rows_one  # every env's candidates in each denoising step's call
+
+
+def test_env_generators_follow_the_policy_seed():
+    policy = make_policy("diffusion_policy", seed=7)
+    same = observation_td((1,)).expand(2).clone()  # two envs, one observation: different draws, other plans
+    first = policy(same)["action"]
+    assert not torch.equal(first[0], first[1])
+    policy.manual_seed(7).reset()
+    assert torch.equal(policy(same)["action"], first)
+    assert env_seed(7, 0) == 7 and len({env_seed(7, i) for i in range(100)}) == 100
+
+
+# --------------------------------------------------------------------- best-of-N and random-of-N
+class _FirstJoint(ScoreTerm):
+    """A hand-built return: the first token's first joint target (rad), higher is better."""
+
+    name = "first_joint"
+    reward = True
+    in_potential = False
+
+    def __call__(self, evaluation):
+        return evaluation.commands[..., 0, 0]
+
+
+def test_best_of_n_keeps_the_plan_of_the_highest_return():
+    scorer = PlanScorer(terms=[(_FirstJoint(), 1.0)])
+    policy = make_policy("best_of_n", scorer=scorer, search={"candidates": 5}, trace=True)
+    policy(observation_td((1,)))
+    (decision,) = policy.stats()[0]["traces"][0]["decisions"]
+    assert decision["candidates"] == 5 and decision["chosen"] == max(range(5), key=decision["returns"].__getitem__)
+    kept = policy.denormalize(policy.plan_window(0).x[0])[0]
+    assert float(kept) == pytest.approx(max(decision["returns"]), abs=1e-6)
+
+
+def test_best_of_n_ranks_by_the_ranker_where_one_is_given():
+    ranker = PlanScorer(terms=[(_FirstJoint(), -1.0)])  # the lowest first joint wins instead
+    policy = make_policy("best_of_n", scorer=PlanScorer(terms=[(_FirstJoint(), 1.0)]), ranker=ranker,
+                         search={"candidates": 5}, trace=True)
+    policy(observation_td((1,)))
+    (decision,) = policy.stats()[0]["traces"][0]["decisions"]
+    assert decision["chosen"] == max(range(5), key=decision["returns"].__getitem__)
+    kept = float(policy.denormalize(policy.plan_window(0).x[0])[0])
+    assert kept == pytest.approx(-max(decision["returns"]), abs=1e-6)
+
+
+@pytest.mark.parametrize("variant", ["best_of_n", "random_of_n"])
+def test_one_candidate_is_the_diffusion_policy(variant):
+    def actions(variant_: str, **options) -> torch.Tensor:
+        policy = make_policy(variant_, **options)
+        return torch.stack([policy(observation_td((2,), seed=step))["action"] for step in range(N_EXEC + 1)])
+
+    torch.testing.assert_close(
+        actions(variant, search={"candidates": 1}), actions("diffusion_policy"), rtol=0.0, atol=0.0
+    )
+
+
+def test_random_of_n_is_reproducible_per_seed_and_reads_no_scene():
+    def actions(seed: int) -> torch.Tensor:
+        policy = make_policy("random_of_n", seed=seed, scene_builder=None)
+        return torch.stack([policy(observation_td((2,), seed=step))["action"] for step in range(N_EXEC + 1)])
+
+    assert torch.equal(actions(3), actions(3)) and not torch.equal(actions(3), actions(4))
+    assert "scene" not in make_policy("random_of_n", scene_builder=None).in_keys
+
+
+def test_the_baselines_are_validated():
+    with pytest.raises(ValueError, match="best_of_n' ranks its samples by a scorer"):
+        make_policy("best_of_n", scorer=None)
+    with pytest.raises(ValueError, match="never reads a scorer"):
+        make_policy("random_of_n", scorer=PlanScorer())
+    with pytest.raises(ValueError, match="best-of-N's N"):
+        make_policy("best_of_n", search={"candidates": 0})
+    with pytest.raises(ValueError, match="give search.candidates"):
+        make_policy("best_of_n", search={"candidates": None})  # the test grid edits segments
+
+
+def test_best_of_n_matches_mctd_s_plan_evaluations_at_every_budget():
+    """The library's whole-window grid: every root child is terminal, so one MCTD decision at any budget
+    denoises the same children; best-of-N's default N spends as many plan evaluations (MCTD adds the
+    one prediction its prior reads)."""
+    whole = {"meta_actions": dict(WHOLE_WINDOW_GRID, lengths=(L,)), "candidates": None, "max_children": 8}
+
+    def plan_nfe(variant: str, **search) -> list[int]:
+        head = CountingHead(tiny_head())
+        policy = make_policy(variant, head=head, search={**whole, **search})
+        policy(observation_td((1,)))
+        stats = policy.stats()[0]
+        assert stats["replan_plan_nfe"] == [head.rows]
+        return stats["replan_plan_nfe"][0]
+
+    n = matched_candidates(SamplingOptions(num_inference_steps=STEPS, stride=2), SearchOptions(**whole), L)
+    assert n == 8 * math.ceil(STEPS / 4) // math.ceil(STEPS / 2)  # 8 children at stride 4, best-of-N at stride 2
+    best = plan_nfe("best_of_n")
+    assert best == n * math.ceil(STEPS / 2) == plan_nfe("random_of_n")
+    assert [plan_nfe("mctd", num_simulations=b) for b in (1, 4, 16)] == [best + 1] * 3
