@@ -10,6 +10,12 @@ stored here from :mod:`forge_tree.modules.policy.options` and
 block of the task's file ``config/task/<task>.yaml`` (the one named by ``task=``, else the one whose
 ``name`` is ``env_id``), the command line.
 
+The MCTD variants run once per budget of ``budgets``; ``best_of_n`` and ``random_of_n`` (MCTD's
+equal-compute baselines) once, at the N of ``policy.search.candidates``, by default the N whose plan
+evaluations match one MCTD decision (with the whole-window grid every budget spends exactly that:
+the root's children are all terminal), so their rows sit beside every MCTD row at equal compute
+(the table's ``plan NFE/action``).
+
 Writes ``<out_dir>/<variant>[_b<budget>].json|csv`` per run, ``summary.md`` (the table, rewritten as
 each run ends) and ``success.png`` (success vs budget and vs planning time). Every checkpoint and
 variant is checked before the first episode runs. Until the command ends, each run's finished
@@ -193,7 +199,7 @@ def main(cfg: DictConfig) -> None:
         identity = {
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
         }
-        read = options if EVALUATION_VARIANTS[variant].planner == "mctd" else {k: v for k, v in options.items() if k != "search"}
+        read = _options_read(options, EVALUATION_VARIANTS[variant].planner)
         run_options = _run_options(cfg, read, max_steps, ranks=policy.ranker is not None)
         episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
             **identity, "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": run_options,
@@ -243,6 +249,16 @@ def main(cfg: DictConfig) -> None:
     plot_success(rows, out_dir / "success.png")
     print(table)
     print(f"\nwrote {out_dir}/summary.md, summary.json, success.png and one json/csv per run")
+
+
+def _options_read(options: dict, planner: str) -> dict:
+    """The policy options a planner reads (a run's identity): MCTD all but ``search.candidates``,
+    best-of-N and random-of-N all (their N follows MCTD's grid), the others all but ``search``."""
+    if planner == "mctd":
+        return {**options, "search": {k: v for k, v in options["search"].items() if k != "candidates"}}
+    if planner in ("best_of_n", "random_of_n"):
+        return options
+    return {k: v for k, v in options.items() if k != "search"}
 
 
 def _head_expectation(cfg: DictConfig, options: dict) -> dict:

@@ -42,6 +42,11 @@ EVALUATION_VARIANTS: dict[str, EvaluationVariant] = {
     "mctd": EvaluationVariant("mctd", "stage", True),
     "mctd_no_scene_graph": EvaluationVariant("mctd", "stage", False),
     "mctd_no_stage": EvaluationVariant("mctd", "random_all", True),
+    # MCTD's equal-compute baselines, on the head MCTD searches with: N fresh samples, the scorer's
+    # (or the ranker's) return keeps one / one kept at random; N matches one MCTD decision's plan
+    # evaluations unless search.candidates gives it (forge_tree.modules.policy.planners.matched_candidates)
+    "best_of_n": EvaluationVariant("best_of_n", "stage", True),
+    "random_of_n": EvaluationVariant("random_of_n", "stage", False),
 }
 HEAD_FOR_VARIANT = {name: variant.head for name, variant in EVALUATION_VARIANTS.items()}
 _ACTION_DIM = 8
@@ -161,9 +166,12 @@ def make_policy(
 
     The head and its statistics come from ``checkpoint`` (the encoder stacks as many observations as
     the head was trained on). ``scorer`` guides and ranks the variants that plan with one (``"mctd"``,
-    ``"mctd_no_stage"``, and ``"df"`` where ``sampling.guidance != 0``), ``ranker`` ranks instead where
-    they search; the others get neither (``"mctd_no_scene_graph"``: MCTD with every guidance weight 0
-    and a scene-free return). Every variant gets the same ``rules`` and, where the scorer or a rule
+    ``"mctd_no_stage"``, ``"best_of_n"``, and ``"df"`` where ``sampling.guidance != 0``), ``ranker``
+    ranks instead where they rank candidates (MCTD's, best-of-N's); the others get neither
+    (``"mctd_no_scene_graph"``: MCTD with every guidance weight 0 and a scene-free return;
+    ``"random_of_n"``: best-of-N's samples, one kept at random). ``"best_of_n"`` and ``"random_of_n"``
+    sample ``search.candidates`` windows per replan, by default as many as spend the plan evaluations
+    of one MCTD decision of ``search``'s grid (:func:`~forge_tree.modules.policy.planners.matched_candidates`). Every variant gets the same ``rules`` and, where the scorer or a rule
     reads the scene, ``scene_builder``. A checkpoint whose head differs from ``expect`` (see
     :func:`load_head`) or from ``execution.horizon`` is refused before the policy is built.
     """
@@ -192,7 +200,7 @@ def make_policy(
         planner=planner,
         scene_builder=scene_builder if reads_scene else None,
         scorer=scorer if scored else None,
-        ranker=ranker if scored and planner == "mctd" else None,
+        ranker=ranker if scored and planner in ("mctd", "best_of_n") else None,
         rules=rules,
         execution=execution,
         sampling=sampling,

@@ -50,7 +50,8 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Aggregate per-episode records into the metrics of one (task, variant) run.
 
     Each record holds ``success_any`` and ``success_end`` (bools), ``steps``, ``plan_times`` (seconds
-    per replan), ``nfe`` (network evaluations) and ``actions``, ``collisions``, ``terminal_error`` (final
+    per replan), ``nfe`` (batched network calls), optionally ``plan_nfe`` (network evaluations counted per
+    plan, the compute best-of-N is matched on) and ``actions``, ``collisions``, ``terminal_error`` (final
     distance of the manipulated object to its target, NaN without one) and ``relation_sat`` (final mean
     relation satisfaction); optionally the partial progress ``best_terminal_error`` (smallest over the
     episode), ``max_lift_height`` (m) and ``max_insertion_depth`` (m, insertion tasks). ``lifted`` is
@@ -71,6 +72,7 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     times = times if times.size else np.zeros(1)
     actions = sum(int(e["actions"]) for e in episodes)
     nfe = sum(int(e["nfe"]) for e in episodes)
+    plan_nfe = sum(int(e.get("plan_nfe", 0)) for e in episodes)
     summary = {
         "episodes": n,
         "success": any_ok / n,
@@ -80,6 +82,7 @@ def summarize_episodes(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "plan_time_mean_s": float(times.mean()),
         "plan_time_p95_s": float(np.percentile(times, 95)),
         "nfe_per_action": nfe / max(actions, 1),
+        "plan_nfe_per_action": plan_nfe / max(actions, 1) if plan_nfe else math.nan,
         "collisions_per_episode": float(np.mean([e["collisions"] for e in episodes])),
         "terminal_error_m": _nanmean([e["terminal_error"] for e in episodes]),
         "relation_satisfaction": _nanmean([e["relation_sat"] for e in episodes]),

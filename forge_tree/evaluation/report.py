@@ -22,6 +22,7 @@ _COLUMNS = (
     ("plan_time_mean_s", "plan s/replan (mean)", "{:.3f}"),
     ("plan_time_p95_s", "p95", "{:.3f}"),
     ("nfe_per_action", "NFE/action", "{:.1f}"),
+    ("plan_nfe_per_action", "plan NFE/action", "{:.1f}"),
     ("collisions_per_episode", "collision steps/ep", "{:.1f}"),
     ("terminal_error_m", "terminal error (m)", "{:.3f}"),
     ("best_terminal_error_m", "best error (m)", "{:.3f}"),

@@ -182,6 +182,7 @@ def _run_round(
             "steps": int(steps[i]),
             "actions": int(steps[i]),
             "nfe": int(stats[i].get("nfe", 0)),
+            "plan_nfe": int(stats[i].get("plan_nfe", 0)),
             "held_steps": int(stats[i].get("held_steps", 0)),
             "plan_times": [float(x) for x in stats[i].get("replan_time_s", stats[i].get("plan_times", []))],
             "collisions": int(collisions[i]),

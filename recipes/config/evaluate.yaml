@@ -14,8 +14,9 @@ episodes: 20
 seed: 100000              # evaluation seeds are seed, seed+1, ...; demos use seeds from 0 (disjoint)
 max_steps: null           # null: the task spec's evaluation limit (about twice the demo length)
 num_workers: 1            # > 1: a TorchRL ParallelEnv of that many ManiSkill envs
-variants: [diffusion_policy, mctd]
-budgets: [1, 16]          # MCTD simulations per decision (used by the mctd* variants)
+variants: [diffusion_policy, mctd]  # also df, mctd_no_scene_graph, mctd_no_stage, and MCTD's equal-compute
+                          # baselines best_of_n / random_of_n (N: policy.search.candidates, null = MCTD's plan NFE)
+budgets: [1, 16]          # MCTD simulations per decision (used by the mctd* variants; best_of_n runs once)
 checkpoint_dir: checkpoints/${env_id}
 checkpoints:              # trained head per training mode, relative to checkpoint_dir
   stage: df_stage.pt
@@ -27,6 +28,8 @@ heads:                    # which head (a key of checkpoints) each variant plans
   mctd: stage
   mctd_no_scene_graph: stage
   mctd_no_stage: random_all
+  best_of_n: ${heads.mctd}    # the baselines sample the head MCTD searches with
+  random_of_n: ${heads.mctd}
 policy:                   # ForgeTreePolicy's option groups (forge_tree/modules/policy/options.py): execution,
                           # sampling, search; their values are the library's unless a task file or the
                           # command line changes them, e.g. policy.sampling.refine_steps=15

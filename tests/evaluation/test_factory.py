@@ -56,3 +56,19 @@ def test_make_policy_checks_the_execution_horizon_before_building(tmp_path):
 def test_an_unknown_head_setting_is_named(tmp_path):
     with pytest.raises(ValueError, match=r"unknown head setting\(s\) \['history'\]"):
         load_head(_checkpoint(tmp_path), env_id="StackCube-v1", observation_dim=48, expect={"history": 2})
+
+
+def test_the_equal_compute_baselines_sample_n_and_best_of_n_ranks_by_the_ranker(tmp_path):
+    from forge_tree.modules.planning.replanners import BestOfNReplanner
+    from forge_tree.modules.scene.scorer import PlanScorer
+
+    path, scorer = _checkpoint(tmp_path), PlanScorer()
+    ranker = scorer.replace(weights={"collision": 0.0})
+    options = dict(env_id="StackCube-v1", observation_dim=48, execution={"n_exec": 8}, scene_builder=lambda s, i: None)
+    best = make_policy("best_of_n", path, scorer=scorer, ranker=ranker, **options)
+    assert isinstance(best.replanner, BestOfNReplanner) and best.replanner.select == "best"
+    assert best.replanner.candidates == 8 and best.ranker is ranker  # one MCTD decision's plan NFE, the library's grid
+    rand = make_policy("random_of_n", path, scorer=scorer, ranker=ranker, search={"candidates": 3}, **options)
+    assert rand.replanner.select == "random" and rand.replanner.candidates == 3 and rand.scorer is rand.ranker is None
+    with pytest.raises(ValueError, match="plans with a scorer"):
+        make_policy("best_of_n", path, **options)

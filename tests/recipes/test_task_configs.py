@@ -120,3 +120,19 @@ def test_make_demo_needs_at_most_two_overrides():
     overrides = [arg for arg in line.split("recipes/evaluate.py", 1)[1].split() if "=" in arg]
     assert "task=stack_cube" in overrides and len([o for o in overrides if not o.startswith("task=")]) <= 2
     assert not re.search(r"policy\.|ranking\.|heads\.", line)  # the task's file carries its settings
+
+
+def test_the_equal_compute_baselines_run_once_on_mctd_s_head():
+    recipe = _evaluate_module()
+    cfg = _config("task=stack_cube", "variants=[diffusion_policy,best_of_n,random_of_n,mctd]", "budgets=[1,16]")
+    assert recipe._runs(cfg) == [
+        ("diffusion_policy", None), ("best_of_n", None), ("random_of_n", None), ("mctd", 1), ("mctd", 16),
+    ]
+    assert cfg.heads.best_of_n == cfg.heads.random_of_n == cfg.heads.mctd == "full_sequence"  # the task's MCTD head
+    assert _config("task=plug_charger").heads.best_of_n == "stage"  # evaluate.yaml's MCTD head
+    options = recipe._policy_options(cfg, "best_of_n")
+    assert options["search"]["candidates"] is None  # N: matched to MCTD's plan NFE
+    # a run's identity: the options its planner reads (MCTD's without the baselines' N)
+    assert "candidates" not in recipe._options_read(options, "mctd")["search"]
+    assert recipe._options_read(options, "best_of_n")["search"]["candidates"] is None
+    assert "search" not in recipe._options_read(options, "diffusion_policy")
