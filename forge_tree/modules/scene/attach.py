@@ -23,6 +23,13 @@ rule, applied token by token:
 
 Poses of attached objects are differentiable functions of the TCP poses (through the offset and the
 current TCP); the attach decisions themselves are discrete.
+
+Without the drag, the rollout is computed per *grasp* rather than per token: an object moves only while
+it is held, and only one can be caught per closed interval of the gripper, so each closing token decides
+its catch from the objects' rest positions, and every token then reads its object poses from the grasp
+it lies in (a handful of grasps for a plan's 16 to 64 tokens, so few operations and a short backward
+pass). It computes the same formulas as the token-by-token rule (``sequential=True``), which the drag
+needs.
 """
 from __future__ import annotations
 
@@ -101,6 +108,7 @@ def attach_rollout(
     tcp_rotation_start: Tensor | None = None,
     drag_radius: float = 0.02,
     drag_height: float = 0.0,
+    sequential: bool = False,
 ) -> AttachRollout:
     """Roll the attach model along a plan.
 
@@ -127,6 +135,8 @@ def attach_rollout(
         drag_radius: a closed, empty gripper drags an object whose centre is this close to the TCP
             horizontally (m).
         drag_height: ... and less than this below the TCP (m); ``0`` turns dragging off.
+        sequential: apply the rule token by token (what the drag always does) instead of grasp by
+            grasp; the same values either way.
 
     Returns:
         An :class:`AttachRollout`.
@@ -176,6 +186,13 @@ def attach_rollout(
             f"attach_rollout: drag_height must be >= 0 and drag_radius > 0, got {drag_height} and {drag_radius}"
         )
     drag = _Drag(drag_radius, drag_height, position) if drag_height > 0.0 else None
+    # a held object with an open gripper before the first token: a closing first token may catch a
+    # second object beside it, which only the token-by-token rule handles
+    per_grasp = not sequential and drag is None and not bool((attached.any(-1) & ~previous_closed).any())
+    if tcp_rotation is None and per_grasp:
+        return _grasp_rollout(
+            tcp_position, closed, position, attached, offset, previous_closed, grasp_radius, grasp_axis
+        )
     if tcp_rotation is None:
         return _translate_rollout(
             tcp_position, closed, position, attached, offset, previous_closed, grasp_radius, grasp_axis, drag
@@ -192,6 +209,11 @@ def attach_rollout(
         start = tcp_rotation_start.expand(*batch, 3, 3).unsqueeze(-3)
         local = _to_frame(start, offset)
         relative = torch.where(attached[..., None, None], start.transpose(-1, -2) @ rotation, rotation)
+    if per_grasp:
+        return _grasp_rollout(
+            tcp_position, closed, position, attached, local, previous_closed, grasp_radius, grasp_axis,
+            tcp_rotation=tcp_rotation, rotation=rotation, relative=relative,
+        )
 
     positions, rotations, helds = [], [], []
     for t in range(length):
@@ -301,4 +323,105 @@ def _translate_rollout(
         previous_closed = now_closed
     return AttachRollout(
         torch.stack(positions, dim=-3), torch.stack(helds, dim=-2), None, None if drag is None else drag.history()
+    )
+
+
+def _grasp_rollout(
+    tcp_position: Tensor,
+    closed: Tensor,
+    position: Tensor,
+    attached: Tensor,
+    local: Tensor,
+    previous_closed: Tensor,
+    grasp_radius: float,
+    grasp_axis: Tensor | None,
+    *,
+    tcp_rotation: Tensor | None = None,
+    rotation: Tensor | None = None,
+    relative: Tensor | None = None,
+) -> AttachRollout:
+    """The rollout grasp by grasp (module docstring): the token-by-token rule's values, few operations.
+
+    Grasp 0 holds what is held before the first token (``attached``, its offset ``local`` in the TCP
+    frame where ``tcp_rotation`` is given, in the world otherwise) for as long as the gripper stays
+    closed from there; grasp ``k >= 1`` starts at the ``k``-th closing token, catches the nearest
+    object in reach at its rest position, and ends when the gripper opens, leaving the object at its
+    last held pose. Token ``t`` of grasp ``e(t)`` (the closing tokens so far) holds that grasp's
+    object if the gripper is closed there; every other object is at rest: where grasp ``e(t)`` found
+    it (closed) or left it (open).
+    """
+    batch, length, num_objects = tcp_position.shape[:-2], tcp_position.shape[-2], position.shape[-2]
+    turns = tcp_rotation is not None
+    flat = lambda x, tail: x.reshape(-1, *x.shape[len(batch):]) if tail else x.reshape(-1)  # noqa: E731
+    tcp, shut, rest = flat(tcp_position, True), flat(closed, True), flat(position, True)
+    held, offset = flat(attached, True), flat(local, True)
+    frames = flat(tcp_rotation, True) if turns else None
+    rest_rotation = flat(rotation, True) if turns else None
+    grasped_rotation = flat(relative, True) if turns else None
+    axis = None if grasp_axis is None else flat(grasp_axis.expand(*batch, num_objects, 3), True)
+    size = tcp.shape[0]
+    rows = torch.arange(size, device=tcp.device)
+    tokens = torch.arange(length, device=tcp.device)
+    before = torch.cat([flat(previous_closed, False).unsqueeze(-1), shut[:, :-1]], dim=-1)
+    closing = shut & ~before
+    grasp = closing.long().cumsum(-1)  # [B, L]: the grasp each token lies in
+    grasps = int(grasp[:, -1].max()) + 1 if length else 1
+    # each grasp's first and last closed token (-1: an empty grasp 0, a missing later one)
+    marked = torch.where(shut, tokens, torch.full_like(tokens, -1)).expand(size, length)
+    last = torch.full((size, grasps), -1, dtype=torch.long, device=tcp.device).scatter_reduce(
+        1, grasp, marked, reduce="amax"
+    )
+    first = torch.full((size, grasps), length, dtype=torch.long, device=tcp.device).scatter_reduce(
+        1, grasp, torch.where(shut, tokens, torch.full_like(tokens, length)).expand(size, length), reduce="amin"
+    )
+
+    def held_pose(at: Tensor, offsets: Tensor, relatives: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """Poses ``[B, N, ...]`` of objects held with ``offsets`` at tokens ``at [B]``."""
+        point = tcp[rows, at].unsqueeze(-2)
+        if not turns:
+            return point + offsets, None
+        frame = frames[rows, at].unsqueeze(-3)
+        return point + _from_frame(frame, offsets), frame @ relatives
+
+    catches, offsets, relatives, rests, rest_rotations = [held], [offset], [grasped_rotation], [rest], [rest_rotation]
+    for k in range(grasps):
+        if k > 0:  # a closing token: catch the nearest object in reach at its rest position
+            start = first[:, k].clamp(max=length - 1)
+            point = tcp[rows, start]
+            caught = _catch(rest, point, first[:, k] < length, grasp_radius, axis)
+            if turns:
+                frame = frames[rows, start].unsqueeze(-3)
+                offset = torch.where(caught.unsqueeze(-1), _to_frame(frame, rest - point.unsqueeze(-2)), offset)
+                grasped_rotation = torch.where(
+                    caught[..., None, None], frame.transpose(-1, -2) @ rest_rotation, grasped_rotation
+                )
+            else:
+                offset = torch.where(caught.unsqueeze(-1), rest - point.unsqueeze(-2), offset)
+            catches.append(caught), offsets.append(offset), relatives.append(grasped_rotation)
+        caught = catches[k]
+        ends = last[:, k]
+        released, released_rotation = held_pose(ends.clamp(min=0), offset, grasped_rotation)
+        moved = caught & (ends >= 0).unsqueeze(-1)
+        rest = torch.where(moved.unsqueeze(-1), released, rest)
+        if turns:
+            rest_rotation = torch.where(moved[..., None, None], released_rotation, rest_rotation)
+        rests.append(rest), rest_rotations.append(rest_rotation)
+
+    holding = shut.unsqueeze(-1) & torch.stack(catches, 1)[rows.unsqueeze(-1), grasp]  # [B, L, N]
+    at_rest = grasp + (~shut).long()  # open: the grasp has let go
+    offset_t = torch.stack(offsets, 1)[rows.unsqueeze(-1), grasp]  # [B, L, N, 3]
+    rest_t = torch.stack(rests, 1)[rows.unsqueeze(-1), at_rest]
+    if turns:
+        frame_t = frames.unsqueeze(-3)  # [B, L, 1, 3, 3]
+        carried = tcp.unsqueeze(-2) + _from_frame(frame_t, offset_t)
+        turned = frame_t @ torch.stack(relatives, 1)[rows.unsqueeze(-1), grasp]
+        rotation_t = torch.where(
+            holding[..., None, None], turned, torch.stack(rest_rotations, 1)[rows.unsqueeze(-1), at_rest]
+        )
+    else:
+        carried, rotation_t = tcp.unsqueeze(-2) + offset_t, None
+    position_t = torch.where(holding.unsqueeze(-1), carried, rest_t)
+    unflat = lambda x: x.reshape(*batch, *x.shape[1:])  # noqa: E731
+    return AttachRollout(
+        unflat(position_t), unflat(holding), None if rotation_t is None else unflat(rotation_t), None
     )

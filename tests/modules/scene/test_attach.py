@@ -266,3 +266,50 @@ class TestDrag:
     def test_bad_drag_options_are_refused(self, options):
         with pytest.raises(ValueError, match="drag"):
             attach_rollout(self.tcp, self.closed, CUBES, **options)
+
+
+def _rotations(*shape: int, generator: torch.Generator) -> torch.Tensor:
+    q = torch.randn(*shape, 4, generator=generator)
+    w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], dim=-1).reshape(*shape, 3, 3)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_grasp_by_grasp_is_the_token_by_token_rule_bit_for_bit(seed):
+    """Random plans (flickering grippers, several objects, grasp segments, held objects, turning wrists):
+    the per-grasp rollout gives the token-by-token rule's poses and holds exactly, and its gradient."""
+    g = torch.Generator().manual_seed(seed)
+    batch, length, n = 4, int(torch.randint(1, 40, (1,), generator=g)), int(torch.randint(1, 4, (1,), generator=g))
+    objects = 0.05 * torch.randn(batch, n, 3, generator=g)
+    near = objects[:, :1] * (torch.rand(batch, length, 1, generator=g) > 0.5)
+    tcp = (0.015 * torch.randn(batch, length, 3, generator=g).cumsum(-2) + near).requires_grad_(True)
+    closed = torch.rand(batch, length, generator=g) < torch.rand(batch, 1, generator=g)
+    options = {}
+    if seed % 3 == 0:
+        options["grasp_axis"] = 0.03 * torch.randn(batch, n, 3, generator=g)
+    if seed % 2 == 0:
+        options.update(tcp_rotation=_rotations(batch, length, generator=g),
+                       object_rotation=_rotations(batch, n, generator=g))
+    if seed % 5 == 0:
+        held = torch.zeros(batch, n, dtype=torch.bool)
+        held[:, 0] = torch.rand(batch, generator=g) < 0.6
+        was_closed = held.any(-1) | (torch.rand(batch, generator=g) < 0.3)
+        options.update(held=held, tcp_start=objects[:, 0] + 0.01, was_closed=was_closed)
+        if "tcp_rotation" in options:
+            options["tcp_rotation_start"] = _rotations(batch, generator=g)
+    elif seed % 7 == 0:
+        options["was_closed"] = torch.rand(batch, generator=g) < 0.5
+    fast = attach_rollout(tcp, closed, objects, grasp_radius=0.06, **options)
+    slow = attach_rollout(tcp, closed, objects, grasp_radius=0.06, sequential=True, **options)
+    assert torch.equal(fast.held, slow.held) and torch.equal(fast.object_position, slow.object_position)
+    assert (fast.object_rotation is None) == (slow.object_rotation is None)
+    if fast.object_rotation is not None:
+        assert torch.equal(fast.object_rotation, slow.object_rotation)
+    weights = torch.randn(fast.object_position.shape, generator=g)
+    (a,) = torch.autograd.grad((fast.object_position * weights).sum(), tcp)
+    (b,) = torch.autograd.grad((slow.object_position * weights).sum(), tcp)
+    torch.testing.assert_close(a, b, rtol=0.0, atol=1e-5)  # the same terms, summed in another order
