@@ -1,7 +1,11 @@
-"""Differentiable Panda forward kinematics through pytorch-kinematics.
+"""Differentiable Panda forward kinematics, on the chain pytorch-kinematics reads from the URDF.
 
 Joint tokens (``pd_joint_pos`` targets) become end-effector geometry here: the TCP position the
-loss and the scene graph reason about, and capsules around the links for collision checks.
+loss and the scene graph reason about, and capsules around the links for collision checks. The chain
+(joint origins, axes, limits) comes from pytorch-kinematics; the product of its transforms is
+computed here with 3x3 rotations and the joints' Rodrigues terms precomputed, a few operations per
+joint: plan scoring runs it on every guidance and refinement step, where pytorch-kinematics' general
+chain took most of the time (the same values up to float rounding, ``tests/modules/robot``).
 """
 from __future__ import annotations
 
@@ -129,6 +133,11 @@ class PandaKinematics(nn.Module):
             torch.tensor([r for *_, r in _CAPSULES], dtype=dtype),
             persistent=False,
         )
+        self._frame_names, joint_columns, rotation_terms, offsets = _chain_constants(chain)
+        self._joint_columns = joint_columns  # per frame: its joint's column of q, or None (fixed)
+        self.register_buffer("_rotation_terms", rotation_terms.to(dtype), persistent=False)  # [F, 3, 3, 3]
+        self.register_buffer("_frame_offsets", offsets.to(dtype), persistent=False)  # [F, 3]
+        self._frame_index = {name: i for i, name in enumerate(self._frame_names)}
 
     @property
     def joint_limits(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -149,21 +158,50 @@ class PandaKinematics(nn.Module):
             )
         return joints[..., :_NUM_ARM_JOINTS].to(self.joint_low.dtype)
 
-    def tcp_position(self, joints: torch.Tensor) -> torch.Tensor:
-        """World-frame TCP position ``[..., 3]`` of joint tokens ``[..., >=7]``."""
+    def frames(self, joints: torch.Tensor, names: Sequence[str] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Robot-base-frame rotations ``[..., F, 3, 3]`` and positions ``[..., F, 3]`` of the chain's
+        frames ``names`` (default: every frame, base to TCP) for joint tokens ``[..., >=7]``.
+
+        Frame ``f`` is ``T_f = T_{f-1} C_f J_f(q)``: ``C_f`` its fixed origin, ``J_f`` the rotation of
+        its joint about its axis (``R_o J = R_o + sin q R_o K + (1 - cos q) R_o K^2`` with ``K`` the
+        axis' cross-product matrix, both terms precomputed), as pytorch-kinematics composes them.
+        """
         q = self._arm_joints(joints)
         lead = q.shape[:-1]
-        matrix = self._chain.forward_kinematics(q.reshape(-1, _NUM_ARM_JOINTS)).get_matrix()
-        return matrix[:, :3, 3].reshape(*lead, 3) + self.base_position
+        q = q.reshape(-1, _NUM_ARM_JOINTS)
+        wanted = list(range(len(self._frame_names))) if names is None else [self._frame_index[n] for n in names]
+        count = max(wanted) + 1 if wanted else 0
+        terms = self._rotation_terms
+        moving = [f for f in range(count) if self._joint_columns[f] is not None]
+        columns = [self._joint_columns[f] for f in moving]
+        angle = q[:, columns, None, None]  # [B, J, 1, 1]
+        turned = terms[moving, 0] + angle.sin() * terms[moving, 1] + (1 - angle.cos()) * terms[moving, 2]
+        turned_by_frame = dict(zip(moving, turned.unbind(1)))
+        rotation = None
+        rotations = []
+        for f in range(count):
+            local = turned_by_frame.get(f, terms[f, 0])
+            rotation = local.expand(q.shape[0], 3, 3) if rotation is None else rotation @ local
+            rotations.append(rotation)
+        rotation = torch.stack(rotations, dim=-3)  # [B, F, 3, 3]
+        # p_f = p_{f-1} + R_{f-1} o_f: every frame's step at once, then summed in order
+        before = torch.cat([torch.eye(3, dtype=q.dtype, device=q.device).expand(q.shape[0], 1, 3, 3),
+                            rotation[:, :-1]], dim=1)
+        position = (before @ self._frame_offsets[:count].unsqueeze(-1)).squeeze(-1).cumsum(dim=1)
+        rotation, position = rotation[:, wanted], position[:, wanted]
+        return rotation.reshape(*lead, len(wanted), 3, 3), position.reshape(*lead, len(wanted), 3)
+
+    def tcp_position(self, joints: torch.Tensor) -> torch.Tensor:
+        """World-frame TCP position ``[..., 3]`` of joint tokens ``[..., >=7]``."""
+        _, position = self.frames(joints, [_TCP_LINK])
+        return position[..., 0, :] + self.base_position
 
     def tcp_pose(self, joints: torch.Tensor) -> torch.Tensor:
         """World-frame TCP transform ``[..., 4, 4]`` (rotation and position)."""
-        q = self._arm_joints(joints)
-        lead = q.shape[:-1]
-        matrix = self._chain.forward_kinematics(q.reshape(-1, _NUM_ARM_JOINTS)).get_matrix()
-        matrix = matrix.reshape(*lead, 4, 4).clone()
-        matrix[..., :3, 3] = matrix[..., :3, 3] + self.base_position
-        return matrix
+        rotation, position = self.frames(joints, [_TCP_LINK])
+        top = torch.cat([rotation[..., 0, :, :], (position[..., 0, :] + self.base_position).unsqueeze(-1)], dim=-1)
+        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=top.dtype, device=top.device).expand(*top.shape[:-2], 1, 4)
+        return torch.cat([top, bottom], dim=-2)
 
     def arm_geometry(self, joints: torch.Tensor) -> ArmGeometry:
         """TCP pose and link capsules of joint tokens ``[..., >=7]`` from a single FK pass.
@@ -171,15 +209,10 @@ class PandaKinematics(nn.Module):
         Same values as :meth:`tcp_position` and :meth:`link_capsules`, for callers that need both
         (plan scoring) and should not pay for forward kinematics twice.
         """
-        q = self._arm_joints(joints)
-        lead = q.shape[:-1]
-        transforms = self._chain.forward_kinematics(q.reshape(-1, _NUM_ARM_JOINTS), end_only=False)
         frames = [f for pair in _CAPSULES for f in pair[:2]]
-        pos = torch.stack([transforms[f].get_matrix()[:, :3, 3] for f in frames], dim=-2)
-        pos = pos.reshape(*lead, len(frames), 3) + self.base_position
-        tcp = transforms[_TCP_LINK].get_matrix()
-        tcp_position = tcp[:, :3, 3].reshape(*lead, 3) + self.base_position
-        tcp_rotation = tcp[:, :3, :3].reshape(*lead, 3, 3)
+        rotation, pos = self.frames(joints, frames)
+        pos = pos + self.base_position
+        tcp_position, tcp_rotation = pos[..., -1, :], rotation[..., -1, :, :]  # the last frame is the TCP
         start, end = pos[..., 0::2, :], pos[..., 1::2, :]
         # The hand capsule's segment stops one radius short of the TCP along the approach axis.
         hand_end = tcp_position - self.capsule_radius[-1] * tcp_rotation[..., :, 2]
@@ -193,3 +226,30 @@ class PandaKinematics(nn.Module):
         """
         geometry = self.arm_geometry(joints)
         return geometry.capsule_start, geometry.capsule_end, geometry.capsule_radius
+
+
+def _chain_constants(chain) -> tuple[list[str], list[int | None], torch.Tensor, torch.Tensor]:
+    """Per frame of a serial chain, root to tip: its name, its joint's column of ``q`` (``None``: fixed),
+    the rotation terms ``[R_o, R_o K, R_o K^2]`` (``[F, 3, 3, 3]``) and the origin offsets ``[F, 3]``."""
+    names, columns, terms, offsets = [], [], [], []
+    column = 0
+    for frame in chain._serial_frames:
+        origin = torch.eye(4, dtype=torch.float64)
+        for transform in (frame.link.offset, frame.joint.offset):  # pytorch-kinematics' order
+            if transform is not None:
+                origin = origin @ transform.get_matrix()[0].to(torch.float64)
+        rotation, offset = origin[:3, :3], origin[:3, 3]
+        kind = frame.joint.joint_type
+        if kind not in ("fixed", "revolute"):
+            raise ValueError(f"PandaKinematics: joint {frame.joint.name!r} is {kind}; only revolute and fixed joints")
+        axis = torch.as_tensor(frame.joint.axis, dtype=torch.float64).reshape(3)
+        axis = axis / axis.norm()
+        cross = torch.tensor(
+            [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]], dtype=torch.float64
+        )
+        names.append(frame.name)
+        columns.append(None if kind == "fixed" else column)
+        column += kind != "fixed"
+        terms.append(torch.stack([rotation, rotation @ cross, rotation @ cross @ cross]))
+        offsets.append(offset)
+    return names, columns, torch.stack(terms), torch.stack(offsets)

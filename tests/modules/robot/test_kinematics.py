@@ -78,3 +78,21 @@ def test_too_few_joints_named():
 
     with pytest.raises(ValueError, match="at least 7"):
         PandaKinematics().tcp_position(torch.zeros(2, 6))
+
+
+def test_the_chain_product_equals_pytorch_kinematics_with_its_gradient():
+    """Every frame of the hand-composed chain is pytorch-kinematics' own FK of the same URDF (float32 rounding)."""
+    kin = PandaKinematics()
+    low, high = kin.joint_limits
+    q = (low + (high - low) * torch.rand(64, 7, generator=torch.Generator().manual_seed(0))).requires_grad_(True)
+    rotation, position = kin.frames(q)
+    reference = kin._chain.forward_kinematics(q, end_only=False)
+    expected = torch.stack([reference[name].get_matrix() for name in kin._frame_names], dim=-3)
+    torch.testing.assert_close(rotation, expected[..., :3, :3], rtol=0.0, atol=1e-6)
+    torch.testing.assert_close(position, expected[..., :3, 3], rtol=0.0, atol=1e-6)
+    (mine,) = torch.autograd.grad(rotation.sum() + 3 * position.sum(), q)
+    (theirs,) = torch.autograd.grad(expected[..., :3, :3].sum() + 3 * expected[..., :3, 3].sum(), q)
+    torch.testing.assert_close(mine, theirs, rtol=0.0, atol=1e-5)
+    pose = kin.tcp_pose(q)
+    torch.testing.assert_close(pose[..., :3, 3], kin.tcp_position(q))
+    assert torch.equal(pose[..., 3, :], torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(64, 4))
