@@ -275,12 +275,33 @@ class MCTDPlanner(nn.Module):
         """Same as :meth:`plan`."""
         return self.plan(*args, **kwargs)
 
-    def plan(self, *args, **kwargs) -> PlanOutput:
+    def plan(
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        context: torch.Tensor,
+        *,
+        reward_fn: RewardFn,
+        prefix_len: int = 0,
+        boundaries: Sequence[int] | torch.Tensor | BoundariesFn | None = None,
+        fast_reward_fn: ActionScoreFn | None = None,
+        prior_fn: ActionScoreFn | None = None,
+        likelihood_fn: ActionScoreFn | None = None,
+        potential_fn: PotentialFn | None = None,
+        x0_hat: torch.Tensor | None = None,
+        num_simulations: int | None = None,
+        generator: torch.Generator | None = None,
+        trace: bool = False,
+    ) -> PlanOutput:
         """Searches segment edits of one env's plan and returns the best root child.
 
-        Takes the arguments of :meth:`plan_steps` (see there), whose network requests it answers alone.
+        The arguments are :meth:`plan_steps`' (see there), whose network requests it answers alone.
         """
-        return run_one(self.plan_steps(*args, **kwargs))
+        return run_one(self.plan_steps(
+            x, t, context, reward_fn=reward_fn, prefix_len=prefix_len, boundaries=boundaries,
+            fast_reward_fn=fast_reward_fn, prior_fn=prior_fn, likelihood_fn=likelihood_fn, potential_fn=potential_fn,
+            x0_hat=x0_hat, num_simulations=num_simulations, generator=generator, trace=trace,
+        ))
 
     def plan_steps(
         self,

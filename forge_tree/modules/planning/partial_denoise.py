@@ -504,6 +504,9 @@ class PartialDenoise(nn.Module):
         if not requests:
             return []
         problems = [self._prepare(r) for r in requests]
+        shapes = {tuple(p.x.shape[1:]) for p in problems}
+        if len(shapes) > 1:
+            raise ValueError(f"denoise_batch: the requests' plans must share one shape [L, D], got {sorted(shapes)}.")
         sizes = [p.x.shape[0] for p in problems]
         bounds = [0]
         for size in sizes:
