@@ -24,8 +24,13 @@ def test_the_stack_holds_the_last_observations_oldest_first_and_the_first_one_at
         env.close()
 
 
-def test_a_history_shorter_than_one_is_refused():
+def test_a_history_of_one_leaves_the_observation_as_it_is_and_shorter_is_refused():
     import pytest
 
+    env = TransformedEnv(ManiSkillEnv("StackCube-v1"), observation_history(1))
+    try:
+        assert env.reset()["observation"].shape == (1, 48)
+    finally:
+        env.close()
     with pytest.raises(ValueError, match="history must be >= 1"):
         observation_history(0)

@@ -206,6 +206,7 @@ class FrozenEncoder(nn.Module):
         super().__init__()
         self.encoder = encoder
         self.context_dim = int(encoder.context_dim)
+        self.history = int(getattr(encoder, "history", 1))  # observations per input, as the encoder reads them
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple, torch.Tensor] = OrderedDict()
         for p in encoder.parameters():

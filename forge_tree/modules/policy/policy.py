@@ -337,6 +337,12 @@ class ForgeTreePolicy(KeyedModule):
             }
         )
 
+    @property
+    def observation_history(self) -> int:
+        """How many observations the encoder reads (``H``): wrap the env in
+        :func:`forge_tree.envs.observation_history` of it where ``H > 1``."""
+        return int(getattr(self.encoder, "history", 1))
+
     # ---------------------------------------------------------------------------------- state
     @property
     def device(self) -> torch.device:
