@@ -23,6 +23,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -71,6 +72,18 @@ def _evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, extra:
     return row
 
 
+def _minute_checkpoints(found: list[Path], minutes: list[int]) -> list[Path]:
+    """For each of ``minutes``, the checkpoint whose training time is nearest (within a minute)."""
+    seconds = {p: float(torch.load(p, map_location="cpu", weights_only=True).get("train_seconds", "nan")) for p in found}
+    chosen = []
+    for m in minutes:
+        best = min(found, key=lambda p: abs(seconds[p] - 60 * m) if seconds[p] == seconds[p] else float("inf"))
+        if abs(seconds[best] - 60 * m) > 60:
+            raise SystemExit(f"no checkpoint within a minute of {m} training minutes under {found[0].parent}")
+        chosen.append(best)
+    return chosen
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a df_train out_dir (with --train: where to train)")
@@ -81,6 +94,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=100000)
     parser.add_argument("--eval-args", nargs="*", default=[], help="evaluate.py overrides")
+    parser.add_argument("--jobs", type=int, default=2, help="evaluations run side by side (one thread each)")
     parser.add_argument("--plot", type=Path, default=None)
     args = parser.parse_args()
     if args.train:
@@ -88,18 +102,21 @@ def main() -> None:
     found = sorted((args.run / "checkpoints").glob("step_*.pt"))
     if not found:
         raise SystemExit(f"no checkpoints under {args.run / 'checkpoints'}")
-    rows = []
-    for ckpt in found:
+    chosen = _minute_checkpoints(found, args.minutes)
+
+    def row_of(ckpt: Path) -> dict:
         meta = torch.load(ckpt, map_location="cpu", weights_only=True)
-        minutes = float(meta.get("train_seconds", float("nan"))) / 60
         out = args.run / "curve" / f"{ckpt.stem}_seed{args.seed}_n{args.episodes}"
         row = json.loads((out / "summary.json").read_text())[0] if (out / "summary.json").is_file() else None
         if row is None:
             row = _evaluate(ckpt, args.task, args.episodes, args.seed, out, args.eval_args)
         successes = round(row["success"] * row["episodes"])
         lo, hi = wilson_interval(successes, row["episodes"])
-        rows.append({"minutes": minutes, "step": int(meta["step"]), "episodes": row["episodes"],
-                     "success": row["success"], "low": lo, "high": hi, "replan_ms": 1000 * row["plan_time_mean_s"]})
+        return {"minutes": float(meta["train_seconds"]) / 60, "step": int(meta["step"]), "episodes": row["episodes"],
+                "success": row["success"], "low": lo, "high": hi, "replan_ms": 1000 * row["plan_time_mean_s"]}
+
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:  # each evaluation is a process of its own
+        rows = list(pool.map(row_of, chosen))
     table = [{"training minutes": f"{r['minutes']:.1f}", "steps": r["step"], "episodes": r["episodes"],
               "success": f"{r['success']:.0%}", "95% interval": f"[{r['low']:.0%}, {r['high']:.0%}]",
               "ms / replan": f"{r['replan_ms']:.0f}"} for r in rows]
