@@ -213,7 +213,6 @@ def _make_loss(
         stage_levels=tuple(lcfg.stage_levels),
         mixed_low_prob=float(lcfg.mixed_low_prob),
         noisy_future=bool(lcfg.get("noisy_future", False)),
-        full_sequence_prob=float(lcfg.get("full_sequence_prob", 0.0)),
         smooth_gripper=bool(lcfg.get("smooth_gripper", True)),
         noise_coef=float(lcfg.noise_coef),
         eot_coef=float(lcfg.eot_coef),

@@ -61,10 +61,6 @@ class DiffusionForcingLoss(LossModule):
       is ``U[1, stage_levels[0] - 1]`` and otherwise ``U[stage_levels[0], T]``, so training
       covers every level the sampler denoises through at test time.
 
-    With ``full_sequence_prob > 0`` a window of any mode gets, with that probability, one level
-    ``U[1, T]`` for all its tokens instead: one head then both samples whole windows (as the
-    full-sequence baseline does) and denoises a segment with the rest of the window at other levels.
-
     Args:
         head (DiffusionHead or DiffusionHeadModule): the eps-predictor.
 
@@ -82,8 +78,6 @@ class DiffusionForcingLoss(LossModule):
             stages get one level in ``[level, T]`` per window instead of staying clean, as at test
             time, where the plan past the segment being denoised is still noisy (warm-started or at
             ``T``). Defaults to ``False`` (the paper's clean context).
-        full_sequence_prob (float, optional): the share of windows noised with the full-sequence
-            pattern in the other modes (see above). Defaults to ``0.0``.
         smooth_gripper (bool, optional): include the gripper token (the last dimension) in the
             smoothness term, whose command is a +-1 step. Defaults to ``True`` (every dimension, as
             in the paper).
@@ -177,7 +171,6 @@ class DiffusionForcingLoss(LossModule):
         stage_levels: tuple[int, int] = (400, 900),
         mixed_low_prob: float = 0.5,
         noisy_future: bool = False,
-        full_sequence_prob: float = 0.0,
         smooth_gripper: bool = True,
         noise_coef: float = 1.0,
         eot_coef: float = 5.0,
@@ -207,9 +200,6 @@ class DiffusionForcingLoss(LossModule):
         self.timestep_mode = timestep_mode
         self.mixed_low_prob = float(mixed_low_prob)
         self.noisy_future = bool(noisy_future)
-        if not 0.0 <= full_sequence_prob <= 1.0:
-            raise ValueError(f"full_sequence_prob must lie in [0, 1], got {full_sequence_prob}.")
-        self.full_sequence_prob = float(full_sequence_prob)
         self.smooth_gripper = bool(smooth_gripper)
         self.coefs = {
             "noise": float(noise_coef),
@@ -302,9 +292,6 @@ class DiffusionForcingLoss(LossModule):
             t = torch.where(noised, level[:, None], 0)
             if self.noisy_future:
                 t = torch.where(self._after_last(noised), self._future_levels(level), t)
-        if mode != "full_sequence" and self.full_sequence_prob > 0:
-            whole = self._rand(batch, device=device) < self.full_sequence_prob
-            t = torch.where(whole[:, None], self._randint(1, T, (batch, 1), device), t)
         return torch.where(valid, t, 0)
 
     @staticmethod

@@ -115,7 +115,9 @@ class _Replanner(nn.Module):
         generator: torch.Generator | None = None,
         trace: bool = False,
     ) -> Planning[ReplanResult]:
-        raise NotImplementedError
+        """The replan as a planning coroutine (:mod:`~forge_tree.modules.planning.lockstep`); every
+        replanner defines it."""
+        raise NotImplementedError(f"{type(self).__name__} defines no replan_steps")
 
     def replan(
         self,

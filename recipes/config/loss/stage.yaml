@@ -4,7 +4,6 @@ stage_levels: [400, 900]
 mixed_low_prob: 0.5
 smooth_gripper: true  # false: the smoothness term skips the gripper token (a +-1 step)
 noisy_future: false  # true: tokens after the noised stages get a level in [level, T] instead of staying clean
-full_sequence_prob: 0.0  # share of windows noised with one level for all tokens (the full-sequence pattern)
 clip_x0: 3.0
 noise_coef: 1.0
 eot_coef: 5.0

@@ -232,31 +232,6 @@ def test_random_all_and_full_sequence_patterns(normalizer, kinematics):
     assert (t[:, 0] >= 1).all() and t[:, 0].min() < 30 and t[:, 0].max() > 970
 
 
-@pytest.mark.parametrize("mode", ["stage", "mixed", "random_all"])
-def test_full_sequence_prob_gives_that_share_of_windows_one_level(normalizer, kinematics, mode):
-    B, L = 400, 16
-    stage_id = torch.arange(L).div(4, rounding_mode="floor").expand(B, L).contiguous()
-    valid = torch.ones(B, L, dtype=torch.bool)
-    valid[:, 14:] = False
-
-    def one_level_rows(prob):
-        loss = _loss(normalizer, kinematics, timestep_mode=mode, full_sequence_prob=prob,
-                     generator=torch.Generator().manual_seed(0))
-        t = loss.sample_timesteps(stage_id, valid)
-        assert (t[~valid] == 0).all()
-        whole = torch.stack([(row[:14] == row[0]).all() & (row[0] > 0) for row in t])
-        return whole.float().mean().item(), t
-
-    never, _ = one_level_rows(0.0)
-    assert never < 0.05  # a row of one nonzero level is rare without the option
-    always, t = one_level_rows(1.0)
-    assert always == 1.0 and t[:, 0].min() < 50 and t[:, 0].max() > 950
-    share, _ = one_level_rows(0.3)
-    assert 0.22 < share < 0.40
-    with pytest.raises(ValueError, match="full_sequence_prob"):
-        _loss(normalizer, kinematics, full_sequence_prob=1.5)
-
-
 def test_full_sequence_is_noise_mse_only():
     loss = DiffusionForcingLoss(_head(), timestep_mode="full_sequence")
     out = loss(_batch())
