@@ -105,6 +105,7 @@ def make_training_data(
             min_valid=task.min_valid,
             stride=int(task.stride),
             action_frame=str(task.get("action_frame", "absolute")),
+            padding=str(task.get("padding", "masked")),
         )
         buffer = dataset.replay_buffer(batch_size=batch_size)
         return TrainingData(

@@ -2,8 +2,11 @@
 
 A window starts at step ``s`` of an episode and holds the next ``L`` action tokens, the observation at
 ``s`` as conditioning, and for every token its stage, whether it ends its stage, and the TCP position at
-the end of its stage. Tokens past the episode end are padding (``valid`` False; the last action is
-repeated so the padding is a plausible "hold still").
+the end of its stage. Tokens past the episode end repeat the last action, a "hold still" with the last
+gripper command. With ``padding="masked"`` they are padding (``valid`` False: no loss, zeroed at the
+head's input); with ``padding="hold"`` they are trained like demonstrated tokens (``valid`` True), as
+ManiSkill's Diffusion Policy baseline trains them, so the head learns what follows the end of a task
+and never sees a padding mask it will not see when it plans.
 """
 from __future__ import annotations
 
@@ -23,7 +26,9 @@ from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.data.episode import Episode, episode_tcp_positions
 from forge_tree.data.trajectories import read_trajectories, trajectory_files
 
-__all__ = ["WindowDataset", "load_or_compute_normalizers"]
+__all__ = ["PADDING_MODES", "WindowDataset", "load_or_compute_normalizers"]
+
+PADDING_MODES = ("masked", "hold")
 
 _STATS_FILE = "normalization.pt"
 
@@ -70,7 +75,7 @@ def load_or_compute_normalizers(
 
 
 def _episode_windows(
-    ep: Episode, tcp: np.ndarray, *, horizon: int, min_valid: int, stride: int, history: int
+    ep: Episode, tcp: np.ndarray, *, horizon: int, min_valid: int, stride: int, history: int, padding: str
 ) -> dict[str, np.ndarray]:
     if ep.stage_id is None:
         raise ValueError(
@@ -81,7 +86,7 @@ def _episode_windows(
     starts = np.arange(0, T - min_valid + 1, stride)
     offs = np.arange(horizon)
     idx = starts[:, None] + offs[None, :]  # [W, L]
-    valid = idx < T
+    real = idx < T
     idx_c = np.minimum(idx, T - 1)
     stage = ep.stage_id
     is_end = np.concatenate([stage[1:] != stage[:-1], [True]])  # last step of each stage
@@ -105,10 +110,10 @@ def _episode_windows(
         "action": ep.actions[idx_c],
         "stage_id": stage[idx_c] - stage[starts][:, None],
         "phase": phase[idx_c],
-        "stage_end": is_end[idx_c] & valid,
+        "stage_end": is_end[idx_c] & real,
         "stage_goal": tcp[end_of_stage[idx_c] + 1],
         "final_goal": tcp[final_idx],
-        "valid": valid,
+        "valid": real if padding == "masked" else np.ones_like(real),
     }
 
 
@@ -135,6 +140,9 @@ class WindowDataset:
             has to say where to move from where the arm is; the gripper stays absolute).
         observation_history: how many observations, up to the window's first step, each window
             carries (``H``; the episode's first observation repeats before its start).
+        padding: what tokens past an episode's end are: ``"masked"`` (``valid`` False, outside the
+            loss) or ``"hold"`` (the last action held, trained as real tokens; ``stage_end`` stays on
+            the episode's last real token).
 
     Examples:
         >>> ds = WindowDataset.from_path("data/demos/StackCube-v1", horizon=64)  # doctest: +SKIP
@@ -155,7 +163,10 @@ class WindowDataset:
         observation_normalizer: Normalizer | None = None,
         action_frame: str = "absolute",
         observation_history: int = 1,
+        padding: str = "masked",
     ) -> None:
+        if padding not in PADDING_MODES:
+            raise ValueError(f"padding must be one of {list(PADDING_MODES)}, got {padding!r}")
         if observation_history < 1:
             raise ValueError(f"observation_history must be >= 1, got {observation_history}")
         if action_frame not in ACTION_FRAMES:
@@ -179,7 +190,7 @@ class WindowDataset:
         parts = [
             _episode_windows(
                 e, episode_tcp_positions(e), horizon=horizon, min_valid=min_valid, stride=stride,
-                history=observation_history,
+                history=observation_history, padding=padding,
             )
             for e in episodes
             if len(e) >= min_valid
@@ -192,6 +203,7 @@ class WindowDataset:
                 action_normalizer = Normalizer.from_data(cat["action"][cat["valid"]])
         self.horizon = horizon
         self.observation_history = observation_history
+        self.padding = padding
         self.action_frame = action_frame
         self.action_normalizer = action_normalizer
         self.observation_normalizer = observation_normalizer

@@ -306,12 +306,25 @@ def load_diffusion_head(
 
 
 def export_inference_checkpoint(
-    src: str | os.PathLike, dst: str | os.PathLike, *, use_ema: bool = True
+    src: str | os.PathLike,
+    dst: str | os.PathLike,
+    *,
+    use_ema: bool = True,
+    weights_dtype: torch.dtype | None = None,
 ) -> Path:
     """Writes a small checkpoint for evaluation: EMA weights (as ``"model"``), model config,
     normalization, encoder description, resolved training config and step. No optimizer or RNG state,
     so it cannot be resumed; about a quarter of the training checkpoint's size.
+
+    ``weights_dtype`` (e.g. ``torch.float16``) stores the floating-point weights in that type, half the
+    file at 16 bits; :func:`load_diffusion_head` casts them back to the head's own float32.
+
+    Examples:
+        >>> export_inference_checkpoint("runs/x/checkpoints/step_000006000.pt", "head.pt",
+        ...                             weights_dtype=torch.float16)  # doctest: +SKIP
     """
+    if weights_dtype is not None and not weights_dtype.is_floating_point:
+        raise ValueError(f"weights_dtype must be a floating-point dtype, got {weights_dtype}")
     ckpt = load_checkpoint(src)
     if use_ema and "ema" not in ckpt:
         raise CheckpointFileError(f"{src} holds no EMA weights; export its raw weights with use_ema=False")
@@ -320,6 +333,8 @@ def export_inference_checkpoint(
         weights = {k[len(prefix) :]: v for k, v in ckpt["ema"].items() if k.startswith(prefix)}
     else:
         weights = ckpt["model"]
+    if weights_dtype is not None:
+        weights = {k: v.to(weights_dtype) if v.is_floating_point() else v for k, v in weights.items()}
     keep = ("step", "model_config", "action_frame", "normalization", "encoder", "config")
     state = {k: ckpt[k] for k in keep if k in ckpt}
     state.update(model=weights, weights="ema" if use_ema else "raw", source=str(src))

@@ -157,3 +157,22 @@ def test_max_episodes_keeps_the_lowest_seeds(tmp_path):
     assert two.num_episodes == 2 and len(two) == (21 - 1) + (22 - 1)  # seeds 1 and 2
     with pytest.raises(ValueError, match="max_episodes=4, but .* holds 3 episodes"):
         WindowDataset.from_path(tmp_path, horizon=8, max_episodes=4)
+
+
+def test_hold_padding_trains_the_held_last_action_and_keeps_stage_ends_real():
+    ep = _counting_episode()
+    T = len(ep)
+    masked = WindowDataset([ep], horizon=8, min_valid=2, action_frame="relative")
+    held = WindowDataset([ep], horizon=8, min_valid=2, action_frame="relative", padding="hold")
+    assert held.padding == "hold" and len(held) == len(masked) == T - 1
+    assert held.windows["valid"].all()
+    assert not masked.windows["valid"][-1, 2:].any()  # the last window: 2 real tokens, 6 masked
+    # the same raw tokens either way; padding repeats the last target, relative to the window's start
+    a = held.action_normalizer.denormalize(held.windows["action"][-1])
+    ref = held.windows["action_reference"][-1]
+    last = torch.as_tensor(ep.actions[-1]).float() - ref
+    torch.testing.assert_close(a[2:], last.expand(6, -1), atol=1e-4, rtol=0)
+    torch.testing.assert_close(held.windows["stage_end"], masked.windows["stage_end"])
+    assert held.windows["stage_end"][-1].tolist() == [False, True] + [False] * 6
+    with pytest.raises(ValueError, match=r"padding must be one of \['masked', 'hold'\], got 'zeros'"):
+        WindowDataset([ep], horizon=8, padding="zeros")

@@ -300,6 +300,16 @@ def test_demo_directory_feeds_the_loop(tmp_path):
     )
 
 
+def test_the_task_padding_reaches_the_windows(tmp_path):
+    recipe = _recipe()
+    _short_demos(tmp_path, length=20)
+    task = {"kind": "demos", "demo_dir": str(tmp_path), "label_missing": False, "min_valid": None, "stride": 1}
+    held = recipe.make_training_data(OmegaConf.create({**task, "padding": "hold"}), horizon=16, batch_size=64,
+                                     kinematics=PandaKinematics())
+    masked = recipe.make_training_data(OmegaConf.create(task), horizon=16, batch_size=64, kinematics=PandaKinematics())
+    assert held.sample(64)["valid"].all() and not masked.sample(64)["valid"].all()
+
+
 def test_ddp_two_processes_with_torchrun(tmp_path):
     out = tmp_path / "ddp"
     result = _run(

@@ -14,6 +14,7 @@ from forge_tree.training.checkpoint import (
     check_config_match,
     checkpoint_path,
     ema_decay,
+    export_inference_checkpoint,
     latest_checkpoint,
     load_checkpoint,
     load_diffusion_head,
@@ -154,6 +155,30 @@ def test_load_diffusion_head_uses_ema_weights_and_checks_the_config(tmp_path):
     torch.testing.assert_close(averaged.input_proj.weight, head.input_proj.weight - ema_decay(1, decay=0.5))
     with pytest.raises(ConfigMismatchError, match=r"depth \(checkpoint 1, requested 2\)"):
         load_diffusion_head(path, expected_config={**ckpt["model_config"], "depth": 2})
+
+
+def test_a_float16_export_halves_the_weights_and_loads_back_as_float32(tmp_path):
+    from forge_tree.modules.diffusion.unet import UNetHead
+
+    head = UNetHead(context_dim=6, horizon=8, widths=(16, 32))
+    ema = make_ema(head)
+    ema.update_parameters(head)
+    src = save_checkpoint(
+        tmp_path / "step.pt",
+        {"model": head.state_dict(), "ema": ema.state_dict(), "model_config": {"kind": "unet", **asdict(head.config)}},
+    )
+    full = export_inference_checkpoint(src, tmp_path / "f32.pt")
+    half = export_inference_checkpoint(src, tmp_path / "f16.pt", weights_dtype=torch.float16)
+    assert load_checkpoint(half)["model"]["final.1.weight"].dtype == torch.float16
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    a, _ = load_diffusion_head(full)
+    b, _ = load_diffusion_head(half)
+    assert b.final[1].weight.dtype == torch.float32
+    x, t, c = torch.randn(4, 8, 8), torch.randint(0, 1001, (4, 8)), torch.randn(4, 6)
+    with torch.no_grad():
+        torch.testing.assert_close(b(x, t, c), a(x, t, c), atol=5e-3, rtol=5e-3)
+    with pytest.raises(ValueError, match="weights_dtype must be a floating-point dtype"):
+        export_inference_checkpoint(src, tmp_path / "i.pt", weights_dtype=torch.int8)
 
 
 def test_the_ema_warm_up_forgets_the_initialisation():

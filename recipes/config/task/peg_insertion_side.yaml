@@ -5,6 +5,7 @@ kind: demos
 demo_dir: data/demos/PegInsertionSide-v1
 label_missing: false
 min_valid: null
+padding: masked       # tokens past the episode end: masked (outside the loss) or hold (the last action held, trained)
 stride: 1
 action_frame: relative  # joint targets minus the window's first joint positions (absolute: the targets)
 observation_history: 1

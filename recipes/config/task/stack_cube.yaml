@@ -4,6 +4,7 @@ kind: demos
 demo_dir: data/demos/StackCube-v1
 label_missing: false  # run the stage parser on trajectories without stage labels
 min_valid: null       # fewest real tokens per window (default: horizon // 4)
+padding: hold         # tokens past the episode end: hold (the last action held, trained) or masked (outside the loss)
 stride: 1
 action_frame: relative  # joint targets minus the window's first joint positions (absolute: the targets)
 observation_history: 1  # observations per window, up to its first step (H > 1: a CatFrames stack at evaluation)
