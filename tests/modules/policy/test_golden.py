@@ -115,8 +115,10 @@ def _run(planner: str, golden: dict, env: int | None = None) -> dict:
 def _assert_recorded(run: dict, recorded: dict) -> None:
     assert torch.equal(run["planner_nfe"], recorded["planner_nfe"])  # the same replans, the same budget spent
     assert run["held_steps"] == recorded["held_steps"]
-    # bit for bit on the machine that recorded them; a tolerance for other BLAS builds
-    torch.testing.assert_close(run["action"], recorded["action"], rtol=0.0, atol=1e-6)
+    # bit for bit on the machine that recorded them. Another CPU's float32 kernels round differently and
+    # MCTD's guided refinement carries that along: up to 3.9e-4 rad on one (2026-12-23), where a change
+    # of behaviour moves the actions by far more
+    torch.testing.assert_close(run["action"], recorded["action"], rtol=0.0, atol=2e-3)
 
 
 @pytest.mark.parametrize("planner", PLANNERS)
