@@ -1,6 +1,7 @@
 """Generate stage-labelled motion-planner demonstrations for a ManiSkill task.
 
     python recipes/make_demos.py env_id=StackCube-v1 num_episodes=50 num_procs=2
+    python recipes/make_demos.py env_id=StackCube-v1 num_episodes=100 control_mode=pd_ee_delta_pos
 
 Rerunning the same command after an interruption continues with the first unfinished shard.
 """
@@ -31,6 +32,7 @@ def main(cfg: DictConfig) -> None:
         episodes_per_shard=int(cfg.episodes_per_shard),
         num_procs=int(cfg.num_procs),
         max_attempts=cfg.max_attempts,
+        control_mode=str(cfg.control_mode),
     )
     bar = tqdm(total=config.num_episodes, desc=f"demos {cfg.env_id}", unit="ep")
 

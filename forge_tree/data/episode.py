@@ -20,7 +20,8 @@ class Episode:
     """One demonstration episode.
 
     Attributes:
-        actions: ``[T, A]`` float32 ``pd_joint_pos`` targets.
+        actions: ``[T, A]`` float32 actions of ``control_mode``: ``pd_joint_pos`` targets (7 joints and
+            the gripper) or ``pd_ee_delta_pos`` TCP displacements (3 and the gripper).
         observations: ``[T+1, D]`` float32 state observations (the last one follows the last action).
         success: ``[T]`` bool success flag after each action.
         stage_id: ``[T]`` int64 stage index of each action, or None when the file has no labels.
@@ -29,6 +30,7 @@ class Episode:
         scene: nested dict of ``[T+1, ...]`` arrays (per object position / orientation / half_size,
             ``tcp_position``, ``gripper_opening``, ``goal_position``), or None.
         env_id: the ManiSkill task id.
+        control_mode: the ManiSkill control mode the actions drive.
         seed: the episode's reset seed.
         episode_id: the id in its file.
     """
@@ -42,6 +44,7 @@ class Episode:
     scene: dict[str, Any] | None = None
     env_states: dict[str, Any] | None = None
     env_id: str = ""
+    control_mode: str = "pd_joint_pos"
     seed: int | None = None
     episode_id: int = 0
     source: str = ""

@@ -107,6 +107,14 @@ def write_trajectories(
     """Write ``episodes`` to ``path`` (.h5) and its .json sidecar, atomically. Returns the .h5 path."""
     h5_path = Path(path).with_suffix(".h5")
     json_path = h5_path.with_suffix(".json")
+    episodes = list(episodes)
+    modes = {ep.control_mode for ep in episodes}
+    stated = (env_kwargs or {}).get("control_mode")
+    if len(modes) > 1 or (stated is not None and modes and modes != {stated}):
+        raise ValueError(
+            f"{h5_path}: one file holds one control mode; the episodes have {sorted(modes)}"
+            + (f" and env_kwargs says {stated!r}" if stated is not None else "")
+        )
     h5_path.parent.mkdir(parents=True, exist_ok=True)
     tmp_h5 = h5_path.with_name(h5_path.name + ".tmp")
     tmp_json = json_path.with_name(json_path.name + ".tmp")
@@ -135,7 +143,7 @@ def write_trajectories(
                     "episode_id": i,
                     "episode_seed": ep.seed,
                     "reset_kwargs": {"seed": ep.seed},
-                    "control_mode": "pd_joint_pos",
+                    "control_mode": ep.control_mode,
                     "elapsed_steps": len(ep),
                     "success": bool(ep.success[-1]) if len(ep) else False,
                     "info": {},
@@ -145,7 +153,7 @@ def write_trajectories(
     meta = {
         "env_info": {
             "env_id": env_id,
-            "env_kwargs": dict(env_kwargs or {}),
+            "env_kwargs": {"control_mode": next(iter(modes), "pd_joint_pos"), **dict(env_kwargs or {})},
             "max_episode_steps": max_episode_steps,
         },
         "source_type": source_type,
@@ -180,6 +188,7 @@ def _read_file(h5_path: Path, *, require_stages: bool) -> list[Episode]:
     except json.JSONDecodeError as err:
         raise TrajectoryFileError(f"Corrupt trajectory metadata {json_path}: {err}") from err
     env_id = meta.get("env_info", {}).get("env_id", "")
+    control_mode = meta.get("env_info", {}).get("env_kwargs", {}).get("control_mode", "pd_joint_pos")
     vocab = meta.get("phase_vocabulary", list(PHASES))
     records = {r["episode_id"]: r for r in meta.get("episodes", [])}
     try:
@@ -215,6 +224,7 @@ def _read_file(h5_path: Path, *, require_stages: bool) -> list[Episode]:
                     tcp_pose=g["tcp_pose"][()] if "tcp_pose" in g else None,
                     scene=_read_nested(g["scene"]) if "scene" in g else None,
                     env_id=env_id,
+                    control_mode=str(rec.get("control_mode", control_mode)),
                     seed=rec.get("episode_seed"),
                     episode_id=ep_id,
                     source=str(h5_path),

@@ -104,9 +104,11 @@ def _episode_windows(
     observation = ep.observations[past] if history > 1 else ep.observations[starts]
     return {
         "observation": observation,
-        "action_reference": action_reference(
-            torch.as_tensor(ep.observations[starts]), ep.actions.shape[-1]
-        ).numpy(),
+        "action_reference": (
+            action_reference(torch.as_tensor(ep.observations[starts]), ep.actions.shape[-1]).numpy()
+            if ep.control_mode == "pd_joint_pos"
+            else np.zeros((len(starts), ep.actions.shape[-1]), dtype=np.float32)
+        ),
         "action": ep.actions[idx_c],
         "stage_id": stage[idx_c] - stage[starts][:, None],
         "phase": phase[idx_c],
@@ -173,6 +175,14 @@ class WindowDataset:
             raise ValueError(f"action_frame must be one of {list(ACTION_FRAMES)}, got {action_frame!r}")
         if not episodes:
             raise ValueError("WindowDataset needs at least one episode")
+        modes = sorted({e.control_mode for e in episodes})
+        if len(modes) > 1:
+            raise ValueError(f"the episodes drive several control modes {modes}; train on one")
+        if action_frame == "relative" and modes[0] != "pd_joint_pos":
+            raise ValueError(
+                f"action_frame='relative' offsets joint targets by the current joints; these episodes are "
+                f"{modes[0]} actions: train them with action_frame='absolute'"
+            )
         if horizon < 2:
             raise ValueError(f"horizon must be >= 2, got {horizon}")
         min_valid = max(1, horizon // 4) if min_valid is None else min_valid
@@ -208,6 +218,7 @@ class WindowDataset:
         self.action_normalizer = action_normalizer
         self.observation_normalizer = observation_normalizer
         self.env_id = episodes[0].env_id
+        self.control_mode = modes[0]
         with torch.no_grad():
             cat["observation"] = observation_normalizer.normalize(cat["observation"].float())
             cat["action"] = action_normalizer.normalize(cat["action"].float())

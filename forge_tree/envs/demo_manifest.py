@@ -34,6 +34,7 @@ class ShardLayout:
     env_id: str
     start_seed: int = 0
     episodes_per_shard: int = 4
+    control_mode: str = "pd_joint_pos"
 
     def seeds(self, index: int) -> range:
         """The seeds of shard ``index``."""
@@ -66,6 +67,9 @@ def _check_legacy_shards(out_dir: Path, layout: ShardLayout) -> None:
         env_id = meta.get("env_info", {}).get("env_id")
         if env_id and env_id != layout.env_id:
             raise _refusal(out_dir, f"env_id={env_id} ({js.name})", layout, "differs in env_id")
+        control_mode = meta.get("env_info", {}).get("env_kwargs", {}).get("control_mode", "pd_joint_pos")
+        if control_mode != layout.control_mode:
+            raise _refusal(out_dir, f"control_mode={control_mode} ({js.name})", layout, "differs in control_mode")
         expected = layout.seeds(int(js.stem.split("_")[1]))
         seeds = sorted(int(e["episode_seed"]) for e in meta.get("episodes", []) if e.get("episode_seed") is not None)
         if any(s not in expected for s in seeds):

@@ -21,11 +21,19 @@ import numpy as np
 
 from forge_tree.data.episode import PHASES, Episode
 from forge_tree.data.trajectories import write_trajectories
+from forge_tree.envs.control_modes import check_control_mode, replay_as_ee_delta_pos
 from forge_tree.envs.demo_manifest import ShardLayout, check_shard_layout
 from forge_tree.envs.maniskill import scene_state
 from forge_tree.envs.task_specs import get_task_spec
 
-__all__ = ["DemoConfig", "generate_demos", "record_episode", "SOLVABLE_TASKS", "label_primitives"]
+__all__ = [
+    "DemoConfig",
+    "generate_demos",
+    "label_primitives",
+    "record_episode",
+    "replay_episode",
+    "SOLVABLE_TASKS",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -285,7 +293,38 @@ def record_episode(env_id: str, seed: int, *, env: Any | None = None) -> Episode
     )
 
 
-def _make_gym_env(env_id: str) -> Any:
+def replay_episode(episode: Episode, env: Any) -> Episode | None:
+    """``episode`` (``pd_joint_pos``) replayed in ``env``, a ``pd_ee_delta_pos`` env of its task.
+
+    The actions become TCP displacements (:func:`~forge_tree.envs.control_modes.replay_as_ee_delta_pos`);
+    the observations, scene and TCP path are recorded anew and every step keeps the stage of the joint
+    target it moved toward. Every joint target is replayed, so the episode may go on past its first
+    success (the ee controller often gets there a few steps earlier), as ManiSkill's converted
+    trajectories do. Returns ``None`` when the replay never succeeds (ManiSkill's converter loses about
+    1 StackCube demo in 100 the same way).
+    """
+    recorder = _Recorder(env, episode.env_id)
+    source = np.asarray(replay_as_ee_delta_pos(recorder, list(episode.actions), seed=int(episode.seed)))
+    success = np.asarray(recorder.success)
+    if not success.any():
+        return None
+    phase = episode.phase[source] if episode.phase is not None else None
+    return Episode(
+        actions=np.stack(recorder.actions),
+        observations=np.stack(recorder.obs),
+        success=success,
+        stage_id=_stage_ids(phase) if phase is not None else None,
+        phase=phase,
+        tcp_pose=np.stack(recorder.tcp).astype(np.float32),
+        scene=_stack(recorder.scene),
+        env_states=_stack(recorder.states),
+        env_id=episode.env_id,
+        control_mode="pd_ee_delta_pos",
+        seed=episode.seed,
+    )
+
+
+def _make_gym_env(env_id: str, control_mode: str = "pd_joint_pos") -> Any:
     _import_solutions()
     import gymnasium as gym
     import mani_skill.envs  # noqa: F401
@@ -293,7 +332,7 @@ def _make_gym_env(env_id: str) -> Any:
     return gym.make(
         env_id,
         obs_mode="state",
-        control_mode="pd_joint_pos",
+        control_mode=control_mode,
         render_mode=None,
         sim_backend="cpu",
         max_episode_steps=_NO_STEP_LIMIT,
@@ -311,29 +350,35 @@ class DemoConfig:
     episodes_per_shard: int = 4
     num_procs: int = 1
     max_attempts: int | None = None
+    control_mode: str = "pd_joint_pos"
 
 
 def _shard_path(out_dir: Path, index: int) -> Path:
     return out_dir / f"shard_{index:05d}.h5"
 
 
-def _run_shard(args: tuple[str, str, int, int, int]) -> tuple[int, int, int]:
-    env_id, out_dir, index, first_seed, count = args
+def _run_shard(args: tuple[str, str, int, int, int, str]) -> tuple[int, int, int]:
+    env_id, out_dir, index, first_seed, count, control_mode = args
     logging.getLogger("mani_skill").setLevel(logging.ERROR)
     env = _make_gym_env(env_id)
+    replay_env = _make_gym_env(env_id, control_mode) if control_mode != "pd_joint_pos" else None
     episodes = []
     try:
         for seed in range(first_seed, first_seed + count):
             ep = record_episode(env_id, seed, env=env)
+            if ep is not None and replay_env is not None:
+                ep = replay_episode(ep, replay_env)
             if ep is not None:
                 episodes.append(ep)
     finally:
         env.close()
+        if replay_env is not None:
+            replay_env.close()
     write_trajectories(
         _shard_path(Path(out_dir), index),
         episodes,
         env_id=env_id,
-        env_kwargs={"obs_mode": "state", "control_mode": "pd_joint_pos", "sim_backend": "cpu"},
+        env_kwargs={"obs_mode": "state", "control_mode": control_mode, "sim_backend": "cpu"},
         max_episode_steps=get_task_spec(env_id).max_episode_steps,
         source_desc="ManiSkill motion-planning solution, stage-labelled by forge-tree",
     )
@@ -373,6 +418,7 @@ def generate_demos(config: DemoConfig, *, progress: Callable[[int, int], None] |
         True
     """
     get_task_spec(config.env_id)
+    check_control_mode(config.control_mode)
     if config.env_id not in _FINAL_HELD_MOTION:
         raise ValueError(
             f"No motion-planning solution for {config.env_id!r}; solvable: {', '.join(SOLVABLE_TASKS)}"
@@ -382,7 +428,10 @@ def generate_demos(config: DemoConfig, *, progress: Callable[[int, int], None] |
     for stale in out_dir.glob("*.tmp"):
         stale.unlink()
     per = config.episodes_per_shard
-    check_shard_layout(out_dir, ShardLayout(config.env_id, start_seed=config.start_seed, episodes_per_shard=per))
+    layout = ShardLayout(
+        config.env_id, start_seed=config.start_seed, episodes_per_shard=per, control_mode=config.control_mode
+    )
+    check_shard_layout(out_dir, layout)
     max_attempts = config.max_attempts or max(4 * config.num_episodes, 8)
     done = _finished_shards(out_dir)
     successes, attempts = sum(done.values()), len(done) * per
@@ -399,7 +448,8 @@ def generate_demos(config: DemoConfig, *, progress: Callable[[int, int], None] |
                     batch.append(next_index)
                 next_index += 1
             jobs = [
-                (config.env_id, str(out_dir), i, config.start_seed + i * per, per) for i in batch
+                (config.env_id, str(out_dir), i, config.start_seed + i * per, per, config.control_mode)
+                for i in batch
             ]
             results = pool.imap_unordered(_run_shard, jobs) if pool else map(_run_shard, jobs)
             for index, n_ok, n_try in results:

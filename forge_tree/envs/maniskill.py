@@ -14,13 +14,18 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
+from forge_tree.envs.control_modes import check_control_mode
 from forge_tree.envs.task_specs import TaskSpec, get_task_spec
 
 __all__ = ["ManiSkillEnv", "scene_state"]
 
 logger = logging.getLogger(__name__)
 
-_GRIPPER_RANGE = (-1.0, 1.0)  # pd_joint_pos gripper action: -1 closed, 1 open
+_GRIPPER_RANGE = (-1.0, 1.0)  # the gripper action of both control modes: -1 closed, 1 open
+_ACTION_LAYOUT = {
+    "pd_joint_pos": "7 arm joint targets + 1 gripper",
+    "pd_ee_delta_pos": "3 TCP displacements + 1 gripper",
+}
 
 
 def _import_maniskill() -> Any:
@@ -56,7 +61,7 @@ def scene_state(env: Any, spec: TaskSpec) -> dict[str, Any]:
 
 
 class ManiSkillEnv(EnvBase):
-    """ManiSkill3 task with ``pd_joint_pos`` control and state observations, as a TorchRL env.
+    """ManiSkill3 task with state observations, as a TorchRL env.
 
     The env is batch-first with ``batch_size=[num_envs]``. Each step writes:
 
@@ -80,6 +85,9 @@ class ManiSkillEnv(EnvBase):
         reward_mode: ManiSkill reward mode; defaults to ``normalized_dense`` where the task has it,
             else ``sparse``.
         render_mode: ``None`` (no rendering) or ``"rgb_array"`` for videos.
+        control_mode: ``"pd_joint_pos"`` (7 absolute joint targets and the gripper, what the motion
+            planner drives) or ``"pd_ee_delta_pos"`` (a TCP displacement of up to 10 cm per axis and
+            the gripper, what ManiSkill's Diffusion Policy baseline drives).
         terminate_on_success: end an episode as soon as ``success`` is reached.
         reconfigure_on_reset: rebuild the simulated scene at every full reset (ManiSkill's
             ``reconfigure`` option, about 0.3 s on the CPU backend). Without it an episode's dynamics
@@ -108,6 +116,7 @@ class ManiSkillEnv(EnvBase):
         max_episode_steps: int | None = None,
         reward_mode: str | None = None,
         render_mode: str | None = None,
+        control_mode: str = "pd_joint_pos",
         terminate_on_success: bool = True,
         reconfigure_on_reset: bool = False,
         device: torch.device | str | None = None,
@@ -123,6 +132,7 @@ class ManiSkillEnv(EnvBase):
                 "or sim_backend='physx_cuda' on a GPU."
             )
         self.env_id = env_id
+        self.control_mode = check_control_mode(control_mode)
         self.num_envs = num_envs
         self.sim_backend = sim_backend
         self.max_episode_steps = max_episode_steps or self.task.max_episode_steps
@@ -133,7 +143,7 @@ class ManiSkillEnv(EnvBase):
             env_id,
             num_envs=num_envs,
             obs_mode="state",
-            control_mode="pd_joint_pos",
+            control_mode=control_mode,
             reward_mode=reward_mode or default_reward_mode(env_id),
             render_mode=render_mode,
             sim_backend=sim_backend,
@@ -223,7 +233,7 @@ class ManiSkillEnv(EnvBase):
         if action.shape != expected:
             raise ValueError(
                 f"{self.env_id}: action of shape {tuple(action.shape)} does not match the action spec "
-                f"{tuple(expected)} ([num_envs, 7 arm joint targets + 1 gripper] for pd_joint_pos)"
+                f"{tuple(expected)} ([num_envs, {_ACTION_LAYOUT[self.control_mode]}] for {self.control_mode})"
             )
         sim_action = action.to(self._unwrapped.device)
         obs, reward, terminated, truncated, info = self._env.step(sim_action)

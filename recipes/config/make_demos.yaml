@@ -6,6 +6,7 @@ start_seed: 0
 episodes_per_shard: 4
 num_procs: 1
 max_attempts: null
+control_mode: pd_joint_pos  # or pd_ee_delta_pos: the planner's joint targets replayed as TCP displacements
 
 hydra:
   run:

@@ -111,3 +111,25 @@ def test_a_directory_reads_the_replay_beside_a_file_without_observations(tmp_pat
     write_trajectories(tmp_path / "mp.state.pd_joint_pos.physx_cpu.h5", [replay], env_id="PickCube-v1")
     episodes = read_trajectories(tmp_path)
     assert len(episodes) == 1 and episodes[0].source.endswith("mp.state.pd_joint_pos.physx_cpu.h5")
+
+
+def _ee_episode(seed: int, control_mode: str = "pd_ee_delta_pos"):
+    from forge_tree.data.episode import Episode
+
+    dim = 4 if control_mode == "pd_ee_delta_pos" else 8
+    return Episode(actions=np.zeros((3, dim), np.float32), observations=np.zeros((4, 9), np.float32),
+                   success=np.zeros(3, bool), env_id="StackCube-v1", control_mode=control_mode, seed=seed)
+
+
+def test_the_control_mode_round_trips_and_one_file_holds_one(tmp_path):
+    import json
+
+    path = write_trajectories(tmp_path / "ee.h5", [_ee_episode(0), _ee_episode(1)], env_id="StackCube-v1")
+    assert json.loads(path.with_suffix(".json").read_text())["env_info"]["env_kwargs"]["control_mode"] == "pd_ee_delta_pos"
+    assert {e.control_mode for e in read_trajectories(path, require_stages=False)} == {"pd_ee_delta_pos"}
+    with pytest.raises(ValueError, match=r"one file holds one control mode; the episodes have \['pd_ee_delta_pos', 'pd_joint_pos'\]"):
+        write_trajectories(tmp_path / "mixed.h5", [_ee_episode(0), _ee_episode(1, "pd_joint_pos")], env_id="StackCube-v1")
+    with pytest.raises(ValueError, match="env_kwargs says 'pd_joint_pos'"):
+        write_trajectories(tmp_path / "said.h5", [_ee_episode(0)], env_id="StackCube-v1",
+                           env_kwargs={"control_mode": "pd_joint_pos"})
+    assert not list(tmp_path.glob("mixed*")) and not list(tmp_path.glob("said*"))

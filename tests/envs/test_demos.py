@@ -78,6 +78,12 @@ def test_motion_planner_constructs_in_either_import_order(first):
     assert result.returncode == 0, (result.returncode, result.stderr[-2000:])
 
 
+def test_an_unknown_control_mode_is_refused_before_any_episode(tmp_path):
+    with pytest.raises(ValueError, match="unsupported control_mode 'pd_joint_vel'"):
+        generate_demos(DemoConfig("PickCube-v1", str(tmp_path), num_episodes=1, control_mode="pd_joint_vel"))
+    assert not list(tmp_path.iterdir())
+
+
 def test_unsolvable_task_is_refused(tmp_path):
     with pytest.raises(ValueError, match="Supported tasks"):
         generate_demos(DemoConfig("NoSuchTask-v1", str(tmp_path), num_episodes=1))
@@ -99,12 +105,13 @@ def test_a_rerun_with_other_shard_settings_is_refused_naming_both(tmp_path):
 
     out = tmp_path / "PickCube-v1"
     check_shard_layout(out, ShardLayout("PickCube-v1", start_seed=0, episodes_per_shard=4))  # what a first run records
-    stored = "env_id=PickCube-v1, start_seed=0, episodes_per_shard=4"
+    stored = "env_id=PickCube-v1, start_seed=0, episodes_per_shard=4, control_mode=pd_joint_pos"
     for change, differs in ((dict(episodes_per_shard=2), "episodes_per_shard"), (dict(start_seed=7), "start_seed"),
-                            (dict(env_id="StackCube-v1"), "env_id")):
+                            (dict(env_id="StackCube-v1"), "env_id"), (dict(control_mode="pd_ee_delta_pos"), "control_mode")):
         config = DemoConfig(**{"env_id": "PickCube-v1", "out_dir": str(out), "num_episodes": 1, **change})
         requested = (
-            f"env_id={config.env_id}, start_seed={config.start_seed}, episodes_per_shard={config.episodes_per_shard}"
+            f"env_id={config.env_id}, start_seed={config.start_seed}, episodes_per_shard={config.episodes_per_shard}, "
+            f"control_mode={config.control_mode}"
         )
         message = (
             f"{out} was generated with {stored} (its manifest.json); this run asks for {requested} (differs in {differs})"
@@ -130,5 +137,8 @@ def test_shards_from_before_the_manifest_are_checked_by_their_seeds(tmp_path):
     assert not (tmp_path / "manifest.json").exists()
     check_shard_layout(tmp_path, ShardLayout("PickCube-v1", episodes_per_shard=4))  # the layout they were made with
     assert json.loads((tmp_path / "manifest.json").read_text()) == {
-        "env_id": "PickCube-v1", "start_seed": 0, "episodes_per_shard": 4,
+        "env_id": "PickCube-v1", "start_seed": 0, "episodes_per_shard": 4, "control_mode": "pd_joint_pos",
     }
+    with pytest.raises(ShardLayoutError, match=r"control_mode=pd_joint_pos \(shard_00000.json\).*differs in control_mode"):
+        (tmp_path / "manifest.json").unlink()
+        check_shard_layout(tmp_path, ShardLayout("PickCube-v1", episodes_per_shard=4, control_mode="pd_ee_delta_pos"))

@@ -1,0 +1,81 @@
+"""Control modes: the motion planner's ``pd_joint_pos`` and ManiSkill's ``pd_ee_delta_pos``.
+
+ManiSkill's motion-planning solutions drive ``pd_joint_pos`` (7 absolute arm joint targets and the
+gripper command). ManiSkill's Diffusion Policy baseline learns ``pd_ee_delta_pos`` instead: a TCP
+displacement in the robot's root frame, scaled so that ``[-1, 1]`` is ``[-10, 10]`` cm per step, and the
+same gripper command. :func:`replay_as_ee_delta_pos` turns a joint-target episode into that action space
+the way ManiSkill's ``replay_trajectory -c pd_ee_delta_pos`` does: each joint target becomes the TCP pose
+it reaches under forward kinematics, and the ee controller is stepped toward it (again, up to
+``max_repeats`` times, while the displacement is clipped).
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+__all__ = ["ACTION_DIMS", "CONTROL_MODES", "check_control_mode", "replay_as_ee_delta_pos"]
+
+CONTROL_MODES: tuple[str, ...] = ("pd_joint_pos", "pd_ee_delta_pos")
+ACTION_DIMS: dict[str, int] = {"pd_joint_pos": 8, "pd_ee_delta_pos": 4}
+"""Action size of each control mode on the Panda: 7 joints or 3 TCP coordinates, then the gripper."""
+
+
+def check_control_mode(control_mode: str) -> str:
+    """Returns ``control_mode`` if this library drives it, else raises naming the supported ones.
+
+    Examples:
+        >>> check_control_mode("pd_ee_delta_pos")
+        'pd_ee_delta_pos'
+    """
+    if control_mode not in CONTROL_MODES:
+        raise ValueError(f"unsupported control_mode {control_mode!r}; choose one of {list(CONTROL_MODES)}")
+    return control_mode
+
+
+def replay_as_ee_delta_pos(
+    env: Any, joint_actions: Sequence[np.ndarray], *, seed: int, max_repeats: int = 4
+) -> list[int]:
+    """Replays ``pd_joint_pos`` targets in a ``pd_ee_delta_pos`` env; returns each new step's source step.
+
+    ``env`` is a ManiSkill gym env (or a wrapper of one) built with ``control_mode="pd_ee_delta_pos"``;
+    it is reset with ``seed`` and stepped. For source step ``t`` the target is the TCP pose forward
+    kinematics gives for the arm at ``joint_actions[t][:7]`` (the fingers as they are); the action is
+    the displacement to it from the current TCP, in units of the controller's limits. A displacement
+    past the limits is clipped and the step is repeated toward the same target, at most
+    ``max_repeats`` times, as ManiSkill's converter does. The gripper command is copied.
+
+    Returns:
+        ``source[j]``: the index of the joint target that the ``j``-th ee step moved toward.
+    """
+    import sapien
+    from mani_skill.trajectory.utils.actions.conversion import delta_pose_to_pd_ee_delta
+    from mani_skill.utils.structs.pose import Pose
+
+    u = env.unwrapped
+    arm = u.agent.controller.controllers["arm"]
+    if type(arm).__name__ != "PDEEPosController" or not arm.config.use_delta or arm.config.use_target:
+        raise ValueError(
+            f"replay_as_ee_delta_pos needs an env built with control_mode='pd_ee_delta_pos'; its arm "
+            f"controller is {type(arm).__name__}"
+        )
+    env.reset(seed=seed)
+    robot = u.agent.robot
+    pin = robot.create_pinocchio_model()
+    arm_joints = arm.active_joint_indices.cpu().numpy()
+    source: list[int] = []
+    for t, joint_action in enumerate(joint_actions):
+        qpos = robot.get_qpos().cpu().numpy()[0].copy()
+        qpos[arm_joints] = np.asarray(joint_action[: len(arm_joints)], dtype=qpos.dtype)
+        pin.compute_forward_kinematics(qpos)
+        target = Pose.create(robot.pose.sp * pin.get_link_pose(arm.ee_link.index))
+        for _ in range(max_repeats):
+            delta = (target.p - arm.ee_link.pose.p).cpu().numpy()[0]
+            step = delta_pose_to_pd_ee_delta(arm, sapien.Pose(delta), pos_only=True)
+            clipped = bool(np.abs(step).max() > 1)
+            action = np.concatenate([np.clip(step, -1, 1), np.asarray(joint_action[-1:])]).astype(np.float32)
+            env.step(action)
+            source.append(t)
+            if not clipped:
+                break
+    return source

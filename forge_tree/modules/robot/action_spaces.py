@@ -1,0 +1,185 @@
+"""What an env action is, per control mode, and the joint targets a plan of them amounts to.
+
+The scene graph reasons about joint targets (forward kinematics gives the TCP, the link capsules and
+what the gripper holds). A head may plan in another action space; :class:`ActionSpace` says how its
+actions are bounded, which action keeps the arm where it is, and which joint targets a plan of
+its actions reaches from the observed joints:
+
+- :class:`JointTargets` (``pd_joint_pos``): 7 absolute arm joint targets and the gripper; a plan is
+  its own joint targets.
+- :class:`EEDisplacements` (``pd_ee_delta_pos``): a TCP displacement in the robot's root frame,
+  ``[-1, 1]`` for ``[-step_limit, step_limit]`` m per axis, and the gripper. ManiSkill's controller
+  moves the TCP there and keeps its orientation, by inverse kinematics from the current joints;
+  :meth:`EEDisplacements.joint_targets` does the same along a plan with damped least squares
+  (``iterations`` per token, a finite-difference Jacobian), token after token from the observed
+  joints, so a plan of displacements is scored like a plan of joint targets.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from forge_tree.modules.robot.kinematics import PandaKinematics
+
+__all__ = ["ACTION_SPACES", "ActionSpace", "EEDisplacements", "JointTargets", "action_space"]
+
+_NUM_JOINTS = 7
+_GRIPPER_RANGE = (-1.0, 1.0)  # both control modes' gripper command: -1 closed, 1 open
+
+
+class ActionSpace:
+    """An env's action space, as planning needs it (see the module docstring)."""
+
+    control_mode: str = ""
+    dim: int = 0
+
+    def bounds(self) -> tuple[Tensor, Tensor]:
+        """``(low [dim], high [dim])`` that actions are clipped into."""
+        raise NotImplementedError
+
+    def still(self, observation: Tensor) -> Tensor:
+        """The action ``[..., dim]`` that keeps the arm where ``observation [..., d_obs]`` has it (gripper 0)."""
+        raise NotImplementedError
+
+    def joint_targets(self, actions: Tensor, observation: Tensor) -> Tensor:
+        """Joint targets ``[..., L, 8]`` of a plan ``actions [..., L, dim]`` that starts at ``observation [..., d_obs]``."""
+        raise NotImplementedError
+
+
+class JointTargets(ActionSpace):
+    """``pd_joint_pos``: actions are the joint targets.
+
+    Examples:
+        >>> import torch
+        >>> space = JointTargets(PandaKinematics())
+        >>> plan = torch.zeros(3, 8)
+        >>> torch.equal(space.joint_targets(plan, torch.zeros(48)), plan), space.still(torch.arange(9.0)).tolist()
+        (True, [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.0])
+    """
+
+    control_mode = "pd_joint_pos"
+    dim = _NUM_JOINTS + 1
+
+    def __init__(self, kinematics: PandaKinematics) -> None:
+        self.kinematics = kinematics
+
+    def bounds(self) -> tuple[Tensor, Tensor]:
+        low, high = self.kinematics.joint_limits
+        return (
+            torch.cat([low.float(), torch.tensor(_GRIPPER_RANGE[:1])]),
+            torch.cat([high.float(), torch.tensor(_GRIPPER_RANGE[1:])]),
+        )
+
+    def still(self, observation: Tensor) -> Tensor:
+        joints = _joints(observation)
+        return torch.cat([joints, joints.new_zeros(*joints.shape[:-1], 1)], dim=-1)
+
+    def joint_targets(self, actions: Tensor, observation: Tensor) -> Tensor:
+        return actions
+
+
+class EEDisplacements(ActionSpace):
+    """``pd_ee_delta_pos``: a TCP displacement (orientation kept) and the gripper.
+
+    Keyword Args:
+        step_limit: metres per axis that the action 1 stands for (ManiSkill's Panda: 0.1).
+        iterations: damped least-squares steps per token.
+        damping: the damping ``lambda`` of ``dq = J^T (J J^T + lambda^2 I)^-1 e``.
+        orientation_weight: metres per unit of axis error (the TCP's x and z axes against the ones
+            the token starts from): how strongly the orientation is kept.
+
+    Examples:
+        >>> import torch
+        >>> kin = PandaKinematics()
+        >>> space = EEDisplacements(kin)
+        >>> joints = torch.tensor([0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.785])
+        >>> plan = torch.tensor([[0.1, 0.0, 0.0, 1.0]]).repeat(5, 1)  # 1 cm along +x per step, 5 steps
+        >>> targets = space.joint_targets(plan, joints)
+        >>> moved = kin.tcp_position(targets[-1]) - kin.tcp_position(joints)
+        >>> [round(v, 3) + 0.0 for v in moved.tolist()]
+        [0.05, 0.0, 0.0]
+    """
+
+    control_mode = "pd_ee_delta_pos"
+    dim = 4
+
+    def __init__(
+        self,
+        kinematics: PandaKinematics,
+        *,
+        step_limit: float = 0.1,
+        iterations: int = 2,
+        damping: float = 1e-3,
+        orientation_weight: float = 0.1,
+    ) -> None:
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        self.kinematics = kinematics
+        self.step_limit = float(step_limit)
+        self.iterations = int(iterations)
+        self.damping = float(damping)
+        self.orientation_weight = float(orientation_weight)
+
+    def bounds(self) -> tuple[Tensor, Tensor]:
+        return torch.full((self.dim,), -1.0), torch.full((self.dim,), 1.0)
+
+    def still(self, observation: Tensor) -> Tensor:
+        return observation.new_zeros(*observation.shape[:-1], self.dim)
+
+    def _pose(self, q: Tensor) -> Tensor:
+        """``[..., 9]``: TCP position and, weighted, its x and z axes."""
+        rotation, position = self.kinematics.frames(q, ["panda_hand_tcp"])
+        rotation, position = rotation[..., 0, :, :], position[..., 0, :]
+        w = self.orientation_weight
+        return torch.cat([position, w * rotation[..., :, 0], w * rotation[..., :, 2]], dim=-1)
+
+    def _jacobian(self, q: Tensor, eps: float = 1e-3) -> Tensor:
+        """Finite-difference Jacobian ``[..., 9, 7]`` of :meth:`_pose` (no graph)."""
+        with torch.no_grad():
+            shifted = q.unsqueeze(-2) + eps * torch.eye(_NUM_JOINTS, dtype=q.dtype, device=q.device)
+            base = self._pose(q).unsqueeze(-2)
+            return ((self._pose(shifted) - base) / eps).transpose(-1, -2)
+
+    def joint_targets(self, actions: Tensor, observation: Tensor) -> Tensor:
+        if actions.shape[-1] != self.dim:
+            raise ValueError(f"pd_ee_delta_pos plans have {self.dim}-D actions, got shape {tuple(actions.shape)}")
+        q = _joints(observation).to(actions.dtype).expand(*actions.shape[:-2], _NUM_JOINTS)
+        low, high = (b.to(actions) for b in self.kinematics.joint_limits)
+        eye = torch.eye(9, dtype=actions.dtype, device=actions.device)
+        targets = []
+        for step in actions.unbind(-2):
+            start = self._pose(q)
+            goal = torch.cat([start[..., :3] + self.step_limit * step[..., :3].clamp(-1, 1), start[..., 3:]], dim=-1)
+            for _ in range(self.iterations):
+                jac = self._jacobian(q)
+                error = goal - self._pose(q)
+                gram = jac @ jac.transpose(-1, -2) + self.damping**2 * eye
+                dq = (jac.transpose(-1, -2) @ torch.linalg.solve(gram, error.unsqueeze(-1))).squeeze(-1)
+                q = torch.minimum(torch.maximum(q + dq, low), high)
+            targets.append(torch.cat([q, step[..., 3:]], dim=-1))
+        return torch.stack(targets, dim=-2)
+
+
+ACTION_SPACES: dict[str, type[ActionSpace]] = {"pd_joint_pos": JointTargets, "pd_ee_delta_pos": EEDisplacements}
+
+
+def action_space(control_mode: str, kinematics: PandaKinematics | None = None) -> ActionSpace:
+    """The :class:`ActionSpace` of ``control_mode``.
+
+    Examples:
+        >>> action_space("pd_ee_delta_pos").dim
+        4
+    """
+    if control_mode not in ACTION_SPACES:
+        raise ValueError(f"unsupported control_mode {control_mode!r}; choose one of {list(ACTION_SPACES)}")
+    return ACTION_SPACES[control_mode](kinematics if kinematics is not None else PandaKinematics())
+
+
+def _joints(observation: Tensor) -> Tensor:
+    observation = torch.as_tensor(observation)
+    if observation.shape[-1] < _NUM_JOINTS:
+        raise ValueError(
+            f"the arm's joints are the first {_NUM_JOINTS} observation entries; got observations of "
+            f"size {observation.shape[-1]}"
+        )
+    return observation[..., :_NUM_JOINTS].float()

@@ -1,0 +1,81 @@
+"""The pd_ee_delta_pos action space against ManiSkill: its own converter and its own controller."""
+import gymnasium as gym
+import mani_skill.envs  # noqa: F401
+import numpy as np
+import pytest
+import torch
+
+from forge_tree.envs.control_modes import replay_as_ee_delta_pos
+from forge_tree.envs.maniskill import ManiSkillEnv
+from forge_tree.modules.robot.action_spaces import EEDisplacements
+from forge_tree.modules.robot.kinematics import PandaKinematics
+
+
+def _env(control_mode):
+    return gym.make("StackCube-v1", obs_mode="state", control_mode=control_mode, sim_backend="cpu")
+
+
+def test_the_replay_equals_maniskills_own_conversion(stackcube_episodes):
+    from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos_to_ee
+
+    episode = stackcube_episodes[0]
+    joint_actions = episode.actions[:40]
+
+    class Logged(gym.Wrapper):
+        def step(self, action):
+            self.actions.append(np.asarray(action, dtype=np.float32).reshape(-1))
+            return self.env.step(action)
+
+    ours = Logged(_env("pd_ee_delta_pos"))
+    ours.actions = []
+    source = replay_as_ee_delta_pos(ours, list(joint_actions), seed=int(episode.seed))
+    ori, theirs = _env("pd_joint_pos"), Logged(_env("pd_ee_delta_pos"))
+    theirs.actions = []
+    ori.reset(seed=int(episode.seed))
+    theirs.reset(seed=int(episode.seed))
+    from_pd_joint_pos_to_ee("pd_ee_delta_pos", joint_actions, ori, theirs)
+    assert len(ours.actions) == len(theirs.actions) == len(source)
+    assert np.abs(np.stack(ours.actions) - np.stack(theirs.actions)).max() < 1e-6
+    assert source == sorted(source) and set(source) == set(range(len(joint_actions)))
+    for env in (ours, ori, theirs):
+        env.close()
+
+
+def test_a_replayed_demo_is_labelled_and_successful(stackcube_episodes):
+    from forge_tree.envs.demos import replay_episode
+
+    env = _env("pd_ee_delta_pos")
+    episode = replay_episode(stackcube_episodes[0], env)
+    env.close()
+    assert episode is not None and episode.control_mode == "pd_ee_delta_pos"
+    assert episode.actions.shape[1] == 4 and episode.success.any()
+    assert np.abs(episode.actions[:, :3]).max() <= 1.0
+    assert [s["name"] for s in episode.stages] == [s["name"] for s in stackcube_episodes[0].stages]
+    assert len(episode.observations) == len(episode) + 1
+
+
+def test_the_ik_of_a_plan_lands_where_maniskills_controller_aims():
+    env = ManiSkillEnv("StackCube-v1", control_mode="pd_ee_delta_pos")
+    space = EEDisplacements(PandaKinematics())
+    kinematics = space.kinematics
+    td = env.reset()
+    action = torch.tensor([[0.3, -0.2, -0.25, 1.0]])
+    ours = space.joint_targets(action, td["observation"][0])[0]
+    td["action"] = action
+    env.step(td)
+    aimed = env.unwrapped.agent.controller.controllers["arm"]._target_qpos[0].float()
+    env.close()
+    assert torch.allclose(kinematics.tcp_position(ours), kinematics.tcp_position(aimed), atol=1e-3)
+
+
+def test_the_env_takes_the_control_mode_and_names_a_wrong_action():
+    env = ManiSkillEnv("StackCube-v1", control_mode="pd_ee_delta_pos")
+    assert env.action_spec.shape == (1, 4)
+    assert env.action_spec.space.low.tolist() == [[-1.0] * 4]
+    td = env.reset()
+    td["action"] = torch.zeros(1, 8)
+    with pytest.raises(ValueError, match=r"3 TCP displacements \+ 1 gripper\] for pd_ee_delta_pos"):
+        env.step(td)
+    env.close()
+    with pytest.raises(ValueError, match="unsupported control_mode 'pd_ee_pose'"):
+        ManiSkillEnv("StackCube-v1", control_mode="pd_ee_pose")
