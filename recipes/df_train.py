@@ -65,6 +65,8 @@ class TrainingData:
     observation_normalizer: Normalizer
     action_frame: str = "absolute"
     observation_history: int = 1
+    control_mode: str = "pd_joint_pos"
+    action_dim: int = 8
 
 
 def make_training_data(
@@ -107,6 +109,13 @@ def make_training_data(
             action_frame=str(task.get("action_frame", "absolute")),
             padding=str(task.get("padding", "masked")),
         )
+        wanted = task.get("control_mode")
+        if wanted is not None and wanted != dataset.control_mode:
+            raise ValueError(
+                f"task.control_mode={wanted} but task.demo_dir={path} holds {dataset.control_mode} demonstrations: "
+                f"make them with recipes/make_demos.py env_id={task.name} control_mode={wanted}, or set "
+                f"task.control_mode={dataset.control_mode}"
+            )
         buffer = dataset.replay_buffer(batch_size=batch_size)
         return TrainingData(
             sample=lambda n: buffer.sample(n),
@@ -116,6 +125,8 @@ def make_training_data(
             observation_normalizer=dataset.observation_normalizer,
             action_frame=dataset.action_frame,
             observation_history=dataset.observation_history,
+            control_mode=dataset.control_mode,
+            action_dim=int(dataset.windows["action"].shape[-1]),
         )
     raise ValueError(f"unknown task kind {task.kind!r} (expected 'synthetic' or 'demos').")
 
@@ -206,6 +217,12 @@ def _make_loss(
     encoder: ContextEncoderModule,
     device: torch.device,
 ) -> DiffusionForcingLoss:
+    geometric = lcfg.timestep_mode != "full_sequence" and (float(lcfg.eot_coef) or float(lcfg.stage_coef))
+    if geometric and data.control_mode != "pd_joint_pos":
+        raise ValueError(
+            f"the eot and stage terms place joint targets by forward kinematics; these demos are "
+            f"{data.control_mode} actions: train them with loss.eot_coef=0 loss.stage_coef=0"
+        )
     return DiffusionForcingLoss(
         head,
         action_normalizer=data.action_normalizer,
@@ -257,7 +274,13 @@ def train(cfg: DictConfig) -> dict[str, float]:
         cfg.task, horizon=int(cfg.model.horizon), batch_size=batch_size, kinematics=kinematics
     )
     encoder = ContextEncoderModule(StateEncoder(data.observation_dim, history=data.observation_history))
-    head = build_head({**OmegaConf.to_container(cfg.model, resolve=True), "context_dim": encoder.context_dim})
+    model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
+    if int(model_cfg.get("action_dim", data.action_dim)) != data.action_dim:
+        raise ValueError(
+            f"model.action_dim={model_cfg['action_dim']} but the demos at {cfg.task.get('demo_dir')} have "
+            f"{data.action_dim}-D {data.control_mode} actions; drop model.action_dim (it follows the demos)"
+        )
+    head = build_head({**model_cfg, "context_dim": encoder.context_dim, "action_dim": data.action_dim})
     loss_module = _make_loss(cfg.loss, head, data, kinematics, encoder, device)
     ema = make_ema(head, decay=float(cfg.train.ema_decay))
     optimizer = make_optimizer(
@@ -341,6 +364,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
                 "scheduler": scheduler.state_dict(),
                 "rng": capture_rng_state(),
                 "action_frame": data.action_frame,
+                "control_mode": data.control_mode,
                 "normalization": {
                     "action": data.action_normalizer.state_dict(),
                     "observation": data.observation_normalizer.state_dict(),

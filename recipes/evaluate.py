@@ -95,12 +95,15 @@ def _checkpoint(cfg: DictConfig, variant: str) -> Path:
     return Path(to_absolute_path(cfg.checkpoint_dir)) / cfg.checkpoints[head]
 
 
-def _make_env_fn(task: str, max_steps: int, video: bool, reconfigure: bool, history: int = 1):
+def _make_env_fn(
+    task: str, max_steps: int, video: bool, reconfigure: bool, history: int = 1, control_mode: str = "pd_joint_pos"
+):
     # The evaluation reads success, never the reward: a sparse reward spares ManiSkill's dense one,
     # three quarters of a PegInsertionSide step on the CPU backend (commit 28e4ea1, 2026-12-16).
     def make_env():
         env = ManiSkillEnv(task, max_episode_steps=max_steps, terminate_on_success=False, reward_mode="sparse",
-                           render_mode="rgb_array" if video else None, reconfigure_on_reset=reconfigure)
+                           render_mode="rgb_array" if video else None, reconfigure_on_reset=reconfigure,
+                           control_mode=control_mode)
         # a head trained on H stacked observations sees them stacked here too: [*B, H, d_obs]
         return env if history == 1 else TransformedEnv(env, observation_history(history))
 
@@ -177,11 +180,13 @@ def main(cfg: DictConfig) -> None:
     ranker = _ranker(cfg, scorer)  # and unknown ranking options
     rules = make_rules(OmegaConf.to_container(cfg.rules, resolve=True), scorer=scorer)  # and unknown rules
     histories = {}  # observations per encoder input, as each variant's head was trained
+    control_modes = {}  # the env's action space, as each variant's head was trained
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints and bad policy options
         _policy_options(cfg, variant)
         _, ckpt = load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
                             expect=_head_expectation(cfg, _policy_options(cfg, variant)))
         histories[variant] = int(ckpt.get("encoder", {}).get("history", 1))
+        control_modes[variant] = str(ckpt.get("control_mode", "pd_joint_pos"))
     out_dir = Path(to_absolute_path(cfg.out_dir))
     metrics_fn = task_progress(cfg.env_id)
     rows, finished_logs = [], []
@@ -222,7 +227,7 @@ def main(cfg: DictConfig) -> None:
 
         if len(episodes) < int(cfg.episodes):
             make_env = _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode),
-                                    histories[variant])
+                                    histories[variant], control_modes[variant])
             episodes += run_episodes(
                 make_env, policy, num_episodes=int(cfg.episodes) - len(episodes), seed=int(cfg.seed) + len(episodes),
                 max_steps=max_steps, num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
@@ -263,11 +268,13 @@ def _options_read(options: dict, planner: str) -> dict:
 
 def _head_expectation(cfg: DictConfig, options: dict) -> dict:
     """What the run's settings require of every head: the task file's training recipe (its
-    ``observation_history`` and ``action_frame``) and ``policy.execution.horizon``; ``None`` where unset."""
+    ``observation_history``, ``action_frame`` and ``control_mode``) and ``policy.execution.horizon``;
+    ``None`` where unset."""
     task = cfg.get("task") or {}
     return {
         "observation_history": task.get("observation_history"),
         "action_frame": task.get("action_frame"),
+        "control_mode": task.get("control_mode"),
         "horizon": (options.get("execution") or {}).get("horizon"),
     }
 

@@ -5,6 +5,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple, Sequence
 
+from forge_tree.envs.control_modes import ACTION_DIMS
 from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.modules.diffusion.encoders import StateEncoder
 from forge_tree.modules.diffusion.normalizer import Normalizer
@@ -49,15 +50,15 @@ EVALUATION_VARIANTS: dict[str, EvaluationVariant] = {
     "random_of_n": EvaluationVariant("random_of_n", "stage", False),
 }
 HEAD_FOR_VARIANT = {name: variant.head for name, variant in EVALUATION_VARIANTS.items()}
-_ACTION_DIM = 8
 
 
 class CheckpointError(ValueError):
     """A checkpoint is missing or does not fit the task / variant."""
 
 
-HEAD_SETTINGS = ("observation_history", "horizon", "action_frame")
-"""What a policy's settings may require of a head: its observation history, window length and action frame."""
+HEAD_SETTINGS = ("observation_history", "horizon", "action_frame", "control_mode")
+"""What a policy's settings may require of a head: its observation history, window length, action
+frame and control mode."""
 
 
 def head_settings(head: Any, ckpt: Mapping[str, Any]) -> dict[str, Any]:
@@ -66,6 +67,7 @@ def head_settings(head: Any, ckpt: Mapping[str, Any]) -> dict[str, Any]:
         "observation_history": int(ckpt.get("encoder", {}).get("history", 1)),
         "horizon": int(head.config.horizon),
         "action_frame": str(ckpt.get("action_frame", "absolute")),
+        "control_mode": str(ckpt.get("control_mode", "pd_joint_pos")),
     }
 
 
@@ -91,9 +93,13 @@ def load_head(
     if trained_on is not None and trained_on != env_id:
         raise CheckpointError(f"{path} was trained on {trained_on}, not {env_id}")
     action = ckpt["normalization"]["action"]
-    if action["mean"].numel() != _ACTION_DIM or head.config.action_dim != _ACTION_DIM:
+    control_mode = ckpt.get("control_mode", "pd_joint_pos")
+    if control_mode not in ACTION_DIMS:
+        raise CheckpointError(f"{path} drives control_mode {control_mode!r}; expected one of {list(ACTION_DIMS)}")
+    dim = ACTION_DIMS[control_mode]
+    if action["mean"].numel() != dim or head.config.action_dim != dim:
         raise CheckpointError(
-            f"{path} has {action['mean'].numel()}-D actions; evaluation drives pd_joint_pos (7 joints + gripper)"
+            f"{path} has {action['mean'].numel()}-D actions; its control mode {control_mode} has {dim}-D actions"
         )
     frame = ckpt.get("action_frame", "absolute")
     if frame not in ACTION_FRAMES:
@@ -207,6 +213,7 @@ def make_policy(
         search=search,
         observation_normalizer=Normalizer.from_state_dict(norm["observation"]),
         action_frame=str(ckpt.get("action_frame", "absolute")),
+        control_mode=str(ckpt.get("control_mode", "pd_joint_pos")),
         kinematics=kinematics,
         seed=seed,
     )

@@ -335,7 +335,7 @@ def export_inference_checkpoint(
         weights = ckpt["model"]
     if weights_dtype is not None:
         weights = {k: v.to(weights_dtype) if v.is_floating_point() else v for k, v in weights.items()}
-    keep = ("step", "model_config", "action_frame", "normalization", "encoder", "config")
+    keep = ("step", "model_config", "action_frame", "control_mode", "normalization", "encoder", "config")
     state = {k: ckpt[k] for k in keep if k in ckpt}
     state.update(model=weights, weights="ema" if use_ema else "raw", source=str(src))
     return save_checkpoint(dst, state)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from forge_tree.evaluation.factory import CheckpointError, head_settings, load_head, make_policy
 from forge_tree.modules.diffusion.heads import build_head, head_config
@@ -10,15 +11,17 @@ from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.training.checkpoint import save_checkpoint
 
 
-def _checkpoint(tmp_path, *, history=2, frame="relative", horizon=16):
-    head = build_head({"kind": "unet", "context_dim": 48 * history, "horizon": horizon, "widths": [8, 16]})
-    stats = Normalizer(torch.zeros(8), torch.ones(8)).state_dict()
+def _checkpoint(tmp_path, *, history=2, frame="relative", horizon=16, control_mode=None, action_dim=8):
+    head = build_head({"kind": "unet", "context_dim": 48 * history, "horizon": horizon, "widths": [8, 16],
+                       "action_dim": action_dim})
+    stats = Normalizer(torch.zeros(action_dim), torch.ones(action_dim)).state_dict()
     obs = Normalizer(torch.zeros(48), torch.ones(48)).state_dict()
     return save_checkpoint(tmp_path / "head.pt", {
         "model": head.state_dict(), "model_config": head_config(head), "action_frame": frame,
         "normalization": {"action": stats, "observation": obs},
         "encoder": {"kind": "state", "observation_dim": 48, "history": history},
         "config": {"task": {"name": "StackCube-v1"}},
+        **({} if control_mode is None else {"control_mode": control_mode}),
     })
 
 
@@ -26,7 +29,9 @@ def test_a_head_trained_as_the_settings_ask_loads(tmp_path):
     path = _checkpoint(tmp_path)
     head, ckpt = load_head(path, env_id="StackCube-v1", observation_dim=48,
                            expect={"observation_history": 2, "action_frame": "relative", "horizon": 16})
-    assert head_settings(head, ckpt) == {"observation_history": 2, "horizon": 16, "action_frame": "relative"}
+    assert head_settings(head, ckpt) == {
+        "observation_history": 2, "horizon": 16, "action_frame": "relative", "control_mode": "pd_joint_pos"
+    }
     load_head(path, env_id="StackCube-v1", observation_dim=48, expect={"horizon": None})  # None: not checked
 
 
@@ -51,6 +56,26 @@ def test_make_policy_checks_the_execution_horizon_before_building(tmp_path):
     policy = make_policy("diffusion_policy", path, env_id="StackCube-v1", observation_dim=48,
                          execution={"n_exec": 8}, expect={"observation_history": 2})
     assert policy.encoder.context_dim == 96
+
+
+def test_an_ee_displacement_head_builds_a_policy_of_its_action_space(tmp_path):
+    path = _checkpoint(tmp_path, frame="absolute", control_mode="pd_ee_delta_pos", action_dim=4)
+    with pytest.raises(CheckpointError, match="control_mode='pd_ee_delta_pos'; the policy's settings ask for control_mode='pd_joint_pos'"):
+        load_head(path, env_id="StackCube-v1", observation_dim=48, expect={"control_mode": "pd_joint_pos"})
+    policy = make_policy("diffusion_policy", path, env_id="StackCube-v1", observation_dim=48, execution={"n_exec": 8},
+                         sampling={"num_inference_steps": 4, "stride": 1})
+    assert policy.control_mode == "pd_ee_delta_pos"
+    td = policy(TensorDict(observation=torch.zeros(1, 2, 48), batch_size=[1]))
+    assert td["action"].shape == (1, 4) and td["action"].abs().max() <= 1.0
+
+
+def test_a_head_whose_actions_do_not_fit_its_control_mode_is_refused(tmp_path):
+    path = _checkpoint(tmp_path, frame="absolute", control_mode="pd_joint_pos", action_dim=4)
+    with pytest.raises(CheckpointError, match="has 4-D actions; its control mode pd_joint_pos has 8-D actions"):
+        load_head(path, env_id="StackCube-v1", observation_dim=48)
+    path = _checkpoint(tmp_path, frame="absolute", control_mode="pd_joint_vel")
+    with pytest.raises(CheckpointError, match="drives control_mode 'pd_joint_vel'"):
+        load_head(path, env_id="StackCube-v1", observation_dim=48)
 
 
 def test_an_unknown_head_setting_is_named(tmp_path):

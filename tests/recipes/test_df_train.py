@@ -242,15 +242,16 @@ def test_non_finite_batch_stops_training_naming_the_key(tmp_path, monkeypatch):
         recipe.train(_cfg("train.steps=2", f"out_dir={tmp_path}"))
 
 
-def _short_demos(path: Path, length: int) -> None:
+def _short_demos(path: Path, length: int, control_mode: str = "pd_joint_pos") -> None:
     rng = np.random.default_rng(0)
     episodes = [
         Episode(
-            actions=rng.normal(size=(length, 8)).astype(np.float32),
+            actions=rng.normal(size=(length, 8 if control_mode == "pd_joint_pos" else 4)).astype(np.float32),
             observations=rng.normal(size=(length + 1, 9)).astype(np.float32),
             success=np.zeros(length, dtype=bool),
             stage_id=np.zeros(length, dtype=np.int64),
             env_id="StackCube-v1",
+            control_mode=control_mode,
             episode_id=i,
         )
         for i in range(2)
@@ -308,6 +309,47 @@ def test_the_task_padding_reaches_the_windows(tmp_path):
                                      kinematics=PandaKinematics())
     masked = recipe.make_training_data(OmegaConf.create(task), horizon=16, batch_size=64, kinematics=PandaKinematics())
     assert held.sample(64)["valid"].all() and not masked.sample(64)["valid"].all()
+
+
+def _ee_cfg(tmp_path, *overrides: str):
+    tiny = [o for o in TINY if not o.startswith("task")]
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        return compose(config_name="df_train", overrides=[
+            *tiny, "task=stack_cube", f"task.demo_dir={tmp_path / 'demos'}", "task.min_valid=4",
+            "task.action_frame=absolute", "model=unet", "model.widths=[8,16]", "model.horizon=8", "model.time_dim=8",
+            "loss=full_sequence", "train.steps=2", "logger=none", f"out_dir={tmp_path / 'run'}", *overrides,
+        ])
+
+
+def test_ee_displacement_demos_train_a_head_of_their_action_size_and_record_the_control_mode(tmp_path):
+    from forge_tree.training.checkpoint import load_diffusion_head
+
+    recipe = _recipe()
+    _short_demos(tmp_path / "demos", length=20, control_mode="pd_ee_delta_pos")
+    recipe.train(_ee_cfg(tmp_path, "task.control_mode=pd_ee_delta_pos"))
+    head, ckpt = load_diffusion_head(latest_checkpoint(tmp_path / "run" / "checkpoints"))
+    assert head.config.action_dim == 4 and ckpt["control_mode"] == "pd_ee_delta_pos"
+    assert ckpt["normalization"]["action"]["mean"].numel() == 4
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["task.control_mode=pd_joint_pos"], "task.control_mode=pd_joint_pos but task.demo_dir=.* holds pd_ee_delta_pos "
+         "demonstrations: make them with recipes/make_demos.py env_id=StackCube-v1 control_mode=pd_joint_pos"),
+        (["task.control_mode=pd_ee_delta_pos", "+model.action_dim=8"], "model.action_dim=8 but the demos .* have 4-D "
+         "pd_ee_delta_pos actions"),
+        (["task.control_mode=pd_ee_delta_pos", "loss=stage"], "these demos are pd_ee_delta_pos actions: train them "
+         "with loss.eot_coef=0 loss.stage_coef=0"),
+        (["task.control_mode=pd_ee_delta_pos", "task.action_frame=relative"], "action_frame='relative' offsets joint "
+         "targets"),
+    ],
+)
+def test_ee_displacement_demos_refuse_what_does_not_fit_them(tmp_path, overrides, message):
+    recipe = _recipe()
+    _short_demos(tmp_path / "demos", length=20, control_mode="pd_ee_delta_pos")
+    with pytest.raises(ValueError, match=message):
+        recipe.train(_ee_cfg(tmp_path, *overrides))
 
 
 def test_ddp_two_processes_with_torchrun(tmp_path):

@@ -30,6 +30,7 @@ from forge_tree.modules.policy.planners import Replanner, make_replanner
 from forge_tree.modules.policy.rules import ExecutionRule, NewPlan, Observed, clean_limit, commit_length
 from forge_tree.modules.policy.stats import EpisodeStats
 from forge_tree.modules.robot.action_frames import ACTION_FRAMES, action_reference
+from forge_tree.modules.robot.action_spaces import action_space
 from forge_tree.modules.robot.kinematics import PandaKinematics
 
 if TYPE_CHECKING:
@@ -40,7 +41,6 @@ __all__ = ["ForgeTreePolicy", "SceneBuilder", "env_seed"]
 
 logger = logging.getLogger(__name__)
 
-_GRIPPER_RANGE = (-1.0, 1.0)  # the env's pd_joint_pos gripper action: -1 closed, 1 open
 _GRIPPER_CLOSED_BELOW = 0.0  # de-normalized gripper commands below this are closed
 
 SceneBuilder = Callable[[TensorDictBase, str], "SceneGraph"]
@@ -157,6 +157,11 @@ class ForgeTreePolicy(KeyedModule):
         search (SearchOptions or mapping, optional): MCTD's budget, grid and heuristics.
         action_frame (str, optional): ``"absolute"`` or ``"relative"`` tokens, as the head was
             trained. Defaults to ``"absolute"``.
+        control_mode (str, optional): the env's action space, as the head was trained:
+            ``"pd_joint_pos"`` or ``"pd_ee_delta_pos"`` (TCP displacements, which the scorer and the
+            rules see as the joint targets inverse kinematics gives,
+            :class:`~forge_tree.modules.robot.action_spaces.EEDisplacements`). Defaults to
+            ``"pd_joint_pos"``.
         observation_normalizer (Normalizer, optional): applied to observations before the encoder.
         use_instruction (bool, optional): pass instructions to the encoder. Defaults to ``False``.
         schedule (CosineSchedule, optional): noise schedule. Defaults to ``CosineSchedule()``.
@@ -223,6 +228,7 @@ class ForgeTreePolicy(KeyedModule):
         sampling: SamplingOptions | dict[str, Any] | None = None,
         search: SearchOptions | dict[str, Any] | None = None,
         action_frame: str = "absolute",
+        control_mode: str = "pd_joint_pos",
         observation_normalizer: Normalizer | None = None,
         use_instruction: bool = False,
         schedule: CosineSchedule | None = None,
@@ -278,11 +284,17 @@ class ForgeTreePolicy(KeyedModule):
         self._env_generators: dict[int, torch.Generator] = {}
 
         kinematics = kinematics if kinematics is not None else PandaKinematics()
-        low, high = kinematics.joint_limits
-        self.register_buffer("action_low", torch.cat([low.float(), torch.tensor(_GRIPPER_RANGE[:1])]))
-        self.register_buffer("action_high", torch.cat([high.float(), torch.tensor(_GRIPPER_RANGE[1:])]))
-        if self.action_low.numel() != self.action_dim:
-            raise ValueError(f"action tokens have {self.action_dim} entries, expected 7 joints + gripper.")
+        self.action_space = action_space(control_mode, kinematics)
+        self.control_mode = control_mode
+        low, high = self.action_space.bounds()
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+        if self.action_space.dim != self.action_dim:
+            raise ValueError(
+                f"action tokens have {self.action_dim} entries; {control_mode} actions have {self.action_space.dim}."
+            )
+        if action_frame == "relative" and control_mode != "pd_joint_pos":
+            raise ValueError(f"relative tokens are joint targets; {control_mode} heads plan absolute tokens.")
 
         if isinstance(planner, str):
             planner = make_replanner(
@@ -473,9 +485,17 @@ class ForgeTreePolicy(KeyedModule):
             return None
         return action_reference(current.float(), self.action_dim).to(self.device)
 
-    def _objectives(self, graph: SceneGraph | None, reference: torch.Tensor | None) -> PlanObjectives | None:
-        def denormalize(tokens: torch.Tensor) -> torch.Tensor:
-            return self.denormalize(tokens, reference)
+    def _joint_targets(self, reference: torch.Tensor | None, current: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``tokens -> joint targets [..., L, 8]`` of a plan made at the observation ``current``."""
+        if self.control_mode == "pd_joint_pos":
+            return lambda tokens: self.denormalize(tokens, reference)
+        start = current.float().to(self.device)
+        return lambda tokens: self.action_space.joint_targets(self.denormalize(tokens, reference), start)
+
+    def _objectives(
+        self, graph: SceneGraph | None, reference: torch.Tensor | None, current: torch.Tensor
+    ) -> PlanObjectives | None:
+        denormalize = self._joint_targets(reference, current)
 
         if self._plans_with_scene:
             return scene_graph_objectives(
@@ -499,11 +519,13 @@ class ForgeTreePolicy(KeyedModule):
             window = offset_window(window, offset, self.schedule)
         return shift_window(window, state.n_commit, self.schedule, level=self.warm_start_level, generator=generator)
 
-    def _commit_length(self, window: PlanWindow, graph: SceneGraph | None = None, reference: torch.Tensor | None = None) -> int:
+    def _commit_length(
+        self, window: PlanWindow, graph: SceneGraph | None, reference: torch.Tensor | None, current: torch.Tensor
+    ) -> int:
         """How many tokens of a new plan to execute: ``n_exec``, or the latest end a rule asks for."""
         plan = NewPlan(
             window, n_exec=self.n_exec, limit=clean_limit(window, self.horizon), graph=graph,
-            denormalize=lambda tokens: self.denormalize(tokens, reference),
+            denormalize=self._joint_targets(reference, current),
             denormalize_absolute=self.action_normalizer.denormalize, gripper_threshold=_GRIPPER_CLOSED_BELOW,
         )
         return commit_length(self.rules, plan)
@@ -526,7 +548,7 @@ class ForgeTreePolicy(KeyedModule):
             reference = self._reference(current[i])
             generator = self._rng(i)
             window = self._next_window(self._envs[i], reference, generator)
-            objectives = self._objectives(graph(i), reference)
+            objectives = self._objectives(graph(i), reference, current[i])
             problems.append(ReplanProblem(window, context[row], objectives, self.boundaries, generator))
             references.append(reference)
         if hasattr(self.replanner, "replan_batch"):
@@ -543,7 +565,7 @@ class ForgeTreePolicy(KeyedModule):
             state.window = result.window
             state.window.pointer = 0
             state.reference = reference
-            state.n_commit = self._commit_length(state.window, graph(i), reference)
+            state.n_commit = self._commit_length(state.window, graph(i), reference, current[i])
             nfe[i] = result.nfe
         seconds = time.perf_counter() - start
         for i, result in zip(due, results):
@@ -579,7 +601,7 @@ class ForgeTreePolicy(KeyedModule):
                 continue
             observed = Observed(
                 graph(i) if rule.needs_scene else None,
-                action_reference(current[i].float(), self.action_dim),
+                self.action_space.still(current[i].float()),
                 state.last_action,
                 state.hold_action,
                 float(self.action_high[-1]),
@@ -591,7 +613,8 @@ class ForgeTreePolicy(KeyedModule):
 
     # --------------------------------------------------------------------------------- forward
     def clip(self, action: torch.Tensor) -> torch.Tensor:
-        """Clamps joint targets ``[..., 8]`` into the joint limits and the gripper into ``[-1, 1]``."""
+        """Clamps actions into the action space: joint targets into the joint limits, displacements into
+        ``[-1, 1]``, the gripper into ``[-1, 1]``."""
         return torch.maximum(torch.minimum(action, self.action_high.to(action)), self.action_low.to(action))
 
     @torch.no_grad()

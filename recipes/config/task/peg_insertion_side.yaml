@@ -8,6 +8,7 @@ min_valid: null
 padding: masked       # tokens past the episode end: masked (outside the loss) or hold (the last action held, trained)
 stride: 1
 action_frame: relative  # joint targets minus the window's first joint positions (absolute: the targets)
+control_mode: pd_joint_pos  # the demos' action space: pd_joint_pos or pd_ee_delta_pos (make_demos.py control_mode=)
 observation_history: 1
 max_episodes: null
 evaluate:

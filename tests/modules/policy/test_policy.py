@@ -1069,3 +1069,42 @@ def test_best_of_n_matches_mctd_s_plan_evaluations_at_every_budget():
     best = plan_nfe("best_of_n")
     assert best == n * math.ceil(STEPS / 2) == plan_nfe("random_of_n")
     assert [plan_nfe("mctd", num_simulations=b) for b in (1, 4, 16)] == [best + 1] * 3
+
+
+class _FinalTcpX(ScoreTerm):
+    """A hand-built return: the plan's final TCP x (m), higher is better."""
+
+    name = "final_tcp_x"
+    reward = True
+    in_potential = False
+
+    def __call__(self, evaluation):
+        return evaluation.plan.tcp_position[..., -1, 0]
+
+
+def test_an_ee_displacement_policy_scores_the_tcp_path_its_displacements_make():
+    head = DiffusionHead(context_dim=D_OBS, horizon=L, width=32, depth=1, num_heads=2, action_dim=4).eval()
+    policy = make_policy(
+        "best_of_n", head=head, normalizer_=Normalizer(torch.zeros(4), torch.full((4,), 0.02)),
+        control_mode="pd_ee_delta_pos", scorer=PlanScorer(terms=[(_FinalTcpX(), 1.0)]),
+        search={"candidates": 5}, trace=True,
+    )
+    td = observation_td((1,))
+    td["observation"][..., :7] = torch.tensor(HOME[:7])
+    action = policy(td)["action"]
+    assert action.shape == (1, 4) and action.abs().max() <= 1.0
+    (decision,) = policy.stats()[0]["traces"][0]["decisions"]
+    assert decision["chosen"] == max(range(5), key=decision["returns"].__getitem__)
+    displacements = policy.denormalize(policy.plan_window(0).x).clamp(-1, 1)
+    start = policy.action_space.kinematics.tcp_position(torch.tensor(HOME))
+    # the kept plan's final TCP x: the start's plus 10 cm per unit of x displacement (hand-summed)
+    assert float(start[0] + 0.1 * displacements[:, 0].sum()) == pytest.approx(max(decision["returns"]), abs=2e-3)
+
+
+def test_relative_tokens_of_an_ee_displacement_head_are_refused():
+    head = DiffusionHead(context_dim=D_OBS, horizon=L, width=32, depth=1, num_heads=2, action_dim=4)
+    with pytest.raises(ValueError, match="pd_ee_delta_pos heads plan absolute tokens"):
+        make_policy("diffusion_policy", head=head, normalizer_=Normalizer(torch.zeros(4), torch.ones(4)),
+                    control_mode="pd_ee_delta_pos", action_frame="relative")
+    with pytest.raises(ValueError, match="action tokens have 4 entries; pd_joint_pos actions have 8"):
+        make_policy("diffusion_policy", head=head, normalizer_=Normalizer(torch.zeros(4), torch.ones(4)))
