@@ -3,13 +3,14 @@
     # train for 60 minutes with checkpoints at 15, 30 and 45, then evaluate each (about 2 hours on 2 cores)
     .venv/bin/python benchmarks/success_vs_training_time.py --train runs/curve/stack_cube --task stack_cube
     # evaluate the minute checkpoints of a run that exists
-    .venv/bin/python benchmarks/success_vs_training_time.py runs/curve/stack_cube --episodes 100 --seed 100000
+    .venv/bin/python benchmarks/success_vs_training_time.py runs/curve/stack_cube --episodes 100 --seed 100000 \
+        --plot docs/figures/stackcube_success_vs_training_minutes.png
 
-With ``--train`` the run is ``recipes/df_train.py`` with the task's training recipe (``--train-args``,
-default :data:`RECIPE`) and ``train.max_minutes`` / ``train.checkpoint_minutes``: time it alone on the
-machine, the minutes are wall-clock minutes of training. Each checkpoint then runs through
-``recipes/evaluate.py task=<task> variants=[diffusion_policy]`` (the task's chosen execution
-settings) on ``--episodes`` evaluation episodes; the table gives success at any step with its 95%
+With ``--train`` the run is ``recipes/df_train.py`` with :data:`RECIPE` (then ``--train-args``) and
+``train.max_minutes`` / ``train.checkpoint_minutes``: time it alone on the machine, the minutes are
+wall-clock minutes of training. Each checkpoint then runs through ``recipes/evaluate.py task=<task>
+variants=[diffusion_policy]`` with ``--eval-args`` (default :data:`EVALUATION`) on ``--episodes``
+evaluation episodes; the table gives success at any step with its 95%
 Wilson interval, and ``--plot`` writes the curve. ManiSkill's own Diffusion Policy
 (``examples/baselines/diffusion_policy``, 100 StackCube demonstrations, ``pd_ee_delta_pos``, batch
 256) was measured on a machine of the same kind (2 CPU cores), 50 episodes of 200 steps:
@@ -36,11 +37,19 @@ MANISKILL_DP_STACKCUBE = ((17, 0.42), (33, 0.54), (50, 0.70), (67, 0.70))
 """(training minutes, success) of ManiSkill's Diffusion Policy on StackCube-v1 from 100 demonstrations."""
 MINUTES = (15, 30, 45, 60)
 RECIPE = (
-    "model=unet", "loss=full_sequence", "task.observation_history=2", "task.action_frame=relative",
+    "model=unet", "loss=full_sequence", "task.observation_history=2", "task.action_frame=absolute",
+    "task.control_mode=pd_ee_delta_pos", "task.padding=hold", "task.demo_dir=data/demos/StackCube-v1-ee-100",
     "task.max_episodes=100", "train.batch_size=256", "train.lr=1e-4", "train.weight_decay=1e-6",
-    "train.warmup_steps=500", "train.steps=14000", "train.num_threads=2",
+    "train.warmup_steps=500", "train.steps=9000", "train.num_threads=2",
 )
-"""The plain sampler's training recipe (the StackCube head of docs/results.md)."""
+"""ManiSkill's Diffusion Policy recipe here: its action space (demos made by ``recipes/make_demos.py
+env_id=StackCube-v1 num_episodes=100 num_procs=2 control_mode=pd_ee_delta_pos
+out_dir=data/demos/StackCube-v1-ee-100``), history 2, 16 tokens, hold padding, batch 256."""
+EVALUATION = (
+    "task.observation_history=2", "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pos",
+    "policy.execution.n_exec=8", "rules.commit_through_release=null", "rules.hold_when_satisfied=null",
+)
+"""How :data:`RECIPE`'s heads are evaluated: the plain sampler, 8 of 16 tokens executed, no execution rules."""
 
 
 def _table(rows: list[dict]) -> str:
@@ -93,7 +102,7 @@ def main() -> None:
     parser.add_argument("--minutes", type=int, nargs="+", default=list(MINUTES))
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=100000)
-    parser.add_argument("--eval-args", nargs="*", default=[], help="evaluate.py overrides")
+    parser.add_argument("--eval-args", nargs="*", default=list(EVALUATION), help="evaluate.py overrides")
     parser.add_argument("--jobs", type=int, default=2, help="evaluations run side by side (one thread each)")
     parser.add_argument("--plot", type=Path, default=None)
     args = parser.parse_args()
