@@ -485,10 +485,15 @@ class ForgeTreePolicy(KeyedModule):
             return None
         return action_reference(current.float(), self.action_dim).to(self.device)
 
-    def _joint_targets(self, reference: torch.Tensor | None, current: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-        """``tokens -> joint targets [..., L, 8]`` of a plan made at the observation ``current``."""
+    def _joint_targets(
+        self, reference: torch.Tensor | None, current: torch.Tensor | None
+    ) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``tokens -> joint targets [..., L, 8]`` of a plan made at the observation ``current``
+        (which only plans of displacements need)."""
         if self.control_mode == "pd_joint_pos":
             return lambda tokens: self.denormalize(tokens, reference)
+        if current is None:
+            raise ValueError(f"{self.control_mode} plans become joint targets from the observed joints: give current.")
         start = current.float().to(self.device)
         return lambda tokens: self.action_space.joint_targets(self.denormalize(tokens, reference), start)
 
@@ -520,7 +525,11 @@ class ForgeTreePolicy(KeyedModule):
         return shift_window(window, state.n_commit, self.schedule, level=self.warm_start_level, generator=generator)
 
     def _commit_length(
-        self, window: PlanWindow, graph: SceneGraph | None, reference: torch.Tensor | None, current: torch.Tensor
+        self,
+        window: PlanWindow,
+        graph: SceneGraph | None = None,
+        reference: torch.Tensor | None = None,
+        current: torch.Tensor | None = None,
     ) -> int:
         """How many tokens of a new plan to execute: ``n_exec``, or the latest end a rule asks for."""
         plan = NewPlan(
