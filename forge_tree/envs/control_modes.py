@@ -14,10 +14,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from forge_tree.modules.robot.action_spaces import ACTION_SPACES
+
 __all__ = ["ACTION_DIMS", "CONTROL_MODES", "check_control_mode", "replay_as_ee_delta_pos"]
 
-CONTROL_MODES: tuple[str, ...] = ("pd_joint_pos", "pd_ee_delta_pos")
-ACTION_DIMS: dict[str, int] = {"pd_joint_pos": 8, "pd_ee_delta_pos": 4}
+CONTROL_MODES: tuple[str, ...] = tuple(ACTION_SPACES)
+ACTION_DIMS: dict[str, int] = {mode: space.dim for mode, space in ACTION_SPACES.items()}
 """Action size of each control mode on the Panda: 7 joints or 3 TCP coordinates, then the gripper."""
 
 

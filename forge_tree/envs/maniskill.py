@@ -21,7 +21,6 @@ __all__ = ["ManiSkillEnv", "scene_state"]
 
 logger = logging.getLogger(__name__)
 
-_GRIPPER_RANGE = (-1.0, 1.0)  # the gripper action of both control modes: -1 closed, 1 open
 _ACTION_LAYOUT = {
     "pd_joint_pos": "7 arm joint targets + 1 gripper",
     "pd_ee_delta_pos": "3 TCP displacements + 1 gripper",

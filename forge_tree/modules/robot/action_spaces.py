@@ -16,9 +16,12 @@ its actions reaches from the observed joints:
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import torch
 from torch import Tensor
 
+from forge_tree.modules.robot.action_frames import action_reference
 from forge_tree.modules.robot.kinematics import PandaKinematics
 
 __all__ = ["ACTION_SPACES", "ActionSpace", "EEDisplacements", "JointTargets", "action_space"]
@@ -27,23 +30,24 @@ _NUM_JOINTS = 7
 _GRIPPER_RANGE = (-1.0, 1.0)  # both control modes' gripper command: -1 closed, 1 open
 
 
-class ActionSpace:
-    """An env's action space, as planning needs it (see the module docstring)."""
+class ActionSpace(ABC):
+    """An env's action space, as planning needs it (see the module docstring); subclasses set
+    :attr:`control_mode` and :attr:`dim`."""
 
-    control_mode: str = ""
-    dim: int = 0
+    control_mode: str
+    dim: int
 
+    @abstractmethod
     def bounds(self) -> tuple[Tensor, Tensor]:
         """``(low [dim], high [dim])`` that actions are clipped into."""
-        raise NotImplementedError
 
+    @abstractmethod
     def still(self, observation: Tensor) -> Tensor:
         """The action ``[..., dim]`` that keeps the arm where ``observation [..., d_obs]`` has it (gripper 0)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def joint_targets(self, actions: Tensor, observation: Tensor) -> Tensor:
         """Joint targets ``[..., L, 8]`` of a plan ``actions [..., L, dim]`` that starts at ``observation [..., d_obs]``."""
-        raise NotImplementedError
 
 
 class JointTargets(ActionSpace):
@@ -71,8 +75,7 @@ class JointTargets(ActionSpace):
         )
 
     def still(self, observation: Tensor) -> Tensor:
-        joints = _joints(observation)
-        return torch.cat([joints, joints.new_zeros(*joints.shape[:-1], 1)], dim=-1)
+        return action_reference(torch.as_tensor(observation).float(), self.dim)
 
     def joint_targets(self, actions: Tensor, observation: Tensor) -> Tensor:
         return actions
@@ -133,12 +136,14 @@ class EEDisplacements(ActionSpace):
         w = self.orientation_weight
         return torch.cat([position, w * rotation[..., :, 0], w * rotation[..., :, 2]], dim=-1)
 
-    def _jacobian(self, q: Tensor, eps: float = 1e-3) -> Tensor:
-        """Finite-difference Jacobian ``[..., 9, 7]`` of :meth:`_pose` (no graph)."""
-        with torch.no_grad():
-            shifted = q.unsqueeze(-2) + eps * torch.eye(_NUM_JOINTS, dtype=q.dtype, device=q.device)
-            base = self._pose(q).unsqueeze(-2)
-            return ((self._pose(shifted) - base) / eps).transpose(-1, -2)
+    def _pose_and_jacobian(self, q: Tensor, eps: float = 1e-3) -> tuple[Tensor, Tensor]:
+        """:meth:`_pose` ``[..., 9]`` (differentiable) and its finite-difference Jacobian ``[..., 9, 7]``
+        (no graph), from one forward-kinematics pass over ``q`` and its 7 shifts."""
+        shifted = q.unsqueeze(-2) + eps * torch.eye(_NUM_JOINTS, dtype=q.dtype, device=q.device)
+        poses = self._pose(torch.cat([q.unsqueeze(-2), shifted.detach()], dim=-2))
+        pose = poses[..., 0, :]
+        jacobian = ((poses[..., 1:, :] - pose.unsqueeze(-2)) / eps).detach().transpose(-1, -2)
+        return pose, jacobian
 
     def joint_targets(self, actions: Tensor, observation: Tensor) -> Tensor:
         if actions.shape[-1] != self.dim:
@@ -148,11 +153,12 @@ class EEDisplacements(ActionSpace):
         eye = torch.eye(9, dtype=actions.dtype, device=actions.device)
         targets = []
         for step in actions.unbind(-2):
-            start = self._pose(q)
-            goal = torch.cat([start[..., :3] + self.step_limit * step[..., :3].clamp(-1, 1), start[..., 3:]], dim=-1)
+            goal = None
             for _ in range(self.iterations):
-                jac = self._jacobian(q)
-                error = goal - self._pose(q)
+                pose, jac = self._pose_and_jacobian(q)
+                if goal is None:  # the TCP moved by the displacement, its orientation where the token starts
+                    goal = torch.cat([pose[..., :3] + self.step_limit * step[..., :3].clamp(-1, 1), pose[..., 3:]], dim=-1)
+                error = goal - pose
                 gram = jac @ jac.transpose(-1, -2) + self.damping**2 * eye
                 dq = (jac.transpose(-1, -2) @ torch.linalg.solve(gram, error.unsqueeze(-1))).squeeze(-1)
                 q = torch.minimum(torch.maximum(q + dq, low), high)
