@@ -59,6 +59,7 @@ _PUBLIC = {
     "generate_demos": "forge_tree.envs",
     "supported_tasks": "forge_tree.envs",
     # evaluation
+    "from_checkpoint": "forge_tree.evaluation",
     "make_policy": "forge_tree.evaluation",
     "run_episodes": "forge_tree.evaluation",
 }

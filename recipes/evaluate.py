@@ -8,7 +8,9 @@ Settings, lowest first: the library's defaults (the policy's option groups and t
 stored here from :mod:`forge_tree.modules.policy.options` and
 :data:`~forge_tree.modules.scene.scorer.DEFAULT_WEIGHTS`), ``config/evaluate.yaml``, the ``evaluate:``
 block of the task's file ``config/task/<task>.yaml`` (the one named by ``task=``, else the one whose
-``name`` is ``env_id``), the command line.
+``name`` is ``env_id``), the command line. Hydra composes the first two; the rest, and turning the
+settings into the policy's options, scorers and rules, is the library's
+(:mod:`forge_tree.evaluation.settings`), which gives ``forge_tree.from_checkpoint`` the same defaults.
 
 The MCTD variants run once per budget of ``budgets``; ``best_of_n`` and ``random_of_n`` (MCTD's
 equal-compute baselines) once, at the N of ``policy.search.candidates``, by default the N whose plan
@@ -25,7 +27,6 @@ a log from other options is refused).
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import os
@@ -50,25 +51,21 @@ from forge_tree.evaluation.factory import EVALUATION_VARIANTS, HEAD_FOR_VARIANT,
 from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import plot_success, summary_markdown, write_run
 from forge_tree.evaluation.runner import run_episodes
-from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions
+from forge_tree.evaluation.settings import (
+    checked_options,
+    checked_weights,
+    head_expectation,
+    library_defaults,
+    make_scorers,
+    policy_options,
+    ranking_overrides,
+    rule_options,
+    with_task_settings,
+)
 from forge_tree.modules.scene.options import PredicateOptions, RolloutDynamics
-from forge_tree.modules.scene.scorer import DEFAULT_WEIGHTS, PlanScorer
 
 log = logging.getLogger(__name__)
-TASK_DIR = Path(__file__).resolve().parent / "config" / "task"
-
-
-def library_defaults() -> dict[str, Any]:
-    """The library's defaults of what evaluate.yaml configures: the policy's option groups and the
-    score weights (``config/evaluate.yaml`` lists ``_library`` first in its defaults)."""
-    return {
-        "policy": {
-            "execution": dataclasses.asdict(ExecutionOptions()),
-            "sampling": dataclasses.asdict(SamplingOptions()),
-            "search": dataclasses.asdict(SearchOptions()),
-        },
-        "weights": dict(DEFAULT_WEIGHTS),
-    }
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
 
 ConfigStore.instance().store(name="_library", node=library_defaults())
@@ -110,53 +107,6 @@ def _make_env_fn(
     return make_env
 
 
-def task_file(env_id: str) -> Path | None:
-    """The file of ``config/task/`` whose ``name`` is ``env_id`` (``None`` without one)."""
-    found = [path for path in sorted(TASK_DIR.glob("*.yaml")) if OmegaConf.load(path).get("name") == env_id]
-    if len(found) > 1:
-        raise ValueError(f"several task files name {env_id}: {[p.name for p in found]}; pick one with task=")
-    return found[0] if found else None
-
-
-def with_task_settings(cfg: DictConfig, command_line: list[str]) -> DictConfig:
-    """``cfg`` with the task's ``evaluate:`` block applied over evaluate.yaml and under the command line.
-
-    Args:
-        cfg: the composed config (evaluate.yaml, the ``task`` group's file if one was chosen, the
-            command line).
-        command_line: the keys the command line set (``policy.sampling.refine_steps``, ...).
-    """
-    task = cfg.get("task")
-    if task is None:
-        path = task_file(cfg.env_id)
-        task = None if path is None else OmegaConf.load(path)
-    elif "env_id" in command_line and cfg.env_id != task.name:
-        raise ValueError(f"env_id={cfg.env_id} is not the task file's {task.name}; give one of the two")
-    settings = OmegaConf.create({}) if task is None else task.get("evaluate") or OmegaConf.create({})
-    unknown = sorted(set(settings) - set(cfg))
-    if unknown:
-        raise ValueError(f"the task file's evaluate block sets unknown key(s) {unknown}")
-    merged = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False))
-    if task is not None:
-        merged.task = task
-        merged.env_id = task.name
-    merged = OmegaConf.merge(merged, settings)
-    given = OmegaConf.to_container(cfg, resolve=False)
-    for key in command_line:  # the command line has the last word
-        found, value = _lookup(given, key)
-        if found:
-            OmegaConf.update(merged, key, value, merge=False)
-    return merged
-
-
-def _lookup(tree: Any, key: str) -> tuple[bool, Any]:
-    for part in key.split("."):
-        if not isinstance(tree, dict) or part not in tree:
-            return False, None
-        tree = tree[part]
-    return True, tree
-
-
 def _command_line_keys() -> list[str]:
     keys = []
     for override in HydraConfig.get().overrides.task:
@@ -168,7 +118,7 @@ def _command_line_keys() -> list[str]:
 
 @hydra.main(version_base=None, config_path="config", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
-    cfg = with_task_settings(cfg, _command_line_keys())
+    cfg = with_task_settings(cfg, _command_line_keys(), config_dir=CONFIG_DIR)
     spec = get_task_spec(cfg.env_id)
     max_steps = int(cfg.max_steps or spec.max_episode_steps)
     runs = _runs(cfg)
@@ -176,15 +126,14 @@ def main(cfg: DictConfig) -> None:
     observation_dim = probe.observation_spec["observation"].shape[-1]
     probe.close()
     adapter = scene_graph_for(cfg.env_id)
-    scorer = _scorer(cfg, adapter)  # fail before any episode: unknown tolerances, dynamics or weights
-    ranker = _ranker(cfg, scorer)  # and unknown ranking options
-    rules = make_rules(OmegaConf.to_container(cfg.rules, resolve=True), scorer=scorer)  # and unknown rules
+    scorer, ranker = make_scorers(cfg, adapter)  # fail before any episode: unknown tolerances, dynamics,
+    rules = make_rules(rule_options(cfg), scorer=scorer)  # weights or ranking options, and unknown rules
     histories = {}  # observations per encoder input, as each variant's head was trained
     control_modes = {}  # the env's action space, as each variant's head was trained
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints and bad policy options
         _policy_options(cfg, variant)
         _, ckpt = load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
-                            expect=_head_expectation(cfg, _policy_options(cfg, variant)))
+                            expect=head_expectation(cfg, _policy_options(cfg, variant)))
         histories[variant] = int(ckpt.get("encoder", {}).get("history", 1))
         control_modes[variant] = str(ckpt.get("control_mode", "pd_joint_pos"))
     out_dir = Path(to_absolute_path(cfg.out_dir))
@@ -199,7 +148,7 @@ def main(cfg: DictConfig) -> None:
             variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
             scene_builder=adapter, scorer=scorer, ranker=ranker, rules=rules, execution=options["execution"],
             sampling=options["sampling"], search=options["search"], seed=options["seed"],
-            expect=_head_expectation(cfg, options),
+            expect=head_expectation(cfg, options), episode_resets="manual",  # run_episodes resets it
         )
         identity = {
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
@@ -266,19 +215,6 @@ def _options_read(options: dict, planner: str) -> dict:
     return {k: v for k, v in options.items() if k != "search"}
 
 
-def _head_expectation(cfg: DictConfig, options: dict) -> dict:
-    """What the run's settings require of every head: the task file's training recipe (its
-    ``observation_history``, ``action_frame`` and ``control_mode``) and ``policy.execution.horizon``;
-    ``None`` where unset."""
-    task = cfg.get("task") or {}
-    return {
-        "observation_history": task.get("observation_history"),
-        "action_frame": task.get("action_frame"),
-        "control_mode": task.get("control_mode"),
-        "horizon": (options.get("execution") or {}).get("horizon"),
-    }
-
-
 def _write_summary(out_dir: Path, rows: list[dict]) -> None:
     for name, text in (("summary.md", summary_markdown(rows) + "\n"), ("summary.json", json.dumps(rows, indent=1))):
         tmp = out_dir / f"{name}.tmp"
@@ -305,82 +241,21 @@ def _resumed(episode_log: EpisodeLog, cfg: DictConfig) -> list[dict]:
 
 
 def _policy_options(cfg: DictConfig, variant: str) -> dict[str, Any]:
-    """The policy's option groups for ``variant``: ``policy`` with ``variant_policy.<variant>`` on top,
-    checked against the library's dataclasses."""
-    merged = OmegaConf.merge(cfg.policy, (cfg.get("variant_policy") or {}).get(variant) or {})
-    options = OmegaConf.to_container(merged, resolve=True)
-    unknown = sorted(set(options) - {"execution", "sampling", "search", "seed"})
-    if unknown:
-        raise ValueError(f"policy: unknown group(s) {unknown}; it has execution, sampling, search and seed")
-    for group, cls in (("execution", ExecutionOptions), ("sampling", SamplingOptions), ("search", SearchOptions)):
-        _overrides(options[group], cls, prefix=f"policy.{group}")
-    return options
+    """The policy's option groups for ``variant`` (:func:`~forge_tree.evaluation.settings.policy_options`)."""
+    return policy_options(cfg, variant)
 
 
-def _overrides(values: Any, options: type, *, prefix: str) -> dict:
-    """``values`` (a mapping of ``options`` fields) as a dict, refused where it names another field."""
-    values = dict(OmegaConf.to_container(values, resolve=True)) if isinstance(values, DictConfig) else dict(values or {})
-    known = {field.name for field in dataclasses.fields(options)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"{prefix}: unknown option(s) {unknown}; {options.__name__} has {sorted(known)}")
-    return values
-
-
-def _weights(values: Any, *, prefix: str) -> dict:
-    values = dict(OmegaConf.to_container(values, resolve=True)) if isinstance(values, DictConfig) else dict(values or {})
-    unknown = sorted(set(values) - set(DEFAULT_WEIGHTS))
-    if unknown:
-        raise ValueError(f"{prefix}: unknown score term(s) {unknown}; the terms are {list(DEFAULT_WEIGHTS)}")
-    return values
-
-
-def _scorer(cfg: DictConfig, adapter) -> PlanScorer:
-    """The planner's scorer: the task's tolerances, dynamics and collision geometry with the config's
-    ``predicates`` and ``dynamics`` on top, weighted by ``weights``."""
-    return adapter.scorer(
-        weights=_weights(cfg.weights, prefix="weights"),
-        predicates=_overrides(cfg.predicates, PredicateOptions, prefix="predicates"),
-        dynamics=_overrides(cfg.dynamics, RolloutDynamics, prefix="dynamics"),
-    )
-
-
-def _ranking_overrides(cfg: DictConfig) -> dict:
-    """``ranking.predicates`` / ``ranking.dynamics`` / ``ranking.weights``, the non-empty ones only."""
-    ranking = cfg.get("ranking") or OmegaConf.create({})
-    unknown = sorted(set(ranking) - {"predicates", "dynamics", "weights"})
-    if unknown:
-        raise ValueError(f"ranking: unknown group(s) {unknown}; it takes 'predicates', 'dynamics' and 'weights'")
-    groups = {
-        "predicates": _overrides(ranking.get("predicates"), PredicateOptions, prefix="ranking.predicates"),
-        "dynamics": _overrides(ranking.get("dynamics"), RolloutDynamics, prefix="ranking.dynamics"),
-        "weights": _weights(ranking.get("weights"), prefix="ranking.weights"),
-    }
-    return {group: values for group, values in groups.items() if values}
-
-
-def _ranker(cfg: DictConfig, scorer: PlanScorer) -> PlanScorer | None:
-    """The scorer that ranks the searching variants' candidates: the planner's with ``ranking``'s
-    overrides on top, or ``None`` (no overrides: the planner's scorer ranks as it guides)."""
-    overrides = _ranking_overrides(cfg)
-    if not overrides:
-        return None
-    return scorer.replace(
-        tolerances=overrides.get("predicates"), dynamics=overrides.get("dynamics"), weights=overrides.get("weights")
-    )
-
-
-def _run_options(cfg: DictConfig, policy_options: dict, max_steps: int, *, ranks: bool = False) -> dict:
+def _run_options(cfg: DictConfig, read: dict, max_steps: int, *, ranks: bool = False) -> dict:
     """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json);
     ``ranks``: the run's policy ranks by ``ranking``'s scorer."""
-    return {"policy": policy_options, "rules": OmegaConf.to_container(cfg.rules, resolve=True),
-            "predicates": _overrides(cfg.predicates, PredicateOptions, prefix="predicates"),
-            "dynamics": _overrides(cfg.dynamics, RolloutDynamics, prefix="dynamics"),
-            "weights": _weights(cfg.weights, prefix="weights"), "max_steps": max_steps,
+    return {"policy": read, "rules": rule_options(cfg),
+            "predicates": checked_options(cfg.predicates, PredicateOptions, prefix="predicates"),
+            "dynamics": checked_options(cfg.dynamics, RolloutDynamics, prefix="dynamics"),
+            "weights": checked_weights(cfg.weights, prefix="weights"), "max_steps": max_steps,
             "success_hold_steps": int(cfg.success_hold_steps),
             "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode),
             "reconfigure_each_episode": bool(cfg.reconfigure_each_episode),
-            **({"ranking": _ranking_overrides(cfg)} if ranks else {})}
+            **({"ranking": ranking_overrides(cfg)} if ranks else {})}
 
 
 def _write_video(path: Path, frames) -> None:

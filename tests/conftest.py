@@ -66,3 +66,42 @@ def stackcube_episodes(stackcube_demo_dir):
     from forge_tree.data.trajectories import read_trajectories
 
     return read_trajectories(stackcube_demo_dir)
+
+
+def _drift_env_class():
+    from tensordict import TensorDict
+    from torchrl.data import Composite, Unbounded
+    from torchrl.envs import EnvBase
+
+    class DriftEnv(EnvBase):
+        """A simulator-free TorchRL env of one env (batch ``[1]``): the observation starts at 0 and drifts
+        by 0.01 per step; ``env_id`` and ``control_mode`` as a :class:`~forge_tree.envs.ManiSkillEnv` has them."""
+
+        def __init__(self, observation_dim: int, *, action_dim: int = 8, env_id: str | None = None,
+                     control_mode: str | None = None) -> None:
+            super().__init__(batch_size=torch.Size([1]))
+            self.env_id, self.control_mode = env_id, control_mode
+            self.observation_spec = Composite(observation=Unbounded(shape=(1, observation_dim)), shape=(1,))
+            self.action_spec = Unbounded(shape=(1, action_dim))
+            self.reward_spec = Unbounded(shape=(1, 1))
+            self.observation_dim = observation_dim
+
+        def _reset(self, tensordict=None, **kwargs):
+            return TensorDict(observation=torch.zeros(1, self.observation_dim), batch_size=[1])
+
+        def _step(self, tensordict):
+            done = torch.zeros(1, 1, dtype=torch.bool)
+            return TensorDict(observation=tensordict["observation"] + 0.01, reward=torch.zeros(1, 1), done=done,
+                              terminated=done.clone(), batch_size=[1])
+
+        def _set_seed(self, seed):
+            return None
+
+    return DriftEnv
+
+
+@pytest.fixture
+def drift_env():
+    """Factory ``drift_env(observation_dim, *, action_dim=8, env_id=None, control_mode=None)`` of a
+    simulator-free TorchRL env whose observations ``[1, observation_dim]`` drift by 0.01 per step."""
+    return _drift_env_class()

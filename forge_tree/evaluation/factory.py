@@ -3,10 +3,22 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import Any, Literal, Mapping, NamedTuple, Sequence
+
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
 
 from forge_tree.envs.control_modes import ACTION_DIMS
+from forge_tree.envs.scenes import scene_graph_for
 from forge_tree.envs.task_specs import get_task_spec
+from forge_tree.evaluation.settings import (
+    CONFIG_DIR,
+    evaluation_settings,
+    make_scorers,
+    policy_options,
+    ranker_for,
+    rule_options,
+)
 from forge_tree.modules.diffusion.encoders import StateEncoder
 from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions, options_from
@@ -22,6 +34,7 @@ __all__ = [
     "EvaluationVariant",
     "HEAD_FOR_VARIANT",
     "HEAD_SETTINGS",
+    "from_checkpoint",
     "head_settings",
     "load_head",
     "make_policy",
@@ -167,6 +180,7 @@ def make_policy(
     seed: int | None = 0,
     kinematics: PandaKinematics | None = None,
     expect: Mapping[str, Any] | None = None,
+    episode_resets: Literal["auto", "manual"] = "manual",
 ) -> ForgeTreePolicy:
     """A :class:`ForgeTreePolicy` for an evaluation ``variant`` (see :data:`EVALUATION_VARIANTS`).
 
@@ -180,6 +194,11 @@ def make_policy(
     of one MCTD decision of ``search``'s grid (:func:`~forge_tree.modules.policy.planners.matched_candidates`). Every variant gets the same ``rules`` and, where the scorer or a rule
     reads the scene, ``scene_builder``. A checkpoint whose head differs from ``expect`` (see
     :func:`load_head`) or from ``execution.horizon`` is refused before the policy is built.
+
+    ``episode_resets`` defaults to ``"manual"``: the harnesses that build their policies here
+    (:func:`~forge_tree.evaluation.runner.run_episodes`, ``benchmarks/``) call ``policy.reset()``
+    between the episodes they drive. For TorchRL's collectors and rollouts, which do not, build the
+    policy with :func:`from_checkpoint` (``"auto"``: episodes start at the input's ``is_init``).
     """
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
@@ -216,4 +235,140 @@ def make_policy(
         control_mode=str(ckpt.get("control_mode", "pd_joint_pos")),
         kinematics=kinematics,
         seed=seed,
+        episode_resets=episode_resets,
     )
+
+
+_OPTION_GROUPS = ("execution", "sampling", "search")
+
+
+def from_checkpoint(
+    path: str | os.PathLike,
+    *,
+    env: EnvBase,
+    variant: str = "diffusion_policy",
+    env_id: str | None = None,
+    task: str | None = None,
+    config_dir: str | os.PathLike = CONFIG_DIR,
+    episode_resets: Literal["auto", "manual"] = "auto",
+    **options: Any,
+) -> ForgeTreePolicy:
+    """A :class:`ForgeTreePolicy` of ``variant`` for ``env``, from a trained head, with the evaluation's settings.
+
+    The observation size comes from ``env.observation_spec["observation"]`` (its last dim; a
+    ``CatFrames`` history ``[H, d_obs]`` must stack as many observations as the head was trained
+    on), the task from the env's ``env_id`` (a :class:`~forge_tree.envs.ManiSkillEnv`, or a
+    ``TransformedEnv`` of one; give ``env_id=`` for others, e.g. a ``ParallelEnv``) and, where the env
+    has one, its ``control_mode`` must be the head's. The options are those of
+    ``recipes/evaluate.py task=<task>`` for that variant (:func:`~forge_tree.evaluation.settings.evaluation_settings`:
+    the library's defaults, ``evaluate.yaml``, the task file's ``evaluate:`` block; ``task`` names the
+    file, else the one whose ``name`` is the env id): its ``policy`` groups (with ``variant_policy``),
+    its ``rules``, its scorer and ranker (the task's scene adapter with ``predicates``, ``dynamics``,
+    ``weights`` and ``ranking``), its seed. MCTD's budget is ``search.num_simulations`` (evaluate.py
+    runs one per entry of ``budgets``): give ``search={"num_simulations": 16}``.
+
+    Args:
+        path: the checkpoint (``recipes/df_train.py``'s output, e.g. ``checkpoints/StackCube-v1/dp_full_sequence.pt``).
+
+    Keyword Args:
+        env: the env the policy will drive.
+        variant: one of :data:`EVALUATION_VARIANTS`. Defaults to ``"diffusion_policy"``.
+        env_id: the task, where the env does not say. Defaults to the env's ``env_id``.
+        task: the task file (``recipes/config/task/<task>.yaml``) whose settings to take. Defaults to
+            the one whose ``name`` is the env id (none: the library's defaults and evaluate.yaml).
+        config_dir: where ``evaluate.yaml`` and ``task/`` are. Defaults to the repository's ``recipes/config``.
+        episode_resets: the policy's (see :class:`ForgeTreePolicy`). Defaults to ``"auto"``: episodes
+            start where the input's ``is_init`` says (wrap the env in TorchRL's ``InitTracker``).
+        **options: :func:`make_policy`'s keywords over the settings: ``execution``, ``sampling`` and
+            ``search`` as mappings change those fields only (as option dataclasses, replace the group);
+            ``rules``, ``scorer``, ``ranker``, ``scene_builder``, ``seed``, ``kinematics``, ``expect`` replace.
+
+    Raises:
+        CheckpointError: the checkpoint is missing, or was trained for another task, observation size,
+            observation history or control mode than the env's.
+
+    Examples:
+        >>> from torchrl.envs import InitTracker, TransformedEnv
+        >>> from forge_tree import ManiSkillEnv
+        >>> env = TransformedEnv(ManiSkillEnv("StackCube-v1"), InitTracker())  # doctest: +SKIP
+        >>> policy = from_checkpoint("checkpoints/StackCube-v1/dp_full_sequence.pt", env=env)  # doctest: +SKIP
+        >>> env.rollout(4, policy)["action"].shape  # doctest: +SKIP
+        torch.Size([1, 4, 8])
+    """
+    observation_dim, history = _observation_size(env)
+    found = _env_attribute(env, "env_id")
+    if env_id is None:
+        env_id = found
+    if env_id is None:
+        raise ValueError(f"cannot read the task from a {type(env).__name__}: give env_id=")
+    if found is not None and found != env_id:
+        raise ValueError(f"env_id={env_id!r}, but the env runs {found!r}")
+    unknown = sorted(set(options) - set(_FROM_CHECKPOINT_OPTIONS))
+    if unknown:
+        raise TypeError(f"from_checkpoint() got unknown option(s) {unknown}; it takes {sorted(_FROM_CHECKPOINT_OPTIONS)}")
+    if variant not in EVALUATION_VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
+    _, ckpt = load_head(path, env_id=env_id, observation_dim=observation_dim)
+    trained_history = int(ckpt.get("encoder", {}).get("history", 1))
+    if trained_history != history:
+        raise CheckpointError(
+            f"{path}'s head reads a history of {trained_history} observation(s); the env gives {history}: wrap "
+            f"the env in TransformedEnv(env, forge_tree.envs.observation_history({trained_history}))"
+        )
+    control_mode = _env_attribute(env, "control_mode")
+    trained_mode = str(ckpt.get("control_mode", "pd_joint_pos"))
+    if control_mode is not None and control_mode != trained_mode:
+        raise CheckpointError(
+            f"{path}'s head drives control_mode {trained_mode!r}; the env drives {control_mode!r}"
+        )
+
+    settings = evaluation_settings(task, env_id=env_id, config_dir=config_dir)
+    defaults = policy_options(settings, variant)
+    for group in _OPTION_GROUPS:
+        given = options.get(group)
+        if given is None:
+            options[group] = defaults[group]
+        elif isinstance(given, Mapping):
+            options[group] = {**defaults[group], **given}
+    options.setdefault("seed", defaults["seed"])
+    if not {"scorer", "ranker", "rules", "scene_builder"} <= set(options):
+        adapter = scene_graph_for(env_id)
+        scorer, _ = make_scorers(settings, adapter)
+        options.setdefault("scorer", scorer)
+        judge = options["scorer"] if options["scorer"] is not None else scorer
+        options.setdefault("ranker", ranker_for(settings, judge))  # the planner's scorer with ranking's overrides
+        options.setdefault("rules", make_rules(rule_options(settings), scorer=judge))  # they judge as the planner
+        options.setdefault("scene_builder", adapter)
+    return make_policy(
+        variant, path, env_id=env_id, observation_dim=observation_dim, episode_resets=episode_resets, **options
+    )
+
+
+_FROM_CHECKPOINT_OPTIONS = (
+    "scene_builder", "scorer", "ranker", "rules", "execution", "sampling", "search", "seed", "kinematics", "expect",
+)
+
+
+def _observation_size(env: Any) -> tuple[int, int]:
+    """``(d_obs, H)`` of the env's ``observation`` entry: ``[*B, d_obs]`` (``H = 1``) or ``[*B, H, d_obs]``."""
+    try:
+        spec = env.observation_spec["observation"]
+    except (AttributeError, KeyError):
+        raise ValueError(f"the {type(env).__name__} has no observation_spec['observation'] to read the size from") from None
+    per_env = tuple(spec.shape[len(getattr(env, "batch_size", ())):])
+    if len(per_env) not in (1, 2):
+        raise ValueError(
+            f"the env's observations have per-env shape {per_env}; expected [d_obs] or a history [H, d_obs]"
+        )
+    return int(per_env[-1]), int(per_env[0]) if len(per_env) == 2 else 1
+
+
+def _env_attribute(env: Any, name: str) -> str | None:
+    """``env``'s (or its base env's, through transforms) string attribute ``name``; ``None`` where it
+    has none or is a batched env (whose attributes live in its workers)."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    if isinstance(env, BatchedEnvBase):
+        return None
+    value = getattr(env, name, None)
+    return value if isinstance(value, str) else None

@@ -5,9 +5,22 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from forge_tree.evaluation.factory import CheckpointError, head_settings, load_head, make_policy
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+from forge_tree.envs.history import observation_history
+from forge_tree.evaluation.factory import (
+    CheckpointError,
+    from_checkpoint,
+    head_settings,
+    load_head,
+    make_policy,
+    make_rules,
+)
+from forge_tree.evaluation.settings import evaluation_settings, policy_options, ranking_overrides, rule_options
 from forge_tree.modules.diffusion.heads import build_head, head_config
 from forge_tree.modules.diffusion.normalizer import Normalizer
+from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions, options_from
+from forge_tree.modules.scene.scorer import PlanScorer
 from forge_tree.training.checkpoint import save_checkpoint
 
 
@@ -97,3 +110,53 @@ def test_the_equal_compute_baselines_sample_n_and_best_of_n_ranks_by_the_ranker(
     assert rand.replanner.select == "random" and rand.replanner.candidates == 3 and rand.scorer is rand.ranker is None
     with pytest.raises(ValueError, match="plans with a scorer"):
         make_policy("best_of_n", path, **options)
+
+
+# ------------------------------------------------------------------------------ from_checkpoint
+def _head_in(directory, **options):
+    directory.mkdir(exist_ok=True)
+    return _checkpoint(directory, **options)
+
+
+def test_from_checkpoint_reads_the_env_and_takes_the_evaluation_s_settings(tmp_path, drift_env):
+    path = _head_in(tmp_path, history=1, horizon=64)
+    env = TransformedEnv(drift_env(48, env_id="StackCube-v1", control_mode="pd_joint_pos"), InitTracker())
+    settings = evaluation_settings(env_id="StackCube-v1")  # what `evaluate.py task=stack_cube` runs with
+    expected = policy_options(settings, "diffusion_policy")
+    policy = from_checkpoint(path, env=env, rules=(), sampling={"num_inference_steps": 4, "stride": 1})
+    assert policy.encoder.context_dim == 48 and policy.observation_history == 1 and policy.episode_resets == "auto"
+    assert policy.execution == options_from(ExecutionOptions, expected["execution"])
+    assert policy.sampling == options_from(SamplingOptions, {**expected["sampling"], "num_inference_steps": 4,
+                                                             "stride": 1})  # a mapping changes those fields only
+    rollout = env.rollout(2, policy)
+    assert rollout["action"].shape == (1, 2, 8) and rollout["planner_nfe"][0, 0] == 4
+
+    evaluated = from_checkpoint(path, env=env, variant="mctd")
+    expected = policy_options(settings, "mctd")
+    assert evaluated.search == options_from(SearchOptions, expected["search"]) and evaluated._seed == expected["seed"]
+    assert [type(r) for r in evaluated.rules] == [
+        type(r) for r in make_rules(rule_options(settings), scorer=PlanScorer())
+    ]
+    assert evaluated.scorer is not None and (evaluated.ranker is not None) == bool(ranking_overrides(settings))
+
+
+def test_from_checkpoint_takes_the_last_dim_of_a_history_and_refuses_another_history(tmp_path, drift_env):
+    stacked = TransformedEnv(drift_env(48, env_id="StackCube-v1"), Compose(observation_history(2), InitTracker()))
+    policy = from_checkpoint(_head_in(tmp_path / "h2", history=2, horizon=64), env=stacked, rules=())
+    assert policy.observation_history == 2 and policy.encoder.context_dim == 96
+    with pytest.raises(CheckpointError, match=r"reads a history of 1 observation\(s\); the env gives 2"):
+        from_checkpoint(_head_in(tmp_path / "h1", history=1, horizon=64), env=stacked)
+
+
+def test_from_checkpoint_refuses_an_env_the_head_was_not_trained_for(tmp_path, drift_env):
+    path = _head_in(tmp_path, history=1, horizon=64)
+    with pytest.raises(CheckpointError, match="expects 48-D observations, StackCube-v1 gives 40"):
+        from_checkpoint(path, env=drift_env(40, env_id="StackCube-v1"))
+    with pytest.raises(CheckpointError, match="drives control_mode 'pd_joint_pos'; the env drives 'pd_ee_delta_pos'"):
+        from_checkpoint(path, env=drift_env(48, env_id="StackCube-v1", control_mode="pd_ee_delta_pos"))
+    with pytest.raises(ValueError, match="cannot read the task from a DriftEnv: give env_id="):
+        from_checkpoint(path, env=drift_env(48))
+    with pytest.raises(CheckpointError, match="trained on StackCube-v1, not PickCube-v1"):
+        from_checkpoint(path, env=drift_env(48), env_id="PickCube-v1")
+    with pytest.raises(TypeError, match=r"unknown option\(s\) \['observation_dim'\]"):
+        from_checkpoint(path, env=drift_env(48, env_id="StackCube-v1"), observation_dim=48)

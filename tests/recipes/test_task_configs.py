@@ -13,6 +13,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from forge_tree.evaluation.factory import make_rules
+from forge_tree.evaluation.settings import evaluation_settings
 from forge_tree.modules.policy.options import ExecutionOptions, SamplingOptions, SearchOptions
 from forge_tree.modules.scene.options import PredicateOptions, RolloutDynamics
 from forge_tree.modules.scene.scorer import DEFAULT_WEIGHTS, PlanScorer
@@ -102,6 +103,16 @@ def test_a_task_brings_its_chosen_settings():
     assert pick.rules.commit_through_release is None and pick.variant_policy.diffusion_policy.sampling.eta == 0.0
     assert _evaluate_module()._policy_options(pick, "diffusion_policy")["sampling"]["eta"] == 0.0
     assert _evaluate_module()._policy_options(pick, "mctd")["sampling"]["eta"] == 1.0
+
+
+@pytest.mark.parametrize(
+    "override", [f"task={stem}" for stem in EVALUATED] + ["env_id=PegInsertionSide-v1", "env_id=PushCube-v1"]
+)
+def test_the_library_composes_the_settings_evaluate_py_runs_with(override):
+    """``evaluation_settings`` (``from_checkpoint``'s defaults) is what hydra and evaluate.py compose."""
+    key, value = override.split("=")
+    ours = evaluation_settings(value) if key == "task" else evaluation_settings(env_id=value)
+    assert OmegaConf.to_container(ours, resolve=True) == OmegaConf.to_container(_config(override), resolve=True)
 
 
 def test_the_command_line_has_the_last_word():

@@ -4,7 +4,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Literal, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -37,13 +37,18 @@ if TYPE_CHECKING:
     from forge_tree.modules.scene.graph import SceneGraph
     from forge_tree.modules.scene.scorer import PlanScorer
 
-__all__ = ["ForgeTreePolicy", "SceneBuilder", "env_seed"]
+__all__ = ["EPISODE_RESETS", "ForgeTreePolicy", "SceneBuilder", "env_seed"]
 
 logger = logging.getLogger(__name__)
 
 _GRIPPER_CLOSED_BELOW = 0.0  # de-normalized gripper commands below this are closed
 
 SceneBuilder = Callable[[TensorDictBase, str], "SceneGraph"]
+
+EPISODE_RESETS = ("auto", "manual")
+"""How a :class:`ForgeTreePolicy` learns that an episode starts: ``"auto"``, from the input's
+``is_init`` / ``step_count`` (an input with neither is refused); ``"manual"``, from the caller's
+:meth:`ForgeTreePolicy.reset` (and the keys where an input has them)."""
 
 _ENV_SEED_STRIDE = 0x9E3779B97F4A7C15  # 2**64 / golden ratio: far-apart seeds for neighbouring envs
 
@@ -108,11 +113,13 @@ class ForgeTreePolicy(KeyedModule):
     (:func:`~forge_tree.modules.robot.action_frames.action_reference`); the policy adds them back,
     and when it replans it moves the kept tokens to the new reference before warm-starting them.
 
-    Episode resets: :meth:`reset` (all envs or some), and automatically, per env, when the input
-    carries ``is_init`` True (TorchRL's ``InitTracker``) or a ``step_count`` (``StepCounter``)
-    smaller than the one seen on the previous call. Without either key, call :meth:`reset`
-    between episodes (``env.rollout`` does not). A change in the number of envs resets all.
-    Resetting does not reseed the generator (:meth:`manual_seed` does).
+    Episode resets: per env, when the input carries ``is_init`` True (TorchRL's ``InitTracker``) or a
+    ``step_count`` (``StepCounter``) smaller than the one seen on the previous call, and on
+    :meth:`reset` (all envs or some). An input with neither key is refused (``KeyError``): the policy
+    could not tell a new episode from the last one and would run the old plan on; wrap the env in
+    ``TransformedEnv(env, InitTracker())``, or build the policy with ``episode_resets="manual"`` and
+    call :meth:`reset` between episodes yourself (``env.rollout`` and collectors do not). A change in
+    the number of envs resets all. Resetting does not reseed the generator (:meth:`manual_seed` does).
 
     Randomness: each env draws from a generator of its own, env 0 from the policy's (``seed`` or
     ``generator``), env ``i > 0`` from one seeded with ``(s + i * 0x9E3779B97F4A7C15) mod 2**64``, ``s``
@@ -169,6 +176,10 @@ class ForgeTreePolicy(KeyedModule):
         seed (int, optional): seeds a private generator per env (same seed, same actions).
         generator (torch.Generator, optional): env 0's generator, instead of ``seed``.
         trace (bool, optional): keep a decision trace per replan. Defaults to ``False``.
+        episode_resets (str, optional): ``"auto"``: episodes start where the input's ``is_init`` or
+            ``step_count`` says, and an input with neither is refused; ``"manual"``: the caller calls
+            :meth:`reset` between episodes, and an input needs neither key (one it has still starts
+            episodes). Defaults to ``"auto"``.
 
     Examples:
         >>> import torch
@@ -184,9 +195,15 @@ class ForgeTreePolicy(KeyedModule):
         ...     execution=ExecutionOptions(n_exec=4), sampling=SamplingOptions(num_inference_steps=8, stride=1),
         ...     seed=0,
         ... )
-        >>> td = policy(TensorDict(observation=torch.zeros(2, 1, 6), batch_size=[2, 1]))
+        >>> td = TensorDict(observation=torch.zeros(2, 1, 6), is_init=torch.ones(2, 1, 1, dtype=torch.bool),
+        ...                 batch_size=[2, 1])  # is_init: what TorchRL's InitTracker writes
+        >>> td = policy(td)
         >>> td["action"].shape, td["planner_nfe"].flatten().tolist(), policy.stats()[0]["replan_nfe"]
         (torch.Size([2, 1, 8]), [8, 8], [8])
+        >>> policy(TensorDict(observation=torch.zeros(2, 1, 6), batch_size=[2, 1]))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        KeyError: "the input has neither 'is_init' nor 'step_count'...InitTracker()...reset() between episodes."
     """
 
     @dataclass
@@ -236,8 +253,12 @@ class ForgeTreePolicy(KeyedModule):
         seed: int | None = None,
         generator: torch.Generator | None = None,
         trace: bool = False,
+        episode_resets: Literal["auto", "manual"] = "auto",
     ) -> None:
         super().__init__()
+        if episode_resets not in EPISODE_RESETS:
+            raise ValueError(f"unknown episode_resets {episode_resets!r}; choose one of {list(EPISODE_RESETS)}.")
+        self.episode_resets = episode_resets
         if action_frame not in ACTION_FRAMES:
             raise ValueError(f"unknown action_frame {action_frame!r}; choose one of {list(ACTION_FRAMES)}.")
         if seed is not None and generator is not None:
@@ -391,6 +412,8 @@ class ForgeTreePolicy(KeyedModule):
 
         Their plans are dropped (the next call plans from ``N(0, I)`` at ``T``) and their episode
         statistics are closed (kept for :meth:`pop_stats`). Before the first call it does nothing.
+        With ``episode_resets="manual"`` this is how episodes start; with ``"auto"`` the input's
+        ``is_init`` / ``step_count`` start them too.
         """
         if not self._envs:
             return
@@ -420,13 +443,26 @@ class ForgeTreePolicy(KeyedModule):
             self.reset()
         self._envs = [_EnvState(window=None, episode=EpisodeStats(i)) for i in range(n)]
 
+    def _check_episode_keys(self, tensordict: TensorDictBase) -> None:
+        """Refuses an input that cannot say where episodes start, unless the caller resets by hand."""
+        keys = self.tensor_keys
+        if self.episode_resets == "manual":
+            return
+        if tensordict.get(keys.is_init, None) is None and tensordict.get(keys.step_count, None) is None:
+            raise KeyError(
+                f"the input has neither {keys.is_init!r} nor {keys.step_count!r}, so ForgeTreePolicy cannot tell "
+                "when an episode starts and would run on the previous episode's plan. Mark episode starts with "
+                "TorchRL's InitTracker: env = TransformedEnv(env, InitTracker()) (or a StepCounter); or build the "
+                "policy with episode_resets='manual' and call policy.reset() between episodes."
+            )
+
     def _detect_resets(self, tensordict: TensorDictBase, n: int) -> None:
         keys = self.tensor_keys
         is_init = tensordict.get(keys.is_init, None)
+        step_count = tensordict.get(keys.step_count, None)
         if is_init is not None:
             for i in is_init.reshape(n, -1).any(-1).nonzero().flatten().tolist():
                 self._reset_env(i)
-        step_count = tensordict.get(keys.step_count, None)
         if step_count is not None:
             for i, count in enumerate(step_count.reshape(n, -1)[:, 0].tolist()):
                 previous = self._envs[i].step_count
@@ -629,6 +665,7 @@ class ForgeTreePolicy(KeyedModule):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
+        self._check_episode_keys(tensordict)
         batch = tensordict.batch_size
         raw = tensordict.get(keys.observation)
         n = batch.numel()

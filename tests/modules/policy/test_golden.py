@@ -93,6 +93,7 @@ def _policy(planner: str, golden: dict) -> ForgeTreePolicy:
             meta_actions=MetaActionSpace(lengths=(8,), strides=(4,), guidance=(0.0, 1.0), start_window=8),
         ),
         seed=0,
+        episode_resets="manual",  # one episode, driven by hand
     )
 
 

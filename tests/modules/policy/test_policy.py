@@ -79,6 +79,7 @@ def make_policy(
     options.setdefault("scorer", PlanScorer() if scored else None)
     options.setdefault("scene_builder", pick_scene_graph)
     options.setdefault("seed", 0)
+    options.setdefault("episode_resets", "manual")  # these tests start episodes with reset(), not with is_init
     if variant in ("best_of_n", "random_of_n"):  # the small grid edits segments: N is given, not matched
         search = {"candidates": 3, **(search or {})}
     return ForgeTreePolicy(
@@ -304,7 +305,7 @@ def test_context_of_the_wrong_width_is_refused():
         def forward(self, observation, instruction=None):
             return observation[:, :3]
 
-    policy = ForgeTreePolicy(tiny_head(), Misdeclared(), normalizer(), planner="df")
+    policy = ForgeTreePolicy(tiny_head(), Misdeclared(), normalizer(), planner="df", episode_resets="manual")
     with pytest.raises(ValueError, match=r"context of shape \(1, 3\)"):
         policy(observation_td((1,)))
 
@@ -417,6 +418,50 @@ def test_reset_is_init_and_step_count_start_new_episodes():
     assert policy.pop_stats() == []
 
 
+def test_an_input_that_cannot_say_where_episodes_start_is_refused():
+    policy = make_policy("diffusion_policy", episode_resets="auto")
+    td = observation_td((2, 1))
+    with pytest.raises(KeyError, match=r"neither 'is_init' nor 'step_count'.*TransformedEnv\(env, InitTracker\(\)\)"):
+        policy(td.clone())
+    assert policy.stats() == []  # refused before it planned
+    policy(td.clone().set("is_init", torch.ones(2, 1, 1, dtype=torch.bool)))  # either key will do
+    policy(td.clone().set("step_count", torch.ones(2, 1, 1, dtype=torch.int64)))
+    with pytest.raises(KeyError, match="episode_resets='manual' and call policy.reset"):
+        policy(td.clone())
+    policy.set_keys(is_init="first_step")
+    with pytest.raises(KeyError, match="neither 'first_step' nor 'step_count'"):  # the keys it reads
+        policy(td.clone().set("is_init", torch.ones(2, 1, 1, dtype=torch.bool)))
+    assert make_policy("diffusion_policy", episode_resets="manual")(td.clone())["action"].shape == (2, 1, 8)
+    with pytest.raises(ValueError, match="unknown episode_resets 'sometimes'"):
+        make_policy("diffusion_policy", episode_resets="sometimes")
+
+
+def test_the_second_episode_of_a_rollout_does_not_run_on_the_first_s_plan(drift_env):
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    def stale_action(policy):  # what the previous episode's plan sends next
+        window = policy.plan_window(0)
+        return policy.clip(policy.denormalize(window.x[window.pointer]))
+
+    env = TransformedEnv(drift_env(D_OBS), InitTracker())
+    policy = make_policy("diffusion_policy", execution={"n_exec": 8}, episode_resets="auto")
+    first = env.rollout(3, policy)
+    stale = stale_action(policy)
+    second = env.rollout(3, policy)  # is_init at its first step: a new plan
+    assert second["is_init"][0, 0] and first["planner_nfe"][0, 0] > 0 and second["planner_nfe"][0, 0] > 0
+    assert (second["planner_nfe"][0, 1:] == 0).all() and not torch.allclose(second["action"][0, 0], stale)
+    assert [e["actions"] for e in policy.pop_stats()] == [3, 3]
+
+    bare = drift_env(D_OBS)  # no InitTracker: "auto" refuses, "manual" nobody resets runs the old plan on
+    with pytest.raises(KeyError, match="InitTracker"):
+        bare.rollout(3, make_policy("diffusion_policy", episode_resets="auto"))
+    manual = make_policy("diffusion_policy", execution={"n_exec": 8})
+    bare.rollout(3, manual)
+    stale = stale_action(manual)
+    again = bare.rollout(3, manual)
+    assert again["planner_nfe"][0, 0] == 0 and torch.equal(again["action"][0, 0], stale)
+
+
 @pytest.fixture(scope="module")
 def pick_env():
     from forge_tree.envs.maniskill import ManiSkillEnv
@@ -471,13 +516,14 @@ def _make_pick():
 
 @pytest.mark.sim
 def test_policy_drives_a_parallel_env_with_its_scorer_and_rules():
-    from torchrl.envs import ParallelEnv
+    from torchrl.envs import InitTracker, ParallelEnv, TransformedEnv
 
     penv = ParallelEnv(2, _make_pick, mp_start_method="spawn")
     try:
         policy = _maniskill_policy(penv, rules=[CommitThroughRelease(), HoldWhenSatisfied()])
         penv.set_seed(0)
-        rollout = penv.rollout(3, policy=policy)  # a batch of [2, 1] envs: one plan per env
+        env = TransformedEnv(penv, InitTracker())
+        rollout = env.rollout(3, policy=policy)  # a batch of [2, 1] envs: one plan per env
     finally:
         penv.close()
     assert rollout.batch_size == torch.Size([2, 1, 3])
@@ -910,9 +956,10 @@ def _history_td(frames: int, seed: int = 0) -> TensorDict:
 def test_a_stacked_history_reaches_the_encoder_and_the_current_frame_is_the_last():
     policy = ForgeTreePolicy(tiny_head(), _HistoryEncoder(), normalizer(), planner="diffusion_policy",
                              action_frame="relative", execution={"n_exec": N_EXEC},
-                             sampling={"num_inference_steps": STEPS}, seed=0)
+                             sampling={"num_inference_steps": STEPS}, seed=0, episode_resets="manual")
     flat = ForgeTreePolicy(tiny_head(), StateEncoder(D_OBS), normalizer(), planner="diffusion_policy",
-                           execution={"n_exec": N_EXEC}, sampling={"num_inference_steps": STEPS}, seed=0)
+                           execution={"n_exec": N_EXEC}, sampling={"num_inference_steps": STEPS}, seed=0,
+                           episode_resets="manual")
     td = _history_td(3)
     context = td["observation"].mean(-2)
     relative = policy(td.clone())["action"]
@@ -924,7 +971,8 @@ def test_a_stacked_history_reaches_the_encoder_and_the_current_frame_is_the_last
 def test_a_hold_freezes_the_arm_of_the_history_s_last_frame():
     policy = ForgeTreePolicy(tiny_head(), _HistoryEncoder(), normalizer(), planner="diffusion_policy",
                              scene_builder=pick_scene_graph, rules=[HoldWhenSatisfied()],
-                             execution={"n_exec": N_EXEC}, sampling={"num_inference_steps": STEPS}, seed=0)
+                             execution={"n_exec": N_EXEC}, sampling={"num_inference_steps": STEPS}, seed=0,
+                             episode_resets="manual")
     first = policy(_with_cube_at_goal(_history_td(2), False))["action"]
     start = _with_cube_at_goal(_history_td(2, seed=1), True)
     held = policy(start)["action"]
