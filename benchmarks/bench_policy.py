@@ -92,7 +92,7 @@ def main() -> None:
                 head, StateEncoder(D_OBS), normalizer, planner="mctd" if variant.startswith("mctd") else variant,
                 scene_builder=scene_graph_fn if scored else None, scorer=PlanScorer() if scored else None,
                 execution={"n_exec": N_EXEC}, search={"num_simulations": budget, "max_children": args.max_children},
-                seed=args.seed,
+                seed=args.seed, episode_resets="manual",
             ).to(device)
             rows.append((budget, variant, run(policy, td, args.steps, device)))
 

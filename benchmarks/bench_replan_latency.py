@@ -225,7 +225,7 @@ def build_policy(
         ranker=ranker if scored else None,
         rules=[CommitThroughRelease(), HoldWhenSatisfied(tolerances=scorer.tolerances)],
         execution={"n_exec": n_exec}, sampling={"refine_steps": refine_steps}, search=search,
-        observation_normalizer=observation_normalizer, action_frame=frame, seed=0,
+        observation_normalizer=observation_normalizer, action_frame=frame, seed=0, episode_resets="manual",
     )
     return policy, head, history
 
