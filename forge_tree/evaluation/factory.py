@@ -127,9 +127,14 @@ def load_head(
     trained = head_settings(head, ckpt)
     differ = [k for k in HEAD_SETTINGS if k in expect and expect[k] != trained[k]]
     if differ:
+        hint = (
+            f" (an env stacks {trained['observation_history']} observations with "
+            f"TransformedEnv(env, forge_tree.envs.observation_history({trained['observation_history']})))"
+            if "observation_history" in differ else ""
+        )
         raise CheckpointError(
             f"{path} was trained with " + ", ".join(f"{k}={trained[k]!r}" for k in differ)
-            + "; the policy's settings ask for " + ", ".join(f"{k}={expect[k]!r}" for k in differ)
+            + "; the policy's settings ask for " + ", ".join(f"{k}={expect[k]!r}" for k in differ) + hint
         )
     return head, ckpt
 
@@ -308,20 +313,12 @@ def from_checkpoint(
         raise TypeError(f"from_checkpoint() got unknown option(s) {unknown}; it takes {sorted(_FROM_CHECKPOINT_OPTIONS)}")
     if variant not in EVALUATION_VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {sorted(EVALUATION_VARIANTS)}")
-    _, ckpt = load_head(path, env_id=env_id, observation_dim=observation_dim)
-    trained_history = int(ckpt.get("encoder", {}).get("history", 1))
-    if trained_history != history:
-        raise CheckpointError(
-            f"{path}'s head reads a history of {trained_history} observation(s); the env gives {history}: wrap "
-            f"the env in TransformedEnv(env, forge_tree.envs.observation_history({trained_history}))"
-        )
-    control_mode = _env_attribute(env, "control_mode")
-    trained_mode = str(ckpt.get("control_mode", "pd_joint_pos"))
-    if control_mode is not None and control_mode != trained_mode:
-        raise CheckpointError(
-            f"{path}'s head drives control_mode {trained_mode!r}; the env drives {control_mode!r}"
-        )
-
+    # what the env asks of the head, checked by load_head (in make_policy) with the settings' own
+    options["expect"] = {
+        "observation_history": history,
+        "control_mode": _env_attribute(env, "control_mode"),
+        **(options.get("expect") or {}),
+    }
     settings = evaluation_settings(task, env_id=env_id, config_dir=config_dir)
     defaults = policy_options(settings, variant)
     for group in _OPTION_GROUPS:

@@ -144,7 +144,8 @@ def test_from_checkpoint_takes_the_last_dim_of_a_history_and_refuses_another_his
     stacked = TransformedEnv(drift_env(48, env_id="StackCube-v1"), Compose(observation_history(2), InitTracker()))
     policy = from_checkpoint(_head_in(tmp_path / "h2", history=2, horizon=64), env=stacked, rules=())
     assert policy.observation_history == 2 and policy.encoder.context_dim == 96
-    with pytest.raises(CheckpointError, match=r"reads a history of 1 observation\(s\); the env gives 2"):
+    with pytest.raises(CheckpointError, match=r"trained with observation_history=1; the policy's settings ask for observation_history=2 "
+                       r"\(an env stacks 1 observations with TransformedEnv\(env, forge_tree.envs.observation_history\(1\)\)\)"):
         from_checkpoint(_head_in(tmp_path / "h1", history=1, horizon=64), env=stacked)
 
 
@@ -152,7 +153,7 @@ def test_from_checkpoint_refuses_an_env_the_head_was_not_trained_for(tmp_path, d
     path = _head_in(tmp_path, history=1, horizon=64)
     with pytest.raises(CheckpointError, match="expects 48-D observations, StackCube-v1 gives 40"):
         from_checkpoint(path, env=drift_env(40, env_id="StackCube-v1"))
-    with pytest.raises(CheckpointError, match="drives control_mode 'pd_joint_pos'; the env drives 'pd_ee_delta_pos'"):
+    with pytest.raises(CheckpointError, match="trained with control_mode='pd_joint_pos'; the policy's settings ask for control_mode='pd_ee_delta_pos'"):
         from_checkpoint(path, env=drift_env(48, env_id="StackCube-v1", control_mode="pd_ee_delta_pos"))
     with pytest.raises(ValueError, match="cannot read the task from a DriftEnv: give env_id="):
         from_checkpoint(path, env=drift_env(48))
