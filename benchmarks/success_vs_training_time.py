@@ -45,7 +45,7 @@ RECIPE = (
 """ManiSkill's Diffusion Policy recipe here: its action space (demos made by ``recipes/make_demos.py
 env_id=StackCube-v1 num_episodes=100 num_procs=2 control_mode=pd_ee_delta_pos
 out_dir=data/demos/StackCube-v1-ee-100``), history 2, 16 tokens, hold padding, batch 256, and a UNet of
-half ManiSkill's widths (1.28M parameters, 2.6 times the windows per second of the 4.43M one on 2 cores:
+half ManiSkill's widths (1.28M parameters, 2.7 times the windows per second of the 4.43M one on 2 cores:
 32% against 22% of 100 evaluation episodes after 30 minutes, docs/results.md)."""
 EVALUATION = (
     "task.observation_history=2", "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pos",
