@@ -2,11 +2,12 @@
 
 A window starts at step ``s`` of an episode and holds the next ``L`` action tokens, the observation at
 ``s`` as conditioning, and for every token its stage, whether it ends its stage, and the TCP position at
-the end of its stage. Tokens past the episode end repeat the last action, a "hold still" with the last
-gripper command. With ``padding="masked"`` they are padding (``valid`` False: no loss, zeroed at the
-head's input); with ``padding="hold"`` they are trained like demonstrated tokens (``valid`` True), as
-ManiSkill's Diffusion Policy baseline trains them, so the head learns what follows the end of a task
-and never sees a padding mask it will not see when it plans.
+the end of its stage. Tokens past the episode end hold still with the last gripper command: joint
+targets repeat the last one, ``pd_ee_delta_pos`` displacements are zero (as ManiSkill pads them). With
+``padding="masked"`` they are padding (``valid`` False: no loss, zeroed at the head's input); with
+``padding="hold"`` they are trained like demonstrated tokens (``valid`` True), as ManiSkill's Diffusion
+Policy baseline trains them, so the head learns what follows the end of a task and never sees a
+padding mask it will not see when it plans.
 """
 from __future__ import annotations
 
@@ -109,7 +110,7 @@ def _episode_windows(
             if ep.control_mode == "pd_joint_pos"
             else np.zeros((len(starts), ep.actions.shape[-1]), dtype=np.float32)
         ),
-        "action": ep.actions[idx_c],
+        "action": _held_past_the_end(ep.actions[idx_c], real, ep.control_mode),
         "stage_id": stage[idx_c] - stage[starts][:, None],
         "phase": phase[idx_c],
         "stage_end": is_end[idx_c] & real,
@@ -117,6 +118,16 @@ def _episode_windows(
         "final_goal": tcp[final_idx],
         "valid": real if padding == "masked" else np.ones_like(real),
     }
+
+
+def _held_past_the_end(action: np.ndarray, real: np.ndarray, control_mode: str) -> np.ndarray:
+    """Tokens ``[W, L, D]`` past the end (``real`` False) repeat the last action; a displacement
+    controller holds still with a zero displacement and the last gripper command instead."""
+    if control_mode != "pd_ee_delta_pos":
+        return action
+    still = action.copy()
+    still[..., :-1] = 0.0
+    return np.where(real[..., None], action, still)
 
 
 class WindowDataset:

@@ -176,3 +176,24 @@ def test_hold_padding_trains_the_held_last_action_and_keeps_stage_ends_real():
     assert held.windows["stage_end"][-1].tolist() == [False, True] + [False] * 6
     with pytest.raises(ValueError, match=r"padding must be one of \['masked', 'hold'\], got 'zeros'"):
         WindowDataset([ep], horizon=8, padding="zeros")
+
+
+def _displacement_episode(length: int = 12):
+    from forge_tree.data.episode import Episode
+
+    actions = np.full((length, 4), 0.1, dtype=np.float32)
+    actions[:, 3] = np.where(np.arange(length) < length // 2, 1.0, -1.0)
+    obs = np.random.default_rng(0).normal(size=(length + 1, 48)).astype(np.float32)
+    stage = (np.arange(length) >= length // 2).astype(np.int64)
+    return Episode(actions=actions, observations=obs, success=np.zeros(length, bool), stage_id=stage,
+                   phase=stage.copy(), tcp_pose=np.zeros((length + 1, 7), np.float32), env_id="StackCube-v1",
+                   control_mode="pd_ee_delta_pos", seed=0)
+
+
+def test_hold_padding_of_displacements_is_zero_with_the_last_gripper_command():
+    ep = _displacement_episode()
+    held = WindowDataset([ep], horizon=8, min_valid=2, padding="hold")
+    last = held.action_normalizer.denormalize(held.windows["action"][-1])  # 2 real tokens, then 6 held
+    torch.testing.assert_close(last[:2], torch.as_tensor(ep.actions[-2:]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(last[2:], torch.tensor([0.0, 0.0, 0.0, -1.0]).expand(6, 4), atol=1e-5, rtol=0)
+
