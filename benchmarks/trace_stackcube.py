@@ -12,18 +12,26 @@ runner keeps one policy generator across its episodes.
   ``--eta``: the sampler's DDIM stochasticity (0 by default here, the baseline of that time).
 - ``--variant df --checkpoint <a stage head>``: the same for another evaluation variant.
 
+The env drives the head's control mode and stacks as many observations as the head was trained on
+(a ``pd_ee_delta_pos`` head of ``df_train.py task.control_mode=pd_ee_delta_pos`` runs as it was
+evaluated; ``--plans`` reads joint-target plans only).
+
     .venv/bin/python benchmarks/trace_stackcube.py 100000 100001 --checkpoint checkpoints/StackCube-v1/dp_full_sequence.pt
     .venv/bin/python benchmarks/trace_stackcube.py 50000 50001 --plans
+    .venv/bin/python benchmarks/trace_stackcube.py 50009 --checkpoint $H/head.pt --eta 1 --n-exec 8 --every 4  # an ee head
 """
 from __future__ import annotations
 
 import argparse
 
 import torch
+from torchrl.envs import TransformedEnv
 
+from forge_tree.envs.history import observation_history
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for
-from forge_tree.evaluation.factory import make_policy
+from forge_tree.evaluation.factory import head_settings, make_policy
+from forge_tree.training.checkpoint import load_diffusion_head
 from forge_tree.modules.policy import CommitThroughRelease
 from forge_tree.modules.robot.kinematics import PandaKinematics
 
@@ -88,14 +96,21 @@ def main() -> None:
     parser.add_argument("--commit-to-release", type=int, default=None)
     parser.add_argument("--variant", default="diffusion_policy", help="an evaluate.py variant, e.g. df with a stage head")
     parser.add_argument("--eta", type=float, default=0.0, help="the sampler's DDIM stochasticity")
+    parser.add_argument("--n-exec", type=int, default=None, help="tokens executed per plan (default: the library's)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False)
+    trained = head_settings(*load_diffusion_head(args.checkpoint))
+    if args.plans and trained["control_mode"] != "pd_joint_pos":
+        parser.error(f"--plans reads joint-target plans; {args.checkpoint} drives {trained['control_mode']}")
+    env = ManiSkillEnv(ENV_ID, max_episode_steps=args.steps, terminate_on_success=False,
+                       control_mode=trained["control_mode"])
     obs_dim = env.observation_spec["observation"].shape[-1]
+    env = TransformedEnv(env, observation_history(trained["observation_history"]))
     rules = [] if args.commit_to_release is None else [CommitThroughRelease(extra=args.commit_to_release)]
     adapter = scene_graph_for(ENV_ID)
+    execution = {} if args.n_exec is None else {"n_exec": args.n_exec}
     policy = make_policy(args.variant, args.checkpoint, env_id=ENV_ID, observation_dim=obs_dim, rules=rules,
-                         sampling={"eta": args.eta}, scene_builder=adapter, scorer=adapter.scorer())
+                         sampling={"eta": args.eta}, execution=execution, scene_builder=adapter, scorer=adapter.scorer())
     if args.plans:
         print("| seed | replan step | cubeA - cubeB (m) | first release token | plan TCP - cubeB, token 0 | last token | tokens run |")
         print("|---|---|---|---|---|---|---|")
