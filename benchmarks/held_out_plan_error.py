@@ -5,8 +5,8 @@
 
 For every ``--every``-th step of each demonstration whose seed is at least ``--first-seed`` (the
 seeds a head of ``task.max_episodes=100`` never saw), the head plans a window from the
-demonstration's observations with the plain sampler (DDIM over the evaluation's level grid, 8
-network calls, ``--eta``, the same clipping), and the first ``--tokens`` tokens are compared with
+demonstration's observations with the plain sampler (the library's ``PartialDenoise`` on the
+evaluation's level grid, 8 network calls, ``--eta``), and the first ``--tokens`` tokens are compared with
 the demonstrated actions. Prints, per checkpoint, the mean absolute error per action dimension in
 the action space's units, and the mean over the arm's dimensions. A quick screen for how a recipe
 generalizes from its demonstrations: it does not replace closed-loop success.
@@ -21,8 +21,8 @@ import torch
 
 from forge_tree.data.trajectories import read_trajectories
 from forge_tree.modules.diffusion.normalizer import Normalizer
-from forge_tree.modules.diffusion.schedules import CosineSchedule
-from forge_tree.modules.planning.partial_denoise import denoising_grid
+from forge_tree.modules.planning.meta_actions import MetaAction
+from forge_tree.modules.planning.partial_denoise import PartialDenoise
 from forge_tree.training.checkpoint import load_diffusion_head
 
 
@@ -44,16 +44,16 @@ def held_out_windows(
 
 @torch.no_grad()
 def plan(head, action_norm: Normalizer, context: torch.Tensor, *, horizon: int, action_dim: int,
-         eta: float, levels: torch.Tensor, seed: int) -> torch.Tensor:
-    """Plans ``[N, horizon, action_dim]`` (raw units) for a batch of contexts."""
-    schedule = CosineSchedule(int(levels[-1]))
+         eta: float, calls: int, seed: int) -> torch.Tensor:
+    """Whole-window plans ``[N, horizon, action_dim]`` (raw units) for a batch of contexts, sampled
+    as the plain sampler samples them: :class:`PartialDenoise` on the 32-level grid at stride ``32 / calls``."""
     generator = torch.Generator().manual_seed(seed)
-    x = torch.randn(context.shape[0], horizon, action_dim, generator=generator)
-    for high, low in zip(levels.flip(0)[:-1], levels.flip(0)[1:]):
-        t = torch.full(x.shape[:2], int(high), dtype=torch.long)
-        eps = head(x, t, context)
-        x = schedule.ddim_step(x, eps, t, torch.full_like(t, int(low)), eta=eta, generator=generator, clip_x0=3.0)
-    return action_norm.denormalize(x)
+    n = context.shape[0]
+    x = torch.randn(n, horizon, action_dim, generator=generator)
+    t = torch.full((n, horizon), 1000, dtype=torch.long)
+    sampler = PartialDenoise(head, num_inference_steps=32, eta=eta)
+    out = sampler(x, t, context, [MetaAction(0, horizon, 32 // calls)] * n, generator=generator)
+    return action_norm.denormalize(out.x)
 
 
 def main() -> None:
@@ -69,7 +69,6 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    levels = denoising_grid(1000, 32)[:: 32 // args.calls]
     print("| checkpoint | windows | error per action dimension | arm mean |")
     print("|---|---|---|---|")
     cache: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
@@ -85,7 +84,7 @@ def main() -> None:
         action_norm = Normalizer.from_state_dict(ckpt["normalization"]["action"])
         context = obs_norm.normalize(observations).flatten(1) if history > 1 else obs_norm.normalize(observations[:, -1])
         planned = plan(head, action_norm, context, horizon=horizon, action_dim=actions.shape[-1], eta=args.eta,
-                       levels=levels, seed=args.seed)
+                       calls=args.calls, seed=args.seed)
         error = (planned[:, : args.tokens] - actions[:, : args.tokens]).abs().mean((0, 1))
         print(f"| {path} | {len(actions)} | {' '.join(f'{float(v):.4f}' for v in error)} | {float(error[:-1].mean()):.4f} |")
 
