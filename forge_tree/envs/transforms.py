@@ -1,20 +1,24 @@
 """``SceneGraphReward``: a dense relation-satisfaction reward as a TorchRL transform any agent can reuse."""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Literal, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Bounded, Composite
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from forge_tree.envs.scenes import SceneAdapter, instruction_texts, relation_name
 from forge_tree.modules.scene.graph import Relation, SceneGraph
 from forge_tree.modules.scene.options import PredicateOptions
+from forge_tree.modules.scene.predicates import satisfaction
 
-__all__ = ["MissingSceneError", "SceneGraphReward"]
+__all__ = ["MissingSceneError", "REWARD_MODES", "RewardMode", "SceneGraphReward"]
+
+RewardMode = Literal["shaped", "satisfaction"]
+REWARD_MODES: tuple[str, ...] = ("shaped", "satisfaction")
 
 
 class MissingSceneError(KeyError):
@@ -25,14 +29,24 @@ class MissingSceneError(KeyError):
 
 
 class SceneGraphReward(Transform):
-    """Dense reward: the mean satisfaction ``sat_r`` of the task's goal relations on the ``scene`` entry.
+    """Reward from the task's goal relations on the ``scene`` entry, shaped by a progress potential.
 
-    ``reward = scale * mean_r sat_r`` with ``sat_r = 2 sigmoid(-gamma phi_r)`` in ``(0, 1]``: 1 exactly
-    when every goal relation holds, decaying over about ``1 / gamma`` (1 cm at the default
-    ``gamma = 100``) of violation. The per-relation ``sat_r`` is written under
-    ``(breakdown_key, relation_name)`` (e.g. ``("scene_reward", "on_top_cubeA_cubeB")``), shaped like the
-    reward. Like :class:`~torchrl.envs.transforms.SuccessReward` it replaces the step reward and is a
-    leaf transform:
+    Two modes:
+
+    - ``"shaped"`` (default): ``reward = scale * mean_r sat_r(s') + potential_scale * (discount *
+      Phi(s') - Phi(s))``, potential-based shaping (Ng et al., 1999: it leaves the optimal policy of
+      the satisfaction reward unchanged for an agent with that ``discount``) over
+      :meth:`~forge_tree.modules.scene.graph.SceneGraph.progress_potential`, which keeps rising with
+      the task's progress at any distance (metres of violation plus the TCP's reach to each unmet
+      relation's object). ``Phi`` is written under ``potential_key`` at reset and at every step, so
+      the next step reads ``Phi(s)`` instead of judging the scene twice;
+    - ``"satisfaction"``: ``reward = scale * mean_r sat_r`` only, ``sat_r = 2 sigmoid(-gamma phi_r)``
+      in ``(0, 1]``: 1 exactly when every goal relation holds, decaying over about ``1 / gamma`` (1 cm
+      at the default ``gamma = 100``) of violation, so nearly 0 beyond a few centimetres.
+
+    The per-relation ``sat_r`` is written under ``(breakdown_key, relation_name)`` (e.g.
+    ``("scene_reward", "on_top_cubeA_cubeB")``), shaped like the reward. Like
+    :class:`~torchrl.envs.transforms.SuccessReward` it replaces the step reward and is a leaf transform:
 
     - on an env (``TransformedEnv(env, SceneGraphReward(...))``) the reward is written at every step;
       the breakdown is an observation, written at reset and at every step; the reward spec becomes
@@ -43,18 +57,25 @@ class SceneGraphReward(Transform):
       a root ``scene_key`` gets both at the root.
 
     Relations come either from a task adapter and the data's instruction (``scene_graph`` a task id or
-    a :class:`~forge_tree.envs.scenes.SceneAdapter`; judged with its ManiSkill success tolerances), or
-    fixed (``relations=...``), for any env whose ``scene`` entry follows ``docs/interfaces.md``.
+    a :class:`~forge_tree.envs.scenes.SceneAdapter`; judged with its ManiSkill success tolerances
+    unless ``predicates`` is given), or fixed (``relations=...``), for any env whose ``scene`` entry
+    follows ``docs/interfaces.md``. On stored data a transition's ``Phi(s)`` is read from its root
+    (``potential_key``, else judged from the root ``scene``). ``Phi`` of a terminal ``s'`` is not
+    zeroed: ManiSkill's episodes end by truncation.
 
     Args:
         scene_graph: a task id or :class:`~forge_tree.envs.scenes.SceneAdapter`; ``None`` with ``relations``.
 
     Keyword Args:
         relations: fixed goal relations instead of parsing an instruction.
-        predicates: tolerances of the fixed relations (default :class:`PredicateOptions`).
+        predicates: tolerances the relations are judged with (default: the task's success tolerances
+            with an adapter, :class:`PredicateOptions` with fixed relations).
+        mode: ``"shaped"`` or ``"satisfaction"``.
+        discount: the agent's discount ``gamma`` of the shaping term (``"shaped"`` only).
+        potential_scale: reward per metre of progress (``"shaped"`` only).
         instruction: used where the data carries none; with an adapter, also fixes the breakdown names
             (default: the parent env's instruction spec, else the task's instruction).
-        scene_key, instruction_key, reward_key, breakdown_key: entry names.
+        scene_key, instruction_key, reward_key, breakdown_key, potential_key: entry names.
         scale: the reward when every relation holds.
 
     Examples:
@@ -66,10 +87,20 @@ class SceneGraphReward(Transform):
         >>> scene = TensorDict(cubeA=box(0.0, 0.0, 0.06), cubeB=box(0.0, 0.0, 0.02),
         ...     tcp_position=torch.tensor([[0.0, 0.0, 0.3]]), tcp_orientation=torch.tensor([[0.0, 1, 0, 0]]),
         ...     gripper_opening=torch.tensor([[0.08]]), batch_size=[1])
-        >>> reward = SceneGraphReward(relations=[Relation("on_top", "cubeA", "cubeB")])
+        >>> reward = SceneGraphReward(relations=[Relation("on_top", "cubeA", "cubeB")], mode="satisfaction")
         >>> td = reward(TensorDict(scene=scene, batch_size=[1]))
         >>> td["reward"], td["scene_reward", "on_top_cubeA_cubeB"]
         (tensor([[1.]]), tensor([[1.]]))
+
+        Shaped, on a transition that carries cubeA (held at the TCP) 1 cm closer to cubeB, 10 cm away:
+
+        >>> def held(x):
+        ...     s = scene.clone(); s["cubeA", "position"][0] = torch.tensor([x, 0.0, 0.02])
+        ...     s["tcp_position"][0] = torch.tensor([x, 0.0, 0.02]); return s
+        >>> shaped = SceneGraphReward(relations=[Relation("on_top", "cubeA", "cubeB")], discount=1.0)
+        >>> step = shaped(TensorDict(scene=held(0.10), next=TensorDict(scene=held(0.09), batch_size=[1]), batch_size=[1]))
+        >>> step["next", "reward"]  # sat_r is 1e-4 at 10 cm of violation; 1 cm of it gained, x 10 per metre
+        tensor([[0.1001]])
 
         Plugged into an env (ours, or another agent's whose step output has a ``scene`` entry)::
 
@@ -91,18 +122,30 @@ class SceneGraphReward(Transform):
         instruction_key: NestedKey = "instruction",
         reward_key: NestedKey = "reward",
         breakdown_key: NestedKey = "scene_reward",
+        potential_key: NestedKey = "scene_potential",
         scale: float = 1.0,
+        mode: RewardMode = "shaped",
+        discount: float = 0.99,
+        potential_scale: float = 10.0,
     ) -> None:
         if (scene_graph is None) == (relations is None):
             raise ValueError("SceneGraphReward needs either a task (id or SceneAdapter) or fixed `relations`")
-        super().__init__(in_keys=[scene_key], out_keys=[reward_key, breakdown_key])
+        if mode not in REWARD_MODES:
+            raise ValueError(f"SceneGraphReward mode must be one of {REWARD_MODES}, got {mode!r}")
+        if not 0.0 < float(discount) <= 1.0:
+            raise ValueError(f"SceneGraphReward discount must be in (0, 1], got {discount}")
+        out_keys = [reward_key, breakdown_key] + ([potential_key] if mode == "shaped" else [])
+        super().__init__(in_keys=[scene_key], out_keys=out_keys)
         self.adapter = SceneAdapter(scene_graph) if isinstance(scene_graph, str) else scene_graph
         self.fixed_relations = None if relations is None else [Relation(*r) for r in relations]
-        self.predicates = predicates or PredicateOptions()
+        self.predicates = predicates
         self.instruction = instruction
         self.scene_key, self.instruction_key = scene_key, instruction_key
-        self.reward_key, self.breakdown_key = reward_key, breakdown_key
+        self.reward_key, self.breakdown_key, self.potential_key = reward_key, breakdown_key, potential_key
         self.scale = float(scale)
+        self.mode = mode
+        self.discount = float(discount)
+        self.potential_scale = float(potential_scale)
         self._names: list[str] | None = None
 
     # ------------------------------------------------------------------------------------ graphs
@@ -119,8 +162,8 @@ class SceneGraphReward(Transform):
 
     def _graph(self, scene: TensorDictBase, instruction: str | None) -> tuple[SceneGraph, PredicateOptions]:
         if self.fixed_relations is not None:
-            return SceneGraph.from_scene(scene, self.fixed_relations), self.predicates
-        return self.adapter(scene, instruction), self.adapter.success_predicates
+            return SceneGraph.from_scene(scene, self.fixed_relations), self.predicates or PredicateOptions()
+        return self.adapter(scene, instruction), self.predicates or self.adapter.success_predicates
 
     def relation_names(self, instruction: str | None = None) -> list[str]:
         """Breakdown entry names, one per goal relation."""
@@ -138,7 +181,26 @@ class SceneGraphReward(Transform):
         )
 
     @torch.no_grad()
-    def _write(self, tensordict: TensorDictBase, *, reward: bool, fallback: str | None = None) -> TensorDictBase:
+    def _potential(self, tensordict: TensorDictBase, fallback: str | None = None) -> torch.Tensor:
+        """``Phi`` of ``tensordict``'s scene ``[*B, 1]``: read where written, else judged."""
+        potential = tensordict.get(self.potential_key, None)
+        if isinstance(potential, torch.Tensor):
+            return potential
+        scene = tensordict.get(self.scene_key, None)
+        if scene is None:
+            raise self._missing_scene(list(tensordict.keys()), "the transition's first state")
+        graph, tolerances = self._graph(scene, self._instruction(tensordict, fallback))
+        return graph.progress_potential(tolerances).unsqueeze(-1).to(torch.get_default_dtype())
+
+    @torch.no_grad()
+    def _write(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        reward: bool,
+        fallback: str | None = None,
+        previous: TensorDictBase | None = None,
+    ) -> TensorDictBase:
         scene = tensordict.get(self.scene_key, None)
         if scene is None:
             raise self._missing_scene(list(tensordict.keys()), "the data")
@@ -149,21 +211,39 @@ class SceneGraphReward(Transform):
                 f"{type(self).__name__}: the data's relations {names} differ from those of the specs "
                 f"{self._names}; give the instruction the env was built with"
             )
-        sat = graph.satisfaction(tolerances).unsqueeze(-1).to(torch.get_default_dtype())  # [*B, R, 1]
+        violation = graph.violations(tolerances)
+        sat = satisfaction(violation, graph.gammas(tolerances)).unsqueeze(-1).to(torch.get_default_dtype())  # [*B, R, 1]
         batch = scene.batch_size
         breakdown = TensorDict({n: sat[..., i, :] for i, n in enumerate(names)}, batch_size=batch)
         tensordict.set(self.breakdown_key, breakdown)
+        potential = None
+        if self.mode == "shaped":
+            potential = graph.progress_potential(tolerances, violations=violation).unsqueeze(-1).to(sat.dtype)
         if reward:
-            mean = sat.mean(-2) if names else sat.new_ones(*batch, 1)
-            previous = tensordict.get(self.reward_key, None)  # keep the env's reward shape
-            if isinstance(previous, torch.Tensor) and previous.numel() == mean.numel():
-                mean = mean.reshape(previous.shape)
-            tensordict.set(self.reward_key, self.scale * mean)
+            value = self.scale * (sat.mean(-2) if names else sat.new_ones(*batch, 1))
+            if potential is not None and previous is not None:
+                before = self._potential(previous, fallback).reshape(potential.shape).to(potential)
+                value = value + self.potential_scale * (self.discount * potential - before)
+            env_reward = tensordict.get(self.reward_key, None)  # keep the env's reward shape
+            if isinstance(env_reward, torch.Tensor) and env_reward.numel() == value.numel():
+                value = value.reshape(env_reward.shape)
+            tensordict.set(self.reward_key, value)
+        if potential is not None:
+            tensordict.set(self.potential_key, potential)
         return tensordict
 
     # ----------------------------------------------------------------------- transform entry points
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.mode == "shaped":
+            raise RuntimeError(
+                f"{type(self).__name__}(mode='shaped') needs the transition's first state: call it on a "
+                "TensorDict with a 'next' entry, or use mode='satisfaction'"
+            )
         return self._write(next_tensordict, reward=True)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        previous = tensordict if self.mode == "shaped" else None
+        return self._write(next_tensordict, reward=True, previous=previous)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._write(tensordict_reset, reward=False)
@@ -172,10 +252,17 @@ class SceneGraphReward(Transform):
         next_td = tensordict.get("next", None)
         if isinstance(next_td, TensorDictBase) and self.scene_key in next_td.keys(True):
             root = instruction_texts(tensordict.get(self.instruction_key, None))
-            self._write(next_td, reward=True, fallback=next(iter(sorted(root)), None))
+            fallback = next(iter(sorted(root)), None)
             if self.scene_key in tensordict.keys(True):
                 self._write(tensordict, reward=False)
+            previous = tensordict if self.mode == "shaped" else None
+            self._write(next_td, reward=True, fallback=fallback, previous=previous)
             return tensordict
+        if self.mode == "shaped":
+            raise ValueError(
+                f"{type(self).__name__}(mode='shaped') rewards transitions: the data has a {self.scene_key!r} "
+                "but no ('next', scene) entry; use mode='satisfaction' to reward single states"
+            )
         return self._write(tensordict, reward=True)
 
     # ------------------------------------------------------------------------------------ specs
@@ -210,6 +297,10 @@ class SceneGraphReward(Transform):
             for n in names
         }
         observation_spec[self.breakdown_key] = Composite(leaves, shape=batch, device=device)
+        if self.mode == "shaped":
+            observation_spec[self.potential_key] = Unbounded(
+                shape=(*batch, 1), dtype=torch.get_default_dtype(), device=device
+            )
         return observation_spec
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
@@ -218,6 +309,9 @@ class SceneGraphReward(Transform):
             shape, device = reward_spec[key].shape, reward_spec[key].device
         else:
             shape, device = (*reward_spec.shape, 1), reward_spec.device
+        if self.mode == "shaped":  # the shaping term is bounded by the workspace only
+            reward_spec[key] = Unbounded(shape=shape, device=device, dtype=torch.get_default_dtype())
+            return reward_spec
         reward_spec[key] = Bounded(
             low=min(0.0, self.scale), high=max(0.0, self.scale), shape=shape, device=device,
             dtype=torch.get_default_dtype(),

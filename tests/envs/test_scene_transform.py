@@ -62,15 +62,24 @@ def test_scene_equals_the_project_envs_on_the_same_seed_and_actions(ours, make):
         theirs.close()
 
 
-def test_scene_graph_reward_runs_on_a_gym_wrapped_env():
-    env = TransformedEnv(GymWrapper(BatchedActionSpace(_raw())), Compose(SceneState(), SceneGraphReward(TASK)))
+@pytest.mark.parametrize("mode", ["satisfaction", "shaped"])
+def test_scene_graph_reward_runs_on_a_gym_wrapped_env(mode):
+    env = TransformedEnv(
+        GymWrapper(BatchedActionSpace(_raw())), Compose(SceneState(), SceneGraphReward(TASK, mode=mode))
+    )
     try:
         check_env_specs(env)
         td = env.rollout(3)
         reward = td["next", "reward"]
         assert reward.shape == td["next", "done"].shape[:-1] + env.reward_spec.shape[1:]
-        assert ((reward > 0) & (reward <= 1)).all()
         assert set(td["next", "scene_reward"].keys()) == {"on_top_cubeA_cubeB", "released_cubeA"}
+        if mode == "satisfaction":
+            assert ((reward > 0) & (reward <= 1)).all()
+        else:  # each step's shaping reads the potential the step before wrote
+            phi = torch.cat([td["scene_potential"][..., :1, :], td["next", "scene_potential"]], dim=-2)
+            mean = (td["next", "scene_reward", "on_top_cubeA_cubeB"] + td["next", "scene_reward", "released_cubeA"]) / 2
+            expected = mean + 10.0 * (0.99 * phi[..., 1:, :] - phi[..., :-1, :])
+            assert torch.allclose(reward, expected.reshape(reward.shape), atol=1e-5)
     finally:
         env.close()
 

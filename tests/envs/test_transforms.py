@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer, Unbounded
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -16,7 +16,14 @@ BREAKDOWN = ("on_top_cubeA_cubeB", "released_cubeA")
 
 @pytest.fixture(scope="module")
 def env():
-    e = TransformedEnv(ManiSkillEnv("StackCube-v1"), SceneGraphReward("StackCube-v1"))
+    e = TransformedEnv(ManiSkillEnv("StackCube-v1"), SceneGraphReward("StackCube-v1", mode="satisfaction"))
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def shaped_env():
+    e = TransformedEnv(ManiSkillEnv("StackCube-v1"), SceneGraphReward("StackCube-v1", discount=1.0))
     yield e
     e.close()
 
@@ -87,7 +94,7 @@ class TestOnStoredData:
         del stored["scene_reward"], stored["next", "scene_reward"]
         buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(16), batch_size=5)
         buffer.extend(stored)
-        buffer.append_transform(SceneGraphReward("StackCube-v1"))
+        buffer.append_transform(SceneGraphReward("StackCube-v1", mode="satisfaction"))
         sample = buffer.sample()
         index = sample["index"]
         assert torch.allclose(sample["next", "reward"], rollout["next", "reward"][index])
@@ -96,7 +103,7 @@ class TestOnStoredData:
             assert torch.allclose(sample["scene_reward", key], rollout["scene_reward", key][index])
 
     def test_plain_tensordict_with_a_scene(self):
-        reward = SceneGraphReward("StackCube-v1")
+        reward = SceneGraphReward("StackCube-v1", mode="satisfaction")
         stacked = reward(TensorDict(scene=_scene((0.0, 0.0, 0.06)), batch_size=[1]))
         assert stacked["reward"].item() == pytest.approx(1.0)
         held = reward(TensorDict(scene=_scene((0.0, 0.0, 0.06), opening=0.04, tcp=(0.0, 0.0, 0.06)), batch_size=[1]))
@@ -104,13 +111,15 @@ class TestOnStoredData:
         assert held["reward"].item() < 1.0
 
     def test_fixed_relations_and_scale(self):
-        reward = SceneGraphReward(relations=[Relation("left_of", "cubeA", "cubeB")], reward_key="shaped", scale=2.0)
+        reward = SceneGraphReward(
+            relations=[Relation("left_of", "cubeA", "cubeB")], reward_key="shaped", scale=2.0, mode="satisfaction"
+        )
         td = reward(TensorDict(scene=_scene((0.0, 0.1, 0.02)), batch_size=[1]))
         assert td["shaped"].item() == pytest.approx(2.0) and "reward" not in td.keys()
         assert list(td["scene_reward"].keys()) == ["left_of_cubeA_cubeB"]
 
     def test_mixed_instructions_must_share_relations(self):
-        reward = SceneGraphReward("StackCube-v1")
+        reward = SceneGraphReward("StackCube-v1", mode="satisfaction")
         scenes = torch.cat([_scene((0.0, 0.0, 0.06)), _scene((0.0, 0.0, 0.06))])
         td = TensorDict(scene=scenes, batch_size=[2])
         td["instruction"] = ["stack the red cube on the green cube", "put the red block onto the green one"]
@@ -130,4 +139,87 @@ def test_data_without_a_scene_is_refused_naming_the_key_and_the_fix():
     from forge_tree.envs.transforms import MissingSceneError
 
     with pytest.raises(MissingSceneError, match=r"'scene' entry, but the data has none.*SceneState"):
-        SceneGraphReward("StackCube-v1")(TensorDict(observation=torch.zeros(1, 3), batch_size=[1]))
+        SceneGraphReward("StackCube-v1", mode="satisfaction")(TensorDict(observation=torch.zeros(1, 3), batch_size=[1]))
+
+
+class TestShaped:
+    """``mode="shaped"``: the satisfaction reward plus ``potential_scale * (discount Phi(s') - Phi(s))``."""
+
+    def test_specs(self, shaped_env):
+        check_env_specs(shaped_env)
+        assert isinstance(shaped_env.reward_spec, Unbounded)
+        assert shaped_env.observation_spec["scene_potential"].shape == (1, 1)
+
+    def test_demo_replay_telescopes_to_the_potential_gained(self, shaped_env, stackcube_episodes):
+        episode = stackcube_episodes[0]
+        shaped_env.set_seed(episode.seed)
+        td = shaped_env.reset()
+        first = td["scene_potential"].item()
+        shaping, potentials = 0.0, [first]
+        for action in episode.actions:
+            td["action"] = torch.as_tensor(action).reshape(1, -1)
+            td = shaped_env.step(td)
+            nxt = td["next"]
+            satisfied = torch.stack([nxt["scene_reward", k] for k in BREAKDOWN]).mean().item()
+            shaping += nxt["reward"].item() - satisfied
+            potentials.append(nxt["scene_potential"].item())
+            td = nxt.clone()
+        # discount 1: the shaping terms sum to 10 per metre times Phi(last) - Phi(first)
+        assert shaping == pytest.approx(10.0 * (potentials[-1] - first), abs=1e-4)
+        assert potentials[-1] > -0.01 and first < -0.1  # a solved demo ends near Phi = 0
+
+    def test_transition_equals_the_discounted_potential_difference(self):
+        reward = SceneGraphReward("StackCube-v1", discount=0.9, potential_scale=3.0)
+        before = _scene((0.1, 0.0, 0.02), tcp=(0.1, 0.0, 0.2))
+        after = _scene((0.1, 0.0, 0.02), tcp=(0.1, 0.0, 0.1))
+        td = reward(TensorDict(scene=before, next=TensorDict(scene=after, batch_size=[1]), batch_size=[1]))
+        adapter = reward.adapter
+        phi = [adapter(s, None).progress_potential(adapter.success_predicates).item() for s in (before, after)]
+        # by hand: on_top 10 cm off (7.2 cm past its tolerance) and 4 cm low (3.5 cm past it); released holds;
+        # the TCP 18 then 8 cm above cubeA's grasp point while on_top is unmet
+        horizontal = 0.1 - (0.02 * 2**0.5 + 0.005)
+        assert phi[0] == pytest.approx(-(horizontal + 0.035 + 0.18), abs=1e-4)
+        assert phi[1] == pytest.approx(-(horizontal + 0.035 + 0.08), abs=1e-4)
+        mean = torch.stack([td["next", "scene_reward", k] for k in BREAKDOWN]).mean().item()
+        assert td["next", "reward"].item() == pytest.approx(mean + 3.0 * (0.9 * phi[1] - phi[0]), abs=1e-5)
+        assert td["scene_potential"].item() == pytest.approx(phi[0], abs=1e-6)
+
+    def test_stored_transitions_read_the_first_potential_or_judge_it(self):
+        reward = SceneGraphReward("StackCube-v1")
+        before, after = _scene((0.1, 0.0, 0.02)), _scene((0.05, 0.0, 0.06))
+        judged = reward(TensorDict(scene=before, next=TensorDict(scene=after, batch_size=[1]), batch_size=[1]))
+        written = TensorDict(
+            scene=before, scene_potential=judged["scene_potential"].clone(),
+            next=TensorDict(scene=after, batch_size=[1]), batch_size=[1],
+        )
+        assert torch.equal(reward(written)["next", "reward"], judged["next", "reward"])
+
+    def test_the_potential_rises_as_cubeA_is_carried_onto_cubeB(self):
+        adapter = SceneGraphReward("StackCube-v1").adapter
+        path = [(0.1, 0.0, 0.02), (0.1, 0.0, 0.08), (0.05, 0.0, 0.08), (0.0, 0.0, 0.06)]
+        phi = [adapter(_scene(p, opening=0.04, tcp=p), None).progress_potential(adapter.success_predicates).item()
+               for p in path]
+        assert phi == sorted(phi) and phi[0] < phi[-1]
+
+    def test_a_single_state_is_refused(self):
+        with pytest.raises(ValueError, match=r"mode='shaped'.*rewards transitions.*mode='satisfaction'"):
+            SceneGraphReward("StackCube-v1")(TensorDict(scene=_scene((0.0, 0.0, 0.06)), batch_size=[1]))
+
+    @pytest.mark.parametrize("kwargs, match", [
+        ({"mode": "dense"}, "mode must be one of"), ({"discount": 0.0}, r"discount must be in \(0, 1\]"),
+    ])
+    def test_bad_options_are_refused(self, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            SceneGraphReward("StackCube-v1", **kwargs)
+
+
+def test_predicates_given_with_a_task_are_honoured():
+    from forge_tree.modules.scene.options import PredicateOptions
+
+    scene = TensorDict(scene=_scene((0.03, 0.0, 0.06)), batch_size=[1])  # 3 cm off: ManiSkill's 3.3 cm tolerates it
+    default = SceneGraphReward("StackCube-v1", mode="satisfaction")(scene.clone())
+    strict = SceneGraphReward(
+        "StackCube-v1", mode="satisfaction", predicates=PredicateOptions(on_top_horizontal_tolerance=0.0)
+    )(scene.clone())
+    assert default["scene_reward", "on_top_cubeA_cubeB"].item() == pytest.approx(1.0)
+    assert strict["scene_reward", "on_top_cubeA_cubeB"].item() < 0.1

@@ -19,6 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from forge_tree.modules.robot.rotations import quaternion_to_matrix
+from forge_tree.modules.scene.collision import safe_norm
 from forge_tree.modules.scene import predicates as P
 from forge_tree.modules.scene.options import PredicateOptions
 
@@ -374,6 +375,56 @@ class SceneGraph:
     def satisfaction(self, tolerances: PredicateOptions, state: SceneState | None = None) -> Tensor:
         """``sat_r = 2 sigmoid(-gamma phi_r)`` in ``(0, 1]`` of every relation, ``[..., R]``."""
         return P.satisfaction(self.violations(tolerances, state), self.gammas(tolerances))
+
+    def progress_potential(
+        self, tolerances: PredicateOptions, state: SceneState | None = None, *, violations: Tensor | None = None
+    ) -> Tensor:
+        """``Phi = -sum_r (w_r phi_r + (1 - sat_r) d_r)``, ``[...]``: how far the scene is from the goal.
+
+        ``phi_r`` is each relation's violation (:meth:`violations`), weighted by
+        ``w_r = gamma_r / tolerances.gamma`` so that angular relations count in metres' units, and
+        ``d_r`` the distance from the TCP to the grasp point of the relation's first node when it is
+        an object (``0`` for the gripper or the goal), counted while the relation is unmet
+        (``sat_r`` of :meth:`satisfaction`). The reach term is what makes the potential rise before
+        an object moves: along a demonstration the TCP first closes on the object, then the object
+        closes on its goal. Zero when every relation holds with the TCP anywhere; no saturation at
+        any distance.
+
+        Args:
+            tolerances: what each relation tolerates.
+            state: the state to judge, batch ``[*S, *B]``; default the current scene.
+
+        Keyword Args:
+            violations: :meth:`violations` of that state with these tolerances, where the caller
+                has them already.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> box = lambda x, y, z: TensorDict(position=torch.tensor([x, y, z]),
+            ...     orientation=torch.tensor([1.0, 0, 0, 0]), half_size=torch.full((3,), 0.02))
+            >>> scene = TensorDict(cubeA=box(0.1, 0.0, 0.02), cubeB=box(0.0, 0.1, 0.02),
+            ...     tcp_position=torch.tensor([0.1, 0.0, 0.32]), tcp_orientation=torch.tensor([0.0, 1, 0, 0]),
+            ...     gripper_opening=torch.tensor([0.08]))
+            >>> graph = SceneGraph.from_scene(scene, [Relation("on_top", "cubeA", "cubeB")])
+            >>> graph.progress_potential(PredicateOptions())  # -(0.1514 violated + 0.30 m of reach)
+            tensor(-0.4514)
+        """
+        state = self.state() if state is None else state
+        ndim = state.tcp_position.dim() - 1
+        potential = state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
+        if not self.relations:
+            return potential
+        violation = self.violations(tolerances, state) if violations is None else violations
+        gammas = self.gammas(tolerances)
+        unmet = 1.0 - P.satisfaction(violation, gammas)
+        weights = gammas / float(tolerances.gamma)
+        for i, relation in enumerate(self.relations):
+            potential = potential - weights[i] * violation[..., i]
+            if relation.a in self._index:
+                reach = safe_norm(self._grasp_point(relation.a, state, ndim) - state.tcp_position)
+                potential = potential - unmet[..., i] * reach
+        return potential
 
     def gammas(self, tolerances: PredicateOptions) -> Tensor:
         """``[R]`` sharpness of each relation (angular ones use ``angular_gamma``)."""

@@ -203,3 +203,29 @@ def test_the_graph_holds_no_tolerances_they_are_the_callers():
     assert graph.violations(PredicateOptions(near_radius=0.025)).item() == pytest.approx(0.015, abs=1e-6)
     assert graph.violations(PredicateOptions(near_radius=0.05)).item() == 0.0
     assert not hasattr(graph, "predicate_options") and not hasattr(graph, "weights")
+
+
+def test_progress_potential_adds_each_unmet_relations_reach_to_its_violation():
+    scene = _scene(tcp=(0.1, 0.0, 0.2), cubeA=(0.1, 0.0, 0.02), cubeB=(0.0, 0.0, 0.02),
+                   goal=(0.3, 0.0, 0.1))
+    options = PredicateOptions()
+    relations = [Relation("on_top", "cubeA", "cubeB"), Relation("near", "gripper", "goal")]
+    graph = SceneGraph.from_scene(scene, relations)
+    # on_top: 10 cm off (2 cm tolerated) and 4 cm low (1 cm tolerated): 0.11, unmet, TCP 18 cm from cubeA;
+    # near(gripper, goal): |(0.2, 0, -0.1)| - 2.5 cm, and a gripper subject adds no reach
+    near = math.hypot(0.2, 0.1) - options.near_radius
+    assert graph.progress_potential(options).item() == pytest.approx(-(0.11 + 0.18 + near), abs=1e-5)
+    met = SceneGraph.from_scene(_scene(tcp=(0.3, 0.0, 0.1), cubeA=(0.0, 0.0, 0.06), cubeB=(0.0, 0.0, 0.02),
+                                       goal=(0.3, 0.0, 0.1)), relations)
+    assert met.progress_potential(options).item() == pytest.approx(0.0, abs=1e-4)  # the TCP away counts nothing
+
+
+def test_progress_potential_pulls_the_tcp_to_the_object_it_must_move():
+    graph = SceneGraph.from_scene(_scene(cubeA=(0.1, 0.0, 0.02), cubeB=(0.0, 0.0, 0.02)),
+                                  [Relation("on_top", "cubeA", "cubeB")])
+    state = graph.state()
+    tcp = state.tcp_position.clone().requires_grad_(True)
+    potential = graph.progress_potential(PredicateOptions(), state._replace(tcp_position=tcp))
+    (grad,) = torch.autograd.grad(potential, tcp)
+    toward = torch.tensor([0.1, 0.0, 0.02]) - tcp.detach()
+    assert torch.allclose(grad, toward / toward.norm(), atol=1e-3)  # ascent moves the TCP straight to cubeA
