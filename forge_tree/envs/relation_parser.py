@@ -10,8 +10,8 @@ What a clause means, as relations on the *final* state:
 - placing verbs (stack, put, place, set, drop, lay, move) with ``on``, ``in``, ``left of``,
   ``next to`` add ``released(X)``: a placed object has been let go of (ManiSkill's stacking tasks
   count a cube as placed only once the gripper has released it);
-- ``move X to Y`` / ``pick up X and move it to Y`` give ``near(X, Y)`` only: the object may still be
-  held there (PickCube's success holds the cube at the goal);
+- ``move X to Y`` / ``push X to Y`` / ``pick up X and move it to Y`` give ``near(X, Y)`` only: the
+  object may still be held there (PickCube's success holds the cube at the goal);
 - ``insert`` / ``plug`` give ``near(X, goal), aligned_with(X, Y), inserted(X, Y)`` where the scene
   has a goal node (ManiSkill's insertion tasks define the goal as X's pose once inserted; ``in``
   judges X's centre, which an inserted peg leaves outside the hole; ``inserted`` judges X's end and
@@ -41,7 +41,7 @@ PHRASINGS: tuple[str, ...] = (
     "(put/place) X next to / beside Y -> near(X, Y) [+ released(X) with a verb]",
     "insert/plug X into Y -> near(X, goal), aligned_with(X, Y), inserted(X, Y) (without a goal: in(X, Y), aligned_with(X, Y))",
     "put/place/drop X in(to) Y -> in(X, Y), released(X)",
-    "pick up X and move it to the goal / move X to Y -> near(X, Y)",
+    "pick up X and move it to the goal / move (push) X to Y -> near(X, Y)",
     "pick up / grasp / lift X -> grasped(X)",
     "align X with Y -> aligned_with(X, Y)",
 )
@@ -49,7 +49,7 @@ _JOINERS = "clauses join with ',', ';', 'then', 'and then', or 'and' before a ve
 
 _PLACE = r"(?:stack|put|place|set|drop|lay|move|position)"
 _PICK = r"(?:pick\s+up|pick|grab|grasp|lift|hold)"
-_CARRY = r"(?:move|bring|carry|take|transport|put|place)"
+_CARRY = r"(?:move|bring|carry|take|transport|put|place|push|slide)"
 _INSERT = r"(?:insert|plug|push|slide|fit)"
 _VERBS = (
     "stack", "put", "place", "set", "drop", "lay", "move", "position", "pick", "grab", "grasp", "lift",

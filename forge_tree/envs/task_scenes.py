@@ -105,6 +105,16 @@ TASK_SCENES: dict[str, TaskScene] = {
             predicates=PredicateOptions(near_radius=0.01),
             success_predicates=PredicateOptions(near_radius=0.025),
         ),
+        # cube's xy within goal_radius = 0.1 of the goal region's centre (1 mm above the table): `near`
+        # judges 3-D distance, the cube's centre 1.9 cm above the region's, within 2 mm of the same disc
+        TaskScene(
+            "PushCube-v1",
+            subject="cube",
+            target=_to_goal,
+            aliases={"block": "cube", "target": "goal"},
+            predicates=PredicateOptions(near_radius=0.05),
+            success_predicates=PredicateOptions(near_radius=0.1),
+        ),
         # |xy offset| <= |half_size_xy| + 0.005, |dz - 0.04| <= 0.005, A not grasped (and A static)
         TaskScene(
             "StackCube-v1",

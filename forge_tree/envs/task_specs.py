@@ -79,6 +79,13 @@ TASKS: dict[str, TaskSpec] = {
             max_episode_steps=100,
         ),
         TaskSpec(
+            env_id="PushCube-v1",
+            instruction="push the cube to the goal position",
+            objects=(ObjectSpec("cube", _actor("obj", lambda e: [float(e.cube_half_size)] * 3)),),
+            goal=lambda e: e.goal_region.pose.p,
+            max_episode_steps=100,
+        ),
+        TaskSpec(
             env_id="StackCube-v1",
             instruction="stack the red cube on top of the green cube",
             objects=(

@@ -23,6 +23,7 @@ from forge_tree.modules.scene.scorer import PlanScorer
 R = Relation
 TASK_RELATIONS = {
     "PickCube-v1": [R("near", "cube", "goal")],
+    "PushCube-v1": [R("near", "cube", "goal")],
     "StackCube-v1": [R("on_top", "cubeA", "cubeB"), R("released", "cubeA")],
     "StackPyramid-v1": [
         R("near", "cubeA", "cubeB"), R("released", "cubeA"),
