@@ -105,6 +105,13 @@ def _check_finite(name: str, key: str, value: Tensor) -> None:
         raise ValueError(f"scene node {name!r} has a non-finite {key}: {value.tolist()}")
 
 
+def _check_all_finite(entries: list[tuple[str, str, Tensor]]) -> None:
+    """:func:`_check_finite` of every ``(name, key, value)``, in one reduction where all are finite."""
+    if entries and not torch.isfinite(torch.cat([value.reshape(-1) for _, _, value in entries])).all():
+        for entry in entries:
+            _check_finite(*entry)
+
+
 class SceneGraph:
     """Objects, gripper and table with poses and sizes, and the task's goal relations.
 
@@ -195,6 +202,7 @@ class SceneGraph:
             if key not in scene.keys():
                 raise KeyError(f"scene lacks {key!r}; its keys are {sorted(scene.keys())}")
         dtype = scene.get(names[0]).get("position").dtype
+        checked: list[tuple[str, str, Tensor]] = []
         per_object = []
         for name in names:
             node = scene.get(name)
@@ -207,16 +215,20 @@ class SceneGraph:
                     raise ValueError(
                         f"scene node {name!r}: {key} has shape {tuple(value.shape)}, expected [..., {size}]"
                     )
-                _check_finite(name, key, value)
+                checked.append((name, key, value))
                 entries[key] = value
+            per_object.append(entries)
+        _check_all_finite(checked)
+        for name, entries in zip(names, per_object):
             if (entries["half_size"] < 0).any():
                 raise ValueError(
                     f"scene node {name!r} has a negative half_size: {entries['half_size'].tolist()}"
                 )
             entries["orientation"] = _normalized_quaternion(name, entries["orientation"])
-            per_object.append(TensorDict(entries, batch_size=scene.batch_size))
+        per_object = [TensorDict(entries, batch_size=scene.batch_size) for entries in per_object]
         objects = torch.stack(per_object, dim=scene.batch_dims)
 
+        checked = []
         gripper_entries = {}
         for key, scene_key, size in (
             ("position", "tcp_position", 3),
@@ -226,22 +238,23 @@ class SceneGraph:
             value = scene.get(scene_key).to(dtype)
             if value.shape[-1:] != torch.Size([size]):
                 raise ValueError(f"scene {scene_key} has shape {tuple(value.shape)}, expected [..., {size}]")
-            _check_finite(GRIPPER, key, value)
+            checked.append((GRIPPER, key, value))
             gripper_entries[key] = value
         gripper_entries["opening"] = gripper_entries["opening"][..., 0]
         if "arm_joints" in scene.keys():  # optional: only a tracking rollout reads it
             value = scene.get("arm_joints").to(dtype)
             if value.shape[-1:] != torch.Size([7]):
                 raise ValueError(f"scene arm_joints has shape {tuple(value.shape)}, expected [..., 7]")
-            _check_finite(GRIPPER, "arm_joints", value)
+            checked.append((GRIPPER, "arm_joints", value))
             gripper_entries["arm_joints"] = value
-        gripper_entries["orientation"] = _normalized_quaternion(GRIPPER, gripper_entries["orientation"])
-        gripper = TensorDict(gripper_entries, batch_size=scene.batch_size)
-
         goal = None
         if "goal_position" in scene.keys():
             goal = scene.get("goal_position").to(dtype)
-            _check_finite(GOAL, "position", goal)
+            checked.append((GOAL, "position", goal))
+        _check_all_finite(checked)
+        gripper_entries["orientation"] = _normalized_quaternion(GRIPPER, gripper_entries["orientation"])
+        gripper = TensorDict(gripper_entries, batch_size=scene.batch_size)
+
         return cls(objects, gripper, names, relations, goal_position=goal)
 
     # ----------------------------------------------------------------------------------- validation
