@@ -74,7 +74,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     ckpt_dir = out_dir / "checkpoints"
     env = make_rl_env(
         str(cfg.env_id), reward=str(cfg.reward), control_mode=str(cfg.control_mode),
-        max_episode_steps=cfg.max_episode_steps, discount=float(cfg.gamma), num_workers=int(cfg.num_workers),
+        max_episode_steps=cfg.max_episode_steps, num_workers=int(cfg.num_workers),
     )
     env.set_seed(int(cfg.seed))
     observation_dim = env.observation_spec["observation"].shape[-1]
@@ -98,8 +98,11 @@ def train(cfg: DictConfig) -> dict[str, float]:
         log.info("resumed %s at %d frames", found, frames)
     exp_name = exp_name or generate_exp_name("ppo", f"{cfg.env_id}_{cfg.reward}")
     logger = None
-    if cfg.logger:
-        logger = get_logger(str(cfg.logger), logger_name=str(out_dir / "logs"), experiment_name=exp_name)
+    if cfg.logger.backend:
+        kwargs = {"wandb_kwargs": {"project": cfg.logger.project}} if cfg.logger.backend == "wandb" else {}
+        logger = get_logger(
+            str(cfg.logger.backend), logger_name=str(out_dir / "logs"), experiment_name=exp_name, **kwargs
+        )
     remaining = int(cfg.frames) - frames
     if remaining <= 0:
         log.info("%s already holds %d frames", ckpt_dir, frames)

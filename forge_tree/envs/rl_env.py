@@ -25,7 +25,7 @@ def make_rl_env(
     reward: str = "shaped",
     control_mode: str = "pd_ee_delta_pos",
     max_episode_steps: int | None = None,
-    discount: float = 0.99,
+    discount: float = 1.0,
     num_workers: int = 1,
 ) -> EnvBase:
     """A ManiSkill task as a TorchRL env for an RL agent, rewarded by ``reward``.
@@ -41,7 +41,7 @@ def make_rl_env(
         reward: a key of :data:`RL_REWARDS`.
         control_mode: ManiSkill's controller.
         max_episode_steps: ``None``: the task spec's.
-        discount: the agent's discount, which the shaped reward's shaping term must share.
+        discount: the shaped reward's shaping discount (:class:`SceneGraphReward`'s).
         num_workers: ``> 1``: a :class:`~torchrl.envs.ParallelEnv` of that many processes.
 
     Examples:

@@ -34,12 +34,15 @@ class SceneGraphReward(Transform):
     Two modes:
 
     - ``"shaped"`` (default): ``reward = scale * mean_r sat_r(s') + potential_scale * (discount *
-      Phi(s') - Phi(s))``, potential-based shaping (Ng et al., 1999: it leaves the optimal policy of
-      the satisfaction reward unchanged for an agent with that ``discount``) over
+      Phi(s') - Phi(s))``, shaping by
       :meth:`~forge_tree.modules.scene.graph.SceneGraph.progress_potential`, which keeps rising with
       the task's progress at any distance (metres of violation plus the TCP's reach to each unmet
-      relation's object). ``Phi`` is written under ``potential_key`` at reset and at every step, so
-      the next step reads ``Phi(s)`` instead of judging the scene twice;
+      relation's object). With ``discount`` equal to the agent's it is potential-based shaping (Ng
+      et al., 1999), which leaves the optimal policy unchanged, but ``(1 - discount) * |Phi|`` is then
+      paid at every step for being far from the goal; the default ``discount = 1`` pays progress
+      only (with PPO at gamma 0.8 on PushCube it learned, the agent's discount did not:
+      ``docs/results.md``). ``Phi`` is written under ``potential_key`` at reset and at every step,
+      so the next step reads ``Phi(s)`` instead of judging the scene twice;
     - ``"satisfaction"``: ``reward = scale * mean_r sat_r`` only, ``sat_r = 2 sigmoid(-gamma phi_r)``
       in ``(0, 1]``: 1 exactly when every goal relation holds, decaying over about ``1 / gamma`` (1 cm
       at the default ``gamma = 100``) of violation, so nearly 0 beyond a few centimetres.
@@ -71,7 +74,8 @@ class SceneGraphReward(Transform):
         predicates: tolerances the relations are judged with (default: the task's success tolerances
             with an adapter, :class:`PredicateOptions` with fixed relations).
         mode: ``"shaped"`` or ``"satisfaction"``.
-        discount: the agent's discount ``gamma`` of the shaping term (``"shaped"`` only).
+        discount: the discount of the shaping term (``"shaped"`` only); the agent's for
+            policy-invariant shaping.
         potential_scale: reward per metre of progress (``"shaped"`` only).
         instruction: used where the data carries none; with an adapter, also fixes the breakdown names
             (default: the parent env's instruction spec, else the task's instruction).
@@ -97,7 +101,7 @@ class SceneGraphReward(Transform):
         >>> def held(x):
         ...     s = scene.clone(); s["cubeA", "position"][0] = torch.tensor([x, 0.0, 0.02])
         ...     s["tcp_position"][0] = torch.tensor([x, 0.0, 0.02]); return s
-        >>> shaped = SceneGraphReward(relations=[Relation("on_top", "cubeA", "cubeB")], discount=1.0)
+        >>> shaped = SceneGraphReward(relations=[Relation("on_top", "cubeA", "cubeB")])
         >>> step = shaped(TensorDict(scene=held(0.10), next=TensorDict(scene=held(0.09), batch_size=[1]), batch_size=[1]))
         >>> step["next", "reward"]  # sat_r is 1e-4 at 10 cm of violation; 1 cm of it gained, x 10 per metre
         tensor([[0.1001]])
@@ -125,7 +129,7 @@ class SceneGraphReward(Transform):
         potential_key: NestedKey = "scene_potential",
         scale: float = 1.0,
         mode: RewardMode = "shaped",
-        discount: float = 0.99,
+        discount: float = 1.0,
         potential_scale: float = 10.0,
     ) -> None:
         if (scene_graph is None) == (relations is None):

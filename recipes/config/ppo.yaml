@@ -1,6 +1,10 @@
 # PPO on a ManiSkill task (recipes/ppo.py); the defaults follow ManiSkill's PPO baseline where a CPU allows.
 #   python recipes/ppo.py env_id=PickCube-v1 reward=shaped
 #   python recipes/ppo.py env_id=PickCube-v1 reward=dense out_dir=runs/ppo/pick_dense
+defaults:
+  - logger: csv           # the config group df_train uses: csv | tensorboard | wandb | none
+  - _self_
+
 env_id: PickCube-v1
 reward: shaped            # shaped | satisfaction (the scene graph's) | dense | sparse (ManiSkill's own)
 control_mode: pd_ee_delta_pos
@@ -14,7 +18,7 @@ frames_per_batch: 2000
 epochs: 4
 minibatch_size: 200
 lr: 3.0e-4
-gamma: 0.8                # also the shaped reward's discount
+gamma: 0.8
 gae_lambda: 0.9
 clip_epsilon: 0.2
 entropy_coef: 0.0
@@ -23,7 +27,6 @@ max_grad_norm: 0.5
 hidden: [256, 256, 256]
 
 checkpoint_every: 10      # batches
-logger: csv               # csv | tensorboard | wandb | null
 progress: true
 out_dir: runs/ppo/${env_id}/${reward}
 resume: false

@@ -78,7 +78,7 @@ def test_scene_graph_reward_runs_on_a_gym_wrapped_env(mode):
         else:  # each step's shaping reads the potential the step before wrote
             phi = torch.cat([td["scene_potential"][..., :1, :], td["next", "scene_potential"]], dim=-2)
             mean = (td["next", "scene_reward", "on_top_cubeA_cubeB"] + td["next", "scene_reward", "released_cubeA"]) / 2
-            expected = mean + 10.0 * (0.99 * phi[..., 1:, :] - phi[..., :-1, :])
+            expected = mean + 10.0 * (phi[..., 1:, :] - phi[..., :-1, :])
             assert torch.allclose(reward, expected.reshape(reward.shape), atol=1e-5)
     finally:
         env.close()
@@ -97,9 +97,9 @@ def test_a_missing_scene_is_refused_when_the_env_is_built():
 def test_the_task_comes_from_the_env_or_is_refused_by_name():
     state = SceneState()
     assert state.task is None
-    env = TransformedEnv(GymWrapper(BatchedActionSpace(_raw("PushCube-v1"))), state)
+    env = TransformedEnv(GymWrapper(BatchedActionSpace(_raw("PullCube-v1"))), state)
     try:
-        with pytest.raises(ValueError, match=r"'PushCube-v1'.*SceneState\(task=TaskSpec"):
+        with pytest.raises(ValueError, match=r"'PullCube-v1'.*SceneState\(task=TaskSpec"):
             env.reset()
     finally:
         env.close()

@@ -23,7 +23,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def shaped_env():
-    e = TransformedEnv(ManiSkillEnv("StackCube-v1"), SceneGraphReward("StackCube-v1", discount=1.0))
+    e = TransformedEnv(ManiSkillEnv("StackCube-v1"), SceneGraphReward("StackCube-v1"))
     yield e
     e.close()
 
