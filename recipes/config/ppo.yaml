@@ -9,7 +9,7 @@ env_id: PickCube-v1
 reward: shaped            # shaped | satisfaction (the scene graph's) | dense | sparse (ManiSkill's own)
 control_mode: pd_ee_delta_pos
 max_episode_steps: 50     # ManiSkill's PPO episode length for PickCube and PushCube
-num_workers: 2            # ManiSkill envs in a TorchRL ParallelEnv (CPU backend: one per process)
+num_workers: 1            # > 1: a TorchRL ParallelEnv of that many ManiSkill envs (CPU backend: one per process)
 num_threads: 1            # torch threads of the learner
 seed: 0
 
