@@ -64,7 +64,7 @@ class SceneGraphReward(Transform):
     unless ``predicates`` is given), or fixed (``relations=...``), for any env whose ``scene`` entry
     follows ``docs/interfaces.md``. On stored data a transition's ``Phi(s)`` is read from its root
     (``potential_key``, else judged from the root ``scene``). ``Phi`` of a terminal ``s'`` is not
-    zeroed: ManiSkill's episodes end by truncation.
+    zeroed; where an episode ends on success every relation holds, so ``Phi(s')`` is 0 there anyway.
 
     Args:
         scene_graph: a task id or :class:`~forge_tree.envs.scenes.SceneAdapter`; ``None`` with ``relations``.
