@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import gc
+import time
 from datetime import timedelta
 
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -58,12 +61,40 @@ def _worker(rank: int, store: str, out: str) -> None:
     if rank == 0:
         torch.save(loss.head.state_dict(), out)
     dist.barrier()
+    # Free DDP (its reducer holds the process group) while the group is alive, as df_train does:
+    # freed after destroy_process_group, at the worker's return, a rank can hang at exit.
+    del step, ddp
+    gc.collect()
     dist.destroy_process_group()
+
+
+def _run_ranks(store: str, out: str, *, timeout_s: float = 180.0) -> None:
+    """Run both ranks as daemons; past ``timeout_s`` kill them and fail, naming the hung ranks.
+
+    ``mp.spawn`` waits without a deadline, and its non-daemon workers keep the interpreter from
+    exiting: one hung rank would hold the whole suite, past pytest's own timeout.
+    """
+    ctx = mp.get_context("spawn")
+    ranks = [ctx.Process(target=_worker, args=(rank, store, out), daemon=True) for rank in (0, 1)]
+    for p in ranks:
+        p.start()
+    deadline = time.monotonic() + timeout_s
+    for p in ranks:
+        p.join(max(0.0, deadline - time.monotonic()))
+    hung = [rank for rank, p in enumerate(ranks) if p.is_alive()]
+    for p in ranks:
+        if p.is_alive():
+            p.kill()
+            p.join()
+    if hung:
+        pytest.fail(f"DDP ranks {hung} still running after {timeout_s:.0f} s (killed)")
+    failed = {rank: p.exitcode for rank, p in enumerate(ranks) if p.exitcode != 0}
+    assert not failed, f"DDP ranks exited with codes {failed}"
 
 
 def test_ddp_step_equals_the_averaged_single_process_step(tmp_path):
     out = str(tmp_path / "rank0.pt")
-    mp.spawn(_worker, args=(str(tmp_path / "store"), out), nprocs=2, join=True)
+    _run_ranks(str(tmp_path / "store"), out)
 
     reference = _loss(0)
     grads = []
