@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ParallelEnv
 
-__all__ = ["EvaluationPolicy", "run_episodes"]
+__all__ = ["EvaluationPolicy", "run_episode", "run_episodes"]
 
 logger = logging.getLogger(__name__)
 
@@ -101,6 +101,34 @@ def run_episodes(
     finally:
         env.close()
     return records[:num_episodes]
+
+
+def run_episode(
+    env: EnvBase,
+    policy: EvaluationPolicy,
+    *,
+    seed: int,
+    max_steps: int,
+    metrics_fn: MetricsFn | None = None,
+    success_hold_steps: int = 10,
+    record_frames: bool = False,
+    policy_seed: int | None = None,
+) -> dict[str, Any]:
+    """Run one episode on an open env of one sub-env and return its record (the env stays open).
+
+    The episode is the one :func:`run_episodes` runs with one worker for this seed: the env is reset
+    with ``seed``, the policy reset and, with ``policy_seed`` set, reseeded with ``seed + policy_seed``.
+    With ``policy_seed`` the record depends on ``seed`` alone, not on the episodes ``env`` and
+    ``policy`` ran before (where the env rebuilds its scene at each reset: ``reconfigure_on_reset``),
+    so episodes can run on any number of env / policy pairs, in any order
+    (:func:`~forge_tree.evaluation.distributed.run_episodes_on_ray`). The record's keys are those of
+    :func:`run_episodes`.
+    """
+    return _run_round(
+        env, policy, round_seed=seed, n_active=1, max_steps=max_steps, metrics_fn=metrics_fn,
+        success_hold_steps=success_hold_steps, record_frames=record_frames, single=True,
+        policy_seed=None if policy_seed is None else seed + policy_seed,
+    )[0]
 
 
 def _run_round(
