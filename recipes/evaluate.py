@@ -22,14 +22,23 @@ Writes ``<out_dir>/<variant>[_b<budget>].json|csv`` per run, ``summary.md`` (the
 each run ends) and ``success.png`` (success vs budget and vs planning time). Every checkpoint and
 variant is checked before the first episode runs. Until the command ends, each run's finished
 episodes are in ``<out_dir>/<name>.episodes.jsonl``: the same command after a kill skips the runs it
-finished and resumes the one it stopped in (:class:`~forge_tree.evaluation.episode_log.EpisodeLog`;
-a log from other options is refused).
+finished and resumes the one it stopped in, running the seeds its log lacks
+(:class:`~forge_tree.evaluation.episode_log.EpisodeLog`; a log from other options is refused).
+
+``processes=N`` (N > 1) uses N cores: the episodes run on N Ray actors, each with its env and a copy
+of the policy (:func:`~forge_tree.evaluation.distributed.run_episodes_on_ray`; ``ray_address=``
+joins a running Ray cluster instead of starting a local one). Each episode is the one a single
+process plays for its seed, so ``processes`` is no part of a run's identity: a run resumes with
+another ``processes``, and its records equal the serial run's (timings aside). It needs
+``reseed_policy_each_episode`` and ``reconfigure_each_episode`` (else an episode would depend on
+the ones its process played before it) and no ``num_workers`` or ``video``.
 """
 from __future__ import annotations
 
 import json
 import logging
 import os
+from itertools import groupby
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +55,7 @@ from forge_tree.envs.history import observation_history
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for, task_progress
 from forge_tree.envs.task_specs import get_task_spec
+from forge_tree.evaluation.distributed import run_episodes_on_ray
 from forge_tree.evaluation.episode_log import EpisodeLog
 from forge_tree.evaluation.factory import EVALUATION_VARIANTS, HEAD_FOR_VARIANT, load_head, make_policy, make_rules
 from forge_tree.evaluation.metrics import summarize_episodes
@@ -119,6 +129,7 @@ def _command_line_keys() -> list[str]:
 @hydra.main(version_base=None, config_path="config", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     cfg = with_task_settings(cfg, _command_line_keys(), config_dir=CONFIG_DIR)
+    processes = _processes(cfg)
     spec = get_task_spec(cfg.env_id)
     max_steps = int(cfg.max_steps or spec.max_episode_steps)
     runs = _runs(cfg)
@@ -157,9 +168,9 @@ def main(cfg: DictConfig) -> None:
         run_options = _run_options(cfg, read, max_steps, ranks=policy.ranker is not None)
         episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
             **identity, "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": run_options,
-        })
+        }, notes={"processes": processes})  # processes: recorded, not compared (the episodes do not depend on it)
         logged = _resumed(episode_log, cfg)
-        episodes = logged[: int(cfg.episodes)]
+        episodes, seeds_left = _logged_and_left(logged, cfg)
         keep_log = len(logged) > len(episodes)  # a smaller episodes= than was run: report, lose nothing
         if not keep_log:
             episode_log.start(episodes)
@@ -174,20 +185,29 @@ def main(cfg: DictConfig) -> None:
             bar.update(1)
             bar.set_postfix(success=f"{successes}/{bar.n}")
 
-        if len(episodes) < int(cfg.episodes):
+        if seeds_left:
             make_env = _make_env_fn(cfg.env_id, max_steps, bool(cfg.video), bool(cfg.reconfigure_each_episode),
                                     histories[variant], control_modes[variant])
-            episodes += run_episodes(
-                make_env, policy, num_episodes=int(cfg.episodes) - len(episodes), seed=int(cfg.seed) + len(episodes),
-                max_steps=max_steps, num_workers=int(cfg.num_workers), metrics_fn=metrics_fn,
-                success_hold_steps=int(cfg.success_hold_steps), on_episode=on_episode,
-                record_frames=bool(cfg.video) and not episodes,
-                policy_seed=int(cfg.policy.seed) if cfg.reseed_policy_each_episode else None,
-            )
+            common = dict(max_steps=max_steps, metrics_fn=metrics_fn, success_hold_steps=int(cfg.success_hold_steps),
+                          on_episode=on_episode)
+            if processes > 1:
+                episodes += run_episodes_on_ray(
+                    make_env, _PolicyCopy(policy), seeds=seeds_left, processes=processes,
+                    policy_seed=int(cfg.policy.seed), address=cfg.ray_address, **common,
+                )
+            else:
+                for first, count in _seed_ranges(seeds_left):
+                    episodes += run_episodes(
+                        make_env, policy, num_episodes=count, seed=first, num_workers=int(cfg.num_workers),
+                        record_frames=bool(cfg.video) and not episodes,
+                        policy_seed=int(cfg.policy.seed) if cfg.reseed_policy_each_episode else None, **common,
+                    )
+            if int(cfg.num_workers) == 1:  # a resumed log holds its episodes in the order they ended
+                episodes.sort(key=lambda e: e["seed"])
         bar.close()
         if cfg.video and episodes and "frames" in episodes[0]:
             _write_video(out_dir / f"{name}.mp4", episodes[0]["frames"])
-        summary = {**identity, **summarize_episodes(episodes), "options": run_options}
+        summary = {**identity, **summarize_episodes(episodes), "options": run_options, "processes": processes}
         write_run(out_dir, name, summary, episodes)
         if keep_log:
             log.info("kept %s: it holds %d episodes, %s reports the first %d", episode_log.path, len(logged), name,
@@ -220,6 +240,61 @@ def _write_summary(out_dir: Path, rows: list[dict]) -> None:
         tmp = out_dir / f"{name}.tmp"
         tmp.write_text(text)
         os.replace(tmp, out_dir / name)
+
+
+def _processes(cfg: DictConfig) -> int:
+    """``cfg.processes``, refused (before any episode) where N processes would not play the serial run's episodes."""
+    processes = int(cfg.processes)
+    if processes < 1:
+        raise ValueError(f"processes must be >= 1, got {processes}")
+    if processes == 1:
+        return processes
+    if int(cfg.num_workers) > 1:
+        raise ValueError(
+            f"processes={processes} and num_workers={cfg.num_workers} do not combine: both spread episodes over "
+            "processes, and num_workers seeds a ParallelEnv by rounds (records '<round seed>/worker<i>'), which "
+            "episodes played one seed at a time on Ray actors cannot reproduce; use processes=N (the serial "
+            "run's episodes, seed by seed) or num_workers=N alone."
+        )
+    for option in ("reseed_policy_each_episode", "reconfigure_each_episode"):
+        if not cfg[option]:
+            raise ValueError(
+                f"processes={processes} needs {option}=true: without it an episode depends on the episodes its "
+                f"process played before it, so the run would depend on how the seeds fell to the processes; "
+                f"set {option}=true or processes=1."
+            )
+    if cfg.video:
+        raise ValueError(f"processes={processes} records no video; run video=true with processes=1.")
+    return processes
+
+
+class _PolicyCopy:
+    """A picklable ``make_policy`` for the Ray actors: each gets its own copy of ``policy`` (weights
+    included, so a cluster's nodes need no checkpoint files)."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+
+    def __call__(self) -> Any:
+        return self.policy
+
+
+def _logged_and_left(logged: list[dict], cfg: DictConfig) -> tuple[list[dict], list[int]]:
+    """The logged episodes of this command's seeds, and the seeds still to run. Records of a
+    ``num_workers > 1`` run name their round and worker, not a seed: its first logged ones count."""
+    first, count = int(cfg.seed), int(cfg.episodes)
+    if int(cfg.num_workers) > 1:
+        kept = logged[:count]
+        return kept, list(range(first + len(kept), first + count))
+    by_seed = {e["seed"]: e for e in logged}
+    seeds = range(first, first + count)
+    return [by_seed[s] for s in seeds if s in by_seed], [s for s in seeds if s not in by_seed]
+
+
+def _seed_ranges(seeds: list[int]) -> list[tuple[int, int]]:
+    """``(first seed, count)`` of each run of consecutive seeds in ``seeds`` (ascending)."""
+    runs = groupby(enumerate(seeds), key=lambda pair: pair[1] - pair[0])
+    return [(group[0][1], len(group)) for group in (list(g) for _, g in runs)]
 
 
 def _resumed(episode_log: EpisodeLog, cfg: DictConfig) -> list[dict]:

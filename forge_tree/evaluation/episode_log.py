@@ -15,16 +15,21 @@ log = logging.getLogger(__name__)
 class EpisodeLog:
     """Append-only record of a run's finished episodes: ``path`` holds a header line (what decides
     the run's episodes: task, variant, budget, checkpoint, first seed, options), then one episode
-    record per line, each flushed to disk as its episode ends.
+    record per line, each flushed to disk as its episode ends (in the order they end: episodes run
+    on several processes end out of seed order).
 
-    A run killed after ``k`` episodes restarts from its ``k + 1``-th: with the policy reseeded per
-    episode (``reseed_policy_each_episode``) an episode depends on its own seed only, so the resumed
-    run's records equal an uninterrupted run's. A log written with another header is refused, never
-    mixed in. A last line cut short by the kill is dropped (its episode runs again).
+    A killed run restarts with the seeds its log lacks: with the policy reseeded per episode
+    (``reseed_policy_each_episode``) an episode depends on its own seed only, so the resumed run's
+    records equal an uninterrupted run's. A log written with another header is refused, never mixed
+    in; ``notes`` (how the run was run, e.g. on how many processes) are written beside the header and
+    not compared. A last line cut short by the kill is dropped (its episode runs again).
 
     Args:
         path: the log file, ``<out_dir>/<run name>.episodes.jsonl``.
         header: JSON-serializable description of the run.
+
+    Keyword Args:
+        notes: JSON-serializable facts recorded with the header that do not decide the episodes.
 
     Examples:
         >>> import tempfile
@@ -33,7 +38,7 @@ class EpisodeLog:
         >>> run.load()
         []
         >>> run.append({"seed": 100000, "success_any": True})
-        >>> EpisodeLog(path, {"variant": "mctd", "seed": 100000}).load()
+        >>> EpisodeLog(path, {"variant": "mctd", "seed": 100000}, notes={"processes": 2}).load()
         [{'seed': 100000, 'success_any': True}]
         >>> EpisodeLog(path, {"variant": "df", "seed": 100000}).load()  # doctest: +ELLIPSIS
         Traceback (most recent call last):
@@ -41,9 +46,12 @@ class EpisodeLog:
         ValueError: ... was written by a run with other options (variant: 'mctd' there, 'df' here)...
     """
 
-    def __init__(self, path: str | os.PathLike, header: Mapping[str, Any]) -> None:
+    def __init__(
+        self, path: str | os.PathLike, header: Mapping[str, Any], *, notes: Mapping[str, Any] | None = None
+    ) -> None:
         self.path = Path(path)
         self.header = json.loads(json.dumps(header))  # as it reads back from disk
+        self.notes = json.loads(json.dumps(dict(notes or {})))
 
     def load(self) -> list[dict[str, Any]]:
         """The episodes logged so far (none without a log file).
@@ -80,7 +88,7 @@ class EpisodeLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + ".tmp")
         with tmp.open("w") as f:
-            f.write(json.dumps({"header": self.header}) + "\n")
+            f.write(json.dumps({"header": self.header, **({"notes": self.notes} if self.notes else {})}) + "\n")
             for record in records:
                 f.write(json.dumps(record) + "\n")
             f.flush()

@@ -14,6 +14,10 @@ episodes: 20
 seed: 100000              # evaluation seeds are seed, seed+1, ...; demos use seeds from 0 (disjoint)
 max_steps: null           # null: the task spec's evaluation limit (about twice the demo length)
 num_workers: 1            # > 1: a TorchRL ParallelEnv of that many ManiSkill envs
+processes: 1              # > 1: episodes on that many Ray actors (one env and one policy each), the episodes of
+                          # processes=1 seed by seed: not part of a run's identity (a run resumes with another).
+                          # Needs reseed_policy_each_episode and reconfigure_each_episode; not with num_workers > 1
+ray_address: null         # with processes > 1: a running Ray cluster to join (e.g. auto); null starts a local one
 variants: [diffusion_policy, mctd]  # also df, mctd_no_scene_graph, mctd_no_stage, and MCTD's equal-compute
                           # baselines best_of_n / random_of_n (N: policy.search.candidates, null = MCTD's plan NFE)
 budgets: [1, 16]          # MCTD simulations per decision (used by the mctd* variants; best_of_n runs once)

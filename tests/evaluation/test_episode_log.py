@@ -20,6 +20,14 @@ def test_records_come_back_in_order_and_the_header_guards_them(tmp_path):
         EpisodeLog(path, other).load()
 
 
+def test_notes_are_written_beside_the_header_and_not_compared(tmp_path):
+    path = tmp_path / "run.episodes.jsonl"
+    EpisodeLog(path, HEADER, notes={"processes": 2}).append({"seed": 1})
+    assert json.loads(path.read_text().splitlines()[0]) == {"header": HEADER, "notes": {"processes": 2}}
+    assert EpisodeLog(path, HEADER, notes={"processes": 1}).load() == [{"seed": 1}]  # another processes: the same run
+    assert EpisodeLog(path, HEADER).load() == [{"seed": 1}]
+
+
 def test_start_rewrites_the_log_with_the_records_kept(tmp_path):
     path = tmp_path / "run.episodes.jsonl"
     run = EpisodeLog(path, HEADER)
