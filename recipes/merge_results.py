@@ -1,8 +1,12 @@
-"""Merge evaluation runs split over processes (seed ranges) into one table and plot.
+"""Merge evaluation runs made apart over seed ranges (machines without a Ray cluster) into one table and plot.
+
+To use several cores, or the machines of a Ray cluster, run one command instead:
+``recipes/evaluate.py processes=N`` (``ray_address=`` for a cluster) plays the episodes on N processes
+and writes one run. This script is for runs made separately, where no cluster joins the machines.
 
 ``recipes/evaluate.py`` writes one ``<run>.json`` per (variant, budget) into its ``out_dir``. Runs of
-the same variant and budget split over several processes (e.g. ``seed=100000 episodes=50`` and
-``seed=100050 episodes=50``, one per core) are merged here by pooling their episodes; the metrics are
+the same variant and budget split over seed ranges (e.g. ``seed=100000 episodes=50`` on one machine
+and ``seed=100050 episodes=50`` on another) are merged here by pooling their episodes; the metrics are
 recomputed from the pooled episodes, never averaged from the summaries. Seeds must not repeat, and
 the runs must agree on what decides their episodes (task, variant, budget, checkpoint and the
 recorded ``options``: policy options, step limits, seeding), except for policy options their
