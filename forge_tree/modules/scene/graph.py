@@ -12,6 +12,7 @@ and ``"table"`` the plane ``z = 0``.
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Sequence
 
 import torch
@@ -172,12 +173,34 @@ class SceneGraph:
         self._index = {name: i for i, name in enumerate(self.object_names)}
         for relation in self.relations:
             self._validate(relation)
-        self.object_rotation = quaternion_to_matrix(objects["orientation"])
-        self.tcp_rotation = quaternion_to_matrix(gripper["orientation"])
-        self.object_half_height = P.vertical_half_extent(self.object_rotation, objects["half_size"])
-        self.grasp_axis = P.grasp_axis(self.object_rotation, objects["half_size"])
+
+    # Derived from the poses on first use: a graph is rebuilt at every env step, and a reward that
+    # judges positions only (near, on_top of cubes) should not pay for rotations it never reads.
+    @functools.cached_property
+    def object_rotation(self) -> Tensor:
+        """``[*S, N, 3, 3]`` object-to-world rotations."""
+        return quaternion_to_matrix(self.objects["orientation"])
+
+    @functools.cached_property
+    def tcp_rotation(self) -> Tensor:
+        """``[*S, 3, 3]`` TCP-to-world rotation."""
+        return quaternion_to_matrix(self.gripper["orientation"])
+
+    @functools.cached_property
+    def object_half_height(self) -> Tensor:
+        """``[*S, N]`` half height of each object along world ``z``."""
+        return P.vertical_half_extent(self.object_rotation, self.objects["half_size"])
+
+    @functools.cached_property
+    def grasp_axis(self) -> Tensor:
+        """``[*S, N, 3]`` half of each object's grasp segment (:func:`~forge_tree.modules.scene.predicates.grasp_axis`)."""
+        return P.grasp_axis(self.object_rotation, self.objects["half_size"])
+
+    @functools.cached_property
+    def related_objects(self) -> Tensor:
+        """``[N]`` bool, True on the objects the goal relations name."""
         named = {name for r in self.relations for name in (r.a, r.b)}
-        self.related_objects = self.object_mask(named & set(self.object_names))
+        return self.object_mask(named & set(self.object_names))
 
     @classmethod
     def from_scene(
@@ -202,31 +225,34 @@ class SceneGraph:
             if key not in scene.keys():
                 raise KeyError(f"scene lacks {key!r}; its keys are {sorted(scene.keys())}")
         dtype = scene.get(names[0]).get("position").dtype
-        checked: list[tuple[str, str, Tensor]] = []
-        per_object = []
-        for name in names:
-            node = scene.get(name)
-            entries = {}
-            for key, size in (("position", 3), ("orientation", 4), ("half_size", 3)):
-                if key not in node.keys():
+        nodes = [scene.get(name) for name in names]
+        fields = {}
+        for key, size in (("position", 3), ("orientation", 4), ("half_size", 3)):
+            values = []
+            for name, node in zip(names, nodes):
+                value = node.get(key, None)
+                if value is None:
                     raise KeyError(f"scene node {name!r} lacks {key!r}; it holds {sorted(node.keys())}")
-                value = node.get(key).to(dtype)
                 if value.shape[-1:] != torch.Size([size]):
                     raise ValueError(
                         f"scene node {name!r}: {key} has shape {tuple(value.shape)}, expected [..., {size}]"
                     )
-                checked.append((name, key, value))
-                entries[key] = value
-            per_object.append(entries)
-        _check_all_finite(checked)
-        for name, entries in zip(names, per_object):
-            if (entries["half_size"] < 0).any():
-                raise ValueError(
-                    f"scene node {name!r} has a negative half_size: {entries['half_size'].tolist()}"
-                )
-            entries["orientation"] = _normalized_quaternion(name, entries["orientation"])
-        per_object = [TensorDict(entries, batch_size=scene.batch_size) for entries in per_object]
-        objects = torch.stack(per_object, dim=scene.batch_dims)
+                values.append(value)
+            fields[key] = torch.stack(values, dim=scene.batch_dims).to(dtype)  # [*S, N, size]
+        if not torch.isfinite(torch.cat([value.flatten() for value in fields.values()])).all():
+            _check_all_finite([(name, key, scene.get((name, key))) for key in fields for name in names])
+        if (fields["half_size"] < 0).any():
+            for name in names:
+                if (scene.get((name, "half_size")) < 0).any():
+                    raise ValueError(
+                        f"scene node {name!r} has a negative half_size: {scene.get((name, 'half_size')).tolist()}"
+                    )
+        norm = fields["orientation"].norm(dim=-1, keepdim=True)
+        if (norm < 1e-8).any():
+            for name in names:
+                _normalized_quaternion(name, scene.get((name, "orientation")))
+        fields["orientation"] = fields["orientation"] / norm
+        objects = TensorDict(fields, batch_size=(*scene.batch_size, len(names)))
 
         checked = []
         gripper_entries = {}
@@ -316,9 +342,7 @@ class SceneGraph:
         unknown = set(names) - set(self.object_names)
         if unknown:
             raise ValueError(f"{sorted(unknown)} are not objects of this scene: {list(self.object_names)}")
-        return torch.tensor(
-            [name in names for name in self.object_names], dtype=torch.bool, device=self.objects.device
-        )
+        return _constant(tuple(name in names for name in self.object_names), torch.bool, self.objects.device)
 
     def closed_width(self, tolerances: PredicateOptions) -> Tensor:
         """``[*S, N]`` the finger gap (m) below which a gripper on an object holds it (``grasped``)."""
@@ -441,13 +465,9 @@ class SceneGraph:
 
     def gammas(self, tolerances: PredicateOptions) -> Tensor:
         """``[R]`` sharpness of each relation (angular ones use ``angular_gamma``)."""
-        options = tolerances
-        dtype = self.objects["position"].dtype
-        return torch.tensor(
-            [options.angular_gamma if r.kind in _ANGULAR else options.gamma for r in self.relations],
-            dtype=dtype,
-            device=self.objects["position"].device,
-        )
+        position = self.objects["position"]
+        values = tuple(tolerances.angular_gamma if r.kind in _ANGULAR else tolerances.gamma for r in self.relations)
+        return _constant(values, position.dtype, position.device)
 
     def _position(self, name: str, state: SceneState, ndim: int) -> Tensor:
         if name == GRIPPER:
@@ -553,6 +573,13 @@ class SceneGraph:
             f"SceneGraph(objects={list(self.object_names)}, relations=[{relations}], "
             f"batch_size={tuple(self.batch_size)})"
         )
+
+
+@functools.lru_cache(maxsize=256)
+def _constant(values: tuple, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """A tensor of ``values``, made once per (values, dtype, device): graphs are rebuilt at every
+    env step, and ``torch.tensor`` costs more than the predicates it feeds. Never written in place."""
+    return torch.tensor(values, dtype=dtype, device=device)
 
 
 def _normalized_quaternion(name: str, quaternion: Tensor) -> Tensor:
