@@ -37,3 +37,11 @@ def test_windows_weight_each_batch_by_the_episodes_that_ended_in_it(tmp_path):
 def test_a_run_without_csv_logs_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"has no logs/\*/scalars/train/success_rate.csv \(logger=csv\)"):
         _module().read_curve(tmp_path)
+
+
+def test_the_table_averages_seeds_and_shares_the_last_window_against_dense():
+    rows = _module().table({"shaped": {0: [0.1, 0.2], 1: [0.3, 0.4]}, "dense": {0: [0.2, 0.6]}}, 1000)
+    assert rows[0] == "| reward | seeds | 1k | 2k | last window vs dense |"
+    assert rows[2] == "| shaped | mean of 2 | 20% | 30% | 50% |"  # 0.3 of dense's 0.6
+    assert rows[3:5] == ["| | seed 0 | 10% | 20% | |", "| | seed 1 | 30% | 40% | |"]
+    assert rows[5] == "| dense | mean of 1 | 20% | 60% | 100% |"
