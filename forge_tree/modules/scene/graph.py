@@ -420,12 +420,15 @@ class SceneGraph:
 
         ``phi_r`` is each relation's violation (:meth:`violations`), weighted by
         ``w_r = gamma_r / tolerances.gamma`` so that angular relations count in metres' units, and
-        ``d_r`` the distance from the TCP to the grasp point of the relation's first node when it is
+        ``d_r`` the distance from the TCP to where it moves the relation's first node when that is
         an object (``0`` for the gripper or the goal), counted while the relation is unmet
-        (``sat_r`` of :meth:`satisfaction`). The reach term is what makes the potential rise before
-        an object moves: along a demonstration the TCP first closes on the object, then the object
-        closes on its goal. Zero when every relation holds with the TCP anywhere; no saturation at
-        any distance.
+        (``sat_r`` of :meth:`satisfaction`). That point is the object's grasp point, except for a
+        ``near`` target no higher than the object's centre, which the object reaches by sliding: then
+        it is the push point on the object's far side from the target, at its height
+        (:func:`~forge_tree.modules.scene.predicates.push_point`; blended in over the object's half
+        height above its centre). The reach term is what makes the potential rise before an object
+        moves: along a demonstration the TCP first closes on the object, then the object closes on
+        its goal. Zero when every relation holds with the TCP anywhere; no saturation at any distance.
 
         Args:
             tolerances: what each relation tolerates.
@@ -459,9 +462,23 @@ class SceneGraph:
         for i, relation in enumerate(self.relations):
             potential = potential - weights[i] * violation[..., i]
             if relation.a in self._index:
-                reach = safe_norm(self._grasp_point(relation.a, state, ndim) - state.tcp_position)
+                reach = safe_norm(self._reach_point(relation, state, ndim) - state.tcp_position)
                 potential = potential - unmet[..., i] * reach
         return potential
+
+    def _reach_point(self, relation: Relation, state: SceneState, ndim: int) -> Tensor:
+        """Where the TCP goes to move ``relation.a``: its grasp point, or for a ``near`` goal no
+        higher than its centre, the push point behind it (:func:`~forge_tree.modules.scene.predicates.push_point`)."""
+        grasp = self._grasp_point(relation.a, state, ndim)
+        if relation.kind != "near":
+            return grasp
+        push, weight = P.push_point(
+            self._position(relation.a, state, ndim),
+            self._rotation(relation.a, state, ndim),
+            self._object_static(self.objects["half_size"], relation.a, ndim),
+            self._position(relation.b, state, ndim),
+        )
+        return grasp + weight.unsqueeze(-1) * (push - grasp)
 
     def gammas(self, tolerances: PredicateOptions) -> Tensor:
         """``[R]`` sharpness of each relation (angular ones use ``angular_gamma``)."""

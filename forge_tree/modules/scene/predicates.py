@@ -22,6 +22,7 @@ __all__ = [
     "approach_violation",
     "grasp_axis",
     "grasp_point",
+    "push_point",
     "grasped_violation",
     "in_violation",
     "inserted_violation",
@@ -31,6 +32,7 @@ __all__ = [
     "on_top_violation",
     "released_violation",
     "satisfaction",
+    "support_extent",
     "vertical_half_extent",
     "wall_violation",
 ]
@@ -44,6 +46,18 @@ def vertical_half_extent(rotation: Tensor, half_size: Tensor) -> Tensor:
         tensor(0.3000)
     """
     return (rotation[..., 2, :].abs() * half_size).sum(-1)
+
+
+def support_extent(rotation: Tensor, half_size: Tensor, direction: Tensor) -> Tensor:
+    """Half extent of oriented boxes along unit ``direction`` ``[..., 3]``: ``sum_j |R[:, j] . u| h_j``.
+
+    The box's support: how far its surface reaches from its centre that way.
+
+    Examples:
+        >>> support_extent(torch.eye(3), torch.tensor([0.1, 0.2, 0.3]), torch.tensor([0.0, 1.0, 0.0]))
+        tensor(0.2000)
+    """
+    return ((rotation * direction.unsqueeze(-1)).sum(-2).abs() * half_size).sum(-1)
 
 
 def satisfaction(violation: Tensor, gamma: Tensor | float) -> Tensor:
@@ -428,6 +442,45 @@ def grasp_point(position: Tensor, axis: Tensor, tcp_position: Tensor) -> Tensor:
     """
     along = ((tcp_position - position) * axis).sum(-1) / axis.square().sum(-1).clamp_min(1e-12)
     return position + along.clamp(-1.0, 1.0).unsqueeze(-1) * axis
+
+
+def push_point(
+    position: Tensor,
+    rotation: Tensor,
+    half_size: Tensor,
+    target: Tensor,
+    *,
+    standoff: float = 0.005,
+) -> tuple[Tensor, Tensor]:
+    """Where a TCP pushes a box along the table toward ``target``, and how much the move is a push.
+
+    The point lies on the box's far side from ``target`` in the horizontal plane, at the box's
+    centre height, ``standoff`` beyond its face (ManiSkill's PushCube reward reaches 5 mm beyond
+    the cube's face). The weight ``w = clamp(1 - dz / h, 0, 1)``, with ``dz`` the target's height
+    above the centre and ``h`` the box's half height, is 1 for a target no higher than the centre
+    (the box only slides there) and 0 for one a half height above it or more (it has to be
+    lifted, so grasped).
+
+    Args:
+        position, rotation, half_size: the boxes, ``[..., 3]``, ``[..., 3, 3]``, ``[..., 3]``.
+        target: ``[..., 3]`` where each box should go.
+
+    Returns:
+        ``(point [..., 3], weight [...])``.
+
+    Examples:
+        >>> cube, goal = torch.tensor([0.0, 0.0, 0.02]), torch.tensor([0.2, 0.0, 0.001])
+        >>> point, weight = push_point(cube, torch.eye(3), torch.full((3,), 0.02), goal)
+        >>> point, weight  # behind the cube, 2 cm + 5 mm from its centre
+        (tensor([-0.0250,  0.0000,  0.0200]), tensor(1.))
+    """
+    offset = target - position
+    flat = offset * offset.new_tensor([1.0, 1.0, 0.0])
+    direction = flat / safe_norm(flat).clamp_min(1e-6).unsqueeze(-1)
+    height = vertical_half_extent(rotation, half_size)
+    weight = (1.0 - offset[..., 2] / height.clamp_min(1e-6)).clamp(0.0, 1.0)
+    reach = support_extent(rotation, half_size, direction) + standoff
+    return position - reach.unsqueeze(-1) * direction, weight
 
 
 def grasped_violation(

@@ -220,6 +220,23 @@ def test_progress_potential_adds_each_unmet_relations_reach_to_its_violation():
     assert met.progress_potential(options).item() == pytest.approx(0.0, abs=1e-4)  # the TCP away counts nothing
 
 
+def test_progress_potential_reaches_behind_an_object_it_must_push_and_above_one_it_must_lift():
+    options = PredicateOptions(near_radius=0.1)
+    tcp = (0.0, 0.0, 0.2)
+    on_table = SceneGraph.from_scene(_scene(tcp=tcp, cube=(0.1, 0.0, 0.02), goal=(0.4, 0.0, 0.001)),
+                                     [Relation("near", "cube", "goal")])
+    # the goal lies 30 cm away on the table (0.2 m past the radius): the TCP's target is the push
+    # point 2 cm + 5 mm behind the cube, at its height
+    push = math.dist(tcp, (0.1 - 0.025, 0.0, 0.02))
+    near = math.hypot(0.3, 0.019) - 0.1
+    assert on_table.progress_potential(options).item() == pytest.approx(-(near + push), abs=1e-5)
+    lifted = SceneGraph.from_scene(_scene(tcp=tcp, cube=(0.1, 0.0, 0.02), goal=(0.4, 0.0, 0.3)),
+                                   [Relation("near", "cube", "goal")])
+    near = math.hypot(0.3, 0.28) - 0.1  # a goal in the air is reached by a grasp: the cube's centre
+    assert lifted.progress_potential(options).item() == pytest.approx(-(near + math.dist(tcp, (0.1, 0.0, 0.02))),
+                                                                      abs=1e-5)
+
+
 def test_progress_potential_pulls_the_tcp_to_the_object_it_must_move():
     graph = SceneGraph.from_scene(_scene(cubeA=(0.1, 0.0, 0.02), cubeB=(0.0, 0.0, 0.02)),
                                   [Relation("on_top", "cubeA", "cubeB")])

@@ -19,7 +19,9 @@ from forge_tree.modules.scene.predicates import (
     left_of_violation,
     near_violation,
     on_top_violation,
+    push_point,
     satisfaction,
+    support_extent,
     vertical_half_extent,
     wall_violation,
 )
@@ -394,6 +396,32 @@ class TestNear:
     def test_gradcheck(self):
         a, b = _t(0.1, 0.2, 0.0).requires_grad_(), _t(0.0, 0.0, 0.3).requires_grad_()
         assert torch.autograd.gradcheck(lambda a, b: near_violation(a, b), (a, b))
+
+
+class TestPushPoint:
+    CUBE = _t(0.02, 0.02, 0.02)
+
+    def test_behind_the_box_at_its_height_for_a_goal_on_the_table(self):
+        point, weight = push_point(_t(0.1, 0.0, 0.02), torch.eye(3, dtype=torch.float64), self.CUBE,
+                                   _t(0.1, 0.3, 0.001), standoff=0.005)
+        assert torch.allclose(point, _t(0.1, -0.025, 0.02)) and weight.item() == 1.0
+
+    def test_a_turned_box_reaches_further_along_its_diagonal(self):
+        turned = quaternion_to_matrix(_about((0, 0, 1), math.pi / 4))
+        # the cube's corner points at the goal: its support along x is 2 cm * sqrt(2)
+        assert support_extent(turned, self.CUBE, _t(1.0, 0.0, 0.0)).item() == pytest.approx(0.02 * math.sqrt(2))
+        point, _ = push_point(_t(0.0, 0.0, 0.02), turned, self.CUBE, _t(0.2, 0.0, 0.02), standoff=0.0)
+        assert torch.allclose(point, _t(-0.02 * math.sqrt(2), 0.0, 0.02))
+
+    def test_weight_falls_to_zero_over_one_half_height_above_the_centre(self):
+        weights = [push_point(_t(0.0, 0.0, 0.02), torch.eye(3, dtype=torch.float64), self.CUBE,
+                              _t(0.2, 0.0, 0.02 + dz))[1].item() for dz in (-0.05, 0.0, 0.01, 0.02, 0.2)]
+        assert weights == pytest.approx([1.0, 1.0, 0.5, 0.0, 0.0])
+
+    def test_gradcheck(self):
+        position, target = _t(0.0, 0.05, 0.02).requires_grad_(), _t(0.2, 0.1, 0.03).requires_grad_()
+        rotation = quaternion_to_matrix(_about((0, 0, 1), 0.3))
+        assert torch.autograd.gradcheck(lambda p, t: push_point(p, rotation, self.CUBE, t), (position, target))
 
 
 class TestSatisfaction:
