@@ -108,7 +108,6 @@ def make_training_data(
             stride=int(task.stride),
             action_frame=str(task.get("action_frame", "absolute")),
             padding=str(task.get("padding", "masked")),
-            yaw_augmentation=float(task.get("yaw_augmentation", 0.0)),
         )
         wanted = task.get("control_mode")
         if wanted is not None and wanted != dataset.control_mode:

@@ -25,7 +25,6 @@ from torchrl.data.replay_buffers.samplers import RandomSampler
 from forge_tree.modules.robot.action_frames import ACTION_FRAMES, action_reference
 from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.data.episode import Episode, episode_tcp_positions
-from forge_tree.data.symmetry import BaseYawSymmetry, StateLayout, YawAugmentation, turned_normalizers
 from forge_tree.data.trajectories import read_trajectories, trajectory_files
 
 __all__ = ["PADDING_MODES", "WindowDataset", "load_or_compute_normalizers"]
@@ -157,9 +156,6 @@ class WindowDataset:
         padding: what tokens past an episode's end are: ``"masked"`` (``valid`` False, outside the
             loss) or ``"hold"`` (the last action held, trained as real tokens; ``stage_end`` stays on
             the episode's last real token).
-        yaw_augmentation: the largest turn (radians) of the scene about the robot base that
-            :meth:`replay_buffer` gives each sampled window (:class:`~forge_tree.data.symmetry.YawAugmentation`);
-            ``0`` turns nothing. Statistics computed here then cover the turned windows too.
 
     Examples:
         >>> ds = WindowDataset.from_path("data/demos/StackCube-v1", horizon=64)  # doctest: +SKIP
@@ -181,7 +177,6 @@ class WindowDataset:
         action_frame: str = "absolute",
         observation_history: int = 1,
         padding: str = "masked",
-        yaw_augmentation: float = 0.0,
     ) -> None:
         if padding not in PADDING_MODES:
             raise ValueError(f"padding must be one of {list(PADDING_MODES)}, got {padding!r}")
@@ -209,21 +204,6 @@ class WindowDataset:
                 f"steps, a window needs at least min_valid={min_valid} real tokens (episodes must have "
                 f">= {min_valid} steps; lower min_valid or horizon)"
             )
-        symmetry = None
-        if yaw_augmentation < 0:
-            raise ValueError(f"yaw_augmentation must be >= 0 radians, got {yaw_augmentation}")
-        if yaw_augmentation > 0:
-            symmetry = BaseYawSymmetry(
-                layout=StateLayout.for_task(episodes[0].env_id), control_mode=modes[0], action_frame=action_frame
-            )
-            if action_normalizer is None or observation_normalizer is None:
-                a, o = turned_normalizers(
-                    torch.as_tensor(np.concatenate([e.observations for e in episodes])),
-                    torch.as_tensor(np.concatenate([e.actions for e in episodes])),
-                    symmetry=symmetry, max_angle=yaw_augmentation,
-                )
-                action_normalizer = action_normalizer or (a if action_frame == "absolute" else None)
-                observation_normalizer = observation_normalizer or o
         if action_normalizer is None or observation_normalizer is None:
             a, o = load_or_compute_normalizers(episodes)
             action_normalizer = action_normalizer or (a if action_frame == "absolute" else None)
@@ -259,12 +239,6 @@ class WindowDataset:
         cat["phase"] = cat["phase"].long()
         self.windows = TensorDict(cat, batch_size=[cat["action"].shape[0]])
         self.num_episodes = len(parts)
-        self.augmentation = (
-            None if symmetry is None else YawAugmentation(
-                symmetry=symmetry, max_angle=yaw_augmentation, observation_normalizer=observation_normalizer,
-                action_normalizer=action_normalizer,
-            )
-        )
 
     @classmethod
     def from_path(
@@ -292,8 +266,6 @@ class WindowDataset:
                 raise ValueError(f"max_episodes={max_episodes}, but {path} holds {len(episodes)} episodes")
             episodes = sorted(episodes, key=lambda e: (e.seed is None, e.seed))[:max_episodes]
             cache_dir = None
-        if kwargs.get("yaw_augmentation", 0.0) > 0:
-            return cls(episodes, horizon=horizon, **kwargs)  # statistics of the turned windows, made anew
         a, o = load_or_compute_normalizers(episodes, cache_dir=cache_dir)
         if kwargs.get("action_frame", "absolute") != "absolute":
             a = None  # relative statistics depend on the horizon: computed from the windows
@@ -312,15 +284,11 @@ class WindowDataset:
         return self.windows[idx]
 
     def replay_buffer(self, *, batch_size: int, device: torch.device | str = "cpu") -> TensorDictReplayBuffer:
-        """The windows in a TorchRL :class:`~torchrl.data.TensorDictReplayBuffer` (uniform sampling).
-
-        With ``yaw_augmentation``, every sample is turned by :attr:`augmentation` (the stored windows stay).
-        """
+        """The windows in a TorchRL :class:`~torchrl.data.TensorDictReplayBuffer` (uniform sampling)."""
         rb = TensorDictReplayBuffer(
             storage=LazyTensorStorage(len(self), device=device),
             sampler=RandomSampler(),
             batch_size=batch_size,
-            transform=self.augmentation,
         )
         rb.extend(self.windows)
         return rb

@@ -10,7 +10,6 @@ action_frame: relative  # joint targets minus the window's first joint positions
 control_mode: pd_joint_pos  # the demos' action space: pd_joint_pos or pd_ee_delta_pos (make_demos.py control_mode=)
 observation_history: 1  # observations per window, up to its first step (H > 1: a CatFrames stack at evaluation)
 max_episodes: null    # train on the demos of the lowest seeds only (null: all)
-yaw_augmentation: 0.0  # turn each sampled window's scene about the robot base by up to this many radians (0: off)
 evaluate:             # recipes/evaluate.py task=stack_cube (or env_id=StackCube-v1): the settings chosen here
   heads:
     mctd: full_sequence   # MCTD searches with the Diffusion Policy's head (the stage heads never stack, docs/results.md)
