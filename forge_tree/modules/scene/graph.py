@@ -472,13 +472,16 @@ class SceneGraph:
         grasp = self._grasp_point(relation.a, state, ndim)
         if relation.kind != "near":
             return grasp
-        push, weight = P.push_point(
+        box = (
             self._position(relation.a, state, ndim),
             self._rotation(relation.a, state, ndim),
             self._object_static(self.objects["half_size"], relation.a, ndim),
             self._position(relation.b, state, ndim),
         )
-        return grasp + weight.unsqueeze(-1) * (push - grasp)
+        weight = P.push_weight(*box)
+        if not bool(weight.any()):  # every goal a half height or more above its object: lifted, never pushed
+            return grasp
+        return grasp + weight.unsqueeze(-1) * (P.push_position(*box) - grasp)
 
     def gammas(self, tolerances: PredicateOptions) -> Tensor:
         """``[R]`` sharpness of each relation (angular ones use ``angular_gamma``)."""

@@ -23,6 +23,8 @@ __all__ = [
     "grasp_axis",
     "grasp_point",
     "push_point",
+    "push_position",
+    "push_weight",
     "grasped_violation",
     "in_violation",
     "inserted_violation",
@@ -474,13 +476,40 @@ def push_point(
         >>> point, weight  # behind the cube, 2 cm + 5 mm from its centre
         (tensor([-0.0250,  0.0000,  0.0200]), tensor(1.))
     """
+    point = push_position(position, rotation, half_size, target, standoff=standoff)
+    return point, push_weight(position, rotation, half_size, target)
+
+
+def push_position(
+    position: Tensor, rotation: Tensor, half_size: Tensor, target: Tensor, *, standoff: float = 0.005
+) -> Tensor:
+    """:func:`push_point`'s point ``[..., 3]`` alone, for a caller that has the weight already.
+
+    Examples:
+        >>> cube, goal = torch.tensor([0.0, 0.0, 0.02]), torch.tensor([0.0, 0.2, 0.001])
+        >>> push_position(cube, torch.eye(3), torch.full((3,), 0.02), goal)
+        tensor([ 0.0000, -0.0250,  0.0200])
+    """
     offset = target - position
     flat = offset * offset.new_tensor([1.0, 1.0, 0.0])
     direction = flat / safe_norm(flat).clamp_min(1e-6).unsqueeze(-1)
-    height = vertical_half_extent(rotation, half_size)
-    weight = (1.0 - offset[..., 2] / height.clamp_min(1e-6)).clamp(0.0, 1.0)
     reach = support_extent(rotation, half_size, direction) + standoff
-    return position - reach.unsqueeze(-1) * direction, weight
+    return position - reach.unsqueeze(-1) * direction
+
+
+def push_weight(position: Tensor, rotation: Tensor, half_size: Tensor, target: Tensor) -> Tensor:
+    """How much moving a box to ``target`` is a push: :func:`push_point`'s weight ``[...]``, alone.
+
+    ``clamp(1 - dz / h, 0, 1)`` with ``dz`` the target's height above the box's centre and ``h`` its
+    half height: cheaper than the point, so a caller can skip the point where every weight is 0.
+
+    Examples:
+        >>> cube = torch.tensor([0.0, 0.0, 0.02])
+        >>> push_weight(cube, torch.eye(3), torch.full((3,), 0.02), torch.tensor([0.1, 0.0, 0.03]))
+        tensor(0.5000)
+    """
+    height = vertical_half_extent(rotation, half_size)
+    return (1.0 - (target[..., 2] - position[..., 2]) / height.clamp_min(1e-6)).clamp(0.0, 1.0)
 
 
 def grasped_violation(

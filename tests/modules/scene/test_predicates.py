@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from forge_tree.modules.scene.predicates import (
+    push_weight,
     aligned_rotation_violation,
     aligned_with_violation,
     approach_violation,
@@ -417,6 +418,9 @@ class TestPushPoint:
         weights = [push_point(_t(0.0, 0.0, 0.02), torch.eye(3, dtype=torch.float64), self.CUBE,
                               _t(0.2, 0.0, 0.02 + dz))[1].item() for dz in (-0.05, 0.0, 0.01, 0.02, 0.2)]
         assert weights == pytest.approx([1.0, 1.0, 0.5, 0.0, 0.0])
+        alone = [push_weight(_t(0.0, 0.0, 0.02), torch.eye(3, dtype=torch.float64), self.CUBE,
+                             _t(0.2, 0.0, 0.02 + dz)).item() for dz in (-0.05, 0.0, 0.01, 0.02, 0.2)]
+        assert alone == weights
 
     def test_gradcheck(self):
         position, target = _t(0.0, 0.05, 0.02).requires_grad_(), _t(0.2, 0.1, 0.03).requires_grad_()
