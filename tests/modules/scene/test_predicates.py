@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from forge_tree.modules.scene.predicates import (
-    push_weight,
     aligned_rotation_violation,
     aligned_with_violation,
     approach_violation,
@@ -21,6 +20,7 @@ from forge_tree.modules.scene.predicates import (
     near_violation,
     on_top_violation,
     push_point,
+    push_weight,
     satisfaction,
     support_extent,
     vertical_half_extent,
