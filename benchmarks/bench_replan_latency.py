@@ -210,17 +210,19 @@ def build_policy(
         history, n_exec = int(ckpt.get("encoder", {}).get("history", 1)), 32
         frame = ckpt.get("action_frame", "absolute")
         observation_dim = norm["observation"]["mean"].numel()
+        encoder = ckpt.get("encoder", {"history": history})
     else:
         torch.manual_seed(0)
         head = UNetHead(context_dim=96, horizon=16).eval()
         action_normalizer = Normalizer(torch.tensor([0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8, 0.0]), torch.full((8,), 0.3))
         observation_normalizer, history, n_exec, frame, observation_dim = None, 2, 8, "relative", 48
+        encoder = {"history": history}
     scored = planner in ("mctd", "best_of_n")  # random_of_n reads no scene (its rules do)
     search = {} if budget is None else {"num_simulations": budget}
     if candidates is not None:
         search["candidates"] = candidates
     policy = ForgeTreePolicy(
-        TimedHead(head, breakdown), StateEncoder(observation_dim, history=history), action_normalizer,
+        TimedHead(head, breakdown), StateEncoder.from_config(encoder, observation_dim=observation_dim), action_normalizer,
         planner=planner, scene_builder=adapter, scorer=scorer if scored else None,
         ranker=ranker if scored else None,
         rules=[CommitThroughRelease(), HoldWhenSatisfied(tolerances=scorer.tolerances)],

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from forge_tree.data.trajectories import read_trajectories
+from forge_tree.modules.diffusion.encoders import StateEncoder
 from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.planning.meta_actions import MetaAction
 from forge_tree.modules.planning.partial_denoise import PartialDenoise
@@ -82,7 +83,8 @@ def main() -> None:
         observations, actions = cache[horizon, history]
         obs_norm = Normalizer.from_state_dict(ckpt["normalization"]["observation"])
         action_norm = Normalizer.from_state_dict(ckpt["normalization"]["action"])
-        context = obs_norm.normalize(observations).flatten(1) if history > 1 else obs_norm.normalize(observations[:, -1])
+        encoder = StateEncoder.from_config(ckpt.get("encoder", {"history": history}), observation_dim=observations.shape[-1])
+        context = encoder(obs_norm.normalize(observations if history > 1 else observations[:, -1]))
         planned = plan(head, action_norm, context, horizon=horizon, action_dim=actions.shape[-1], eta=args.eta,
                        calls=args.calls, seed=args.seed)
         error = (planned[:, : args.tokens] - actions[:, : args.tokens]).abs().mean((0, 1))

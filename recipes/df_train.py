@@ -33,6 +33,7 @@ from tqdm import tqdm
 from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.diffusion.loss import DiffusionForcingLoss
 from forge_tree.modules.diffusion.heads import build_head, head_config
+from forge_tree.envs.state_entries import state_features
 from forge_tree.modules.diffusion.encoders import ContextEncoderModule, StateEncoder
 from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.training.checkpoint import (
@@ -129,6 +130,12 @@ def make_training_data(
             action_dim=int(dataset.windows["action"].shape[-1]),
         )
     raise ValueError(f"unknown task kind {task.kind!r} (expected 'synthetic' or 'demos').")
+
+
+def _observation_features(task: DictConfig) -> tuple[int, ...] | None:
+    """The indices of ``task.observation_features`` (a feature set's name or state entries), or None for all."""
+    spec = task.get("observation_features")
+    return state_features(str(task.name), spec if spec is None or isinstance(spec, str) else list(spec))
 
 
 def _demo_windows(task: DictConfig, path: str, **kwargs: Any) -> Any:
@@ -273,7 +280,10 @@ def train(cfg: DictConfig) -> dict[str, float]:
     data = make_training_data(
         cfg.task, horizon=int(cfg.model.horizon), batch_size=batch_size, kinematics=kinematics
     )
-    encoder = ContextEncoderModule(StateEncoder(data.observation_dim, history=data.observation_history))
+    state_encoder = StateEncoder(
+        data.observation_dim, history=data.observation_history, features=_observation_features(cfg.task)
+    )
+    encoder = ContextEncoderModule(state_encoder)
     model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
     if int(model_cfg.get("action_dim", data.action_dim)) != data.action_dim:
         raise ValueError(
@@ -369,9 +379,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
                     "action": data.action_normalizer.state_dict(),
                     "observation": data.observation_normalizer.state_dict(),
                 },
-                "encoder": {
-                    "kind": "state", "observation_dim": data.observation_dim, "history": data.observation_history,
-                },
+                "encoder": state_encoder.config,
                 "config": OmegaConf.to_container(cfg, resolve=True),
                 "logger": {
                     "backend": str(cfg.logger.backend),

@@ -225,7 +225,7 @@ def make_policy(
     reads_scene = scored or any(rule.needs_scene for rule in rules)
     return ForgeTreePolicy(
         head,
-        StateEncoder(observation_dim, history=history),
+        StateEncoder.from_config(ckpt.get("encoder", {"history": history}), observation_dim=observation_dim),
         Normalizer.from_state_dict(norm["action"]),
         planner=planner,
         scene_builder=scene_builder if reads_scene else None,

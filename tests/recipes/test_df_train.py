@@ -242,12 +242,12 @@ def test_non_finite_batch_stops_training_naming_the_key(tmp_path, monkeypatch):
         recipe.train(_cfg("train.steps=2", f"out_dir={tmp_path}"))
 
 
-def _short_demos(path: Path, length: int, control_mode: str = "pd_joint_pos") -> None:
+def _short_demos(path: Path, length: int, control_mode: str = "pd_joint_pos", observation_dim: int = 9) -> None:
     rng = np.random.default_rng(0)
     episodes = [
         Episode(
             actions=rng.normal(size=(length, 8 if control_mode == "pd_joint_pos" else 4)).astype(np.float32),
-            observations=rng.normal(size=(length + 1, 9)).astype(np.float32),
+            observations=rng.normal(size=(length + 1, observation_dim)).astype(np.float32),
             success=np.zeros(length, dtype=bool),
             stage_id=np.zeros(length, dtype=np.int64),
             env_id="StackCube-v1",
@@ -330,6 +330,31 @@ def test_ee_displacement_demos_train_a_head_of_their_action_size_and_record_the_
     head, ckpt = load_diffusion_head(latest_checkpoint(tmp_path / "run" / "checkpoints"))
     assert head.config.action_dim == 4 and ckpt["control_mode"] == "pd_ee_delta_pos"
     assert ckpt["normalization"]["action"]["mean"].numel() == 4
+
+
+def test_observation_features_by_name_reach_the_head_and_the_evaluated_policy(tmp_path):
+    from forge_tree.envs.state_entries import state_features
+    from forge_tree.evaluation.factory import make_policy
+    from forge_tree.training.checkpoint import export_inference_checkpoint, load_diffusion_head
+
+    recipe = _recipe()
+    _short_demos(tmp_path / "demos", length=20, control_mode="pd_ee_delta_pos", observation_dim=48)
+    recipe.train(_ee_cfg(tmp_path, "task.control_mode=pd_ee_delta_pos", "task.observation_history=2",
+                         'task.observation_features=["qpos[7:9]",tcp_to_cubeA_pos]'))
+    head, ckpt = load_diffusion_head(latest_checkpoint(tmp_path / "run" / "checkpoints"))
+    assert ckpt["encoder"]["features"] == [7, 8, 39, 40, 41] and head.config.context_dim == 10
+    export_inference_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"), tmp_path / "head.pt")
+    policy = make_policy("diffusion_policy", tmp_path / "head.pt", env_id="StackCube-v1", observation_dim=48,
+                         execution={"horizon": 8, "n_exec": 4})
+    obs = torch.randn(3, 2, 48)
+    assert torch.equal(policy.encoder(obs), obs[..., [7, 8, 39, 40, 41]].flatten(1))
+    _short_demos(tmp_path / "set" / "demos", length=20, control_mode="pd_ee_delta_pos", observation_dim=48)
+    recipe.train(_ee_cfg(tmp_path / "set", "task.control_mode=pd_ee_delta_pos",
+                         "task.observation_features=placement_invariant"))
+    _, ckpt = load_diffusion_head(latest_checkpoint(tmp_path / "set" / "run" / "checkpoints"))
+    assert tuple(ckpt["encoder"]["features"]) == state_features("StackCube-v1", "placement_invariant")
+    with pytest.raises(ValueError, match="unknown state feature 'cubeC_pose' for StackCube-v1"):
+        recipe.train(_ee_cfg(tmp_path, "task.control_mode=pd_ee_delta_pos", "task.observation_features=[cubeC_pose]"))
 
 
 @pytest.mark.parametrize(

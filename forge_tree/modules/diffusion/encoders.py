@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
 
 import torch
 from tensordict import TensorDictBase
@@ -68,6 +68,9 @@ class StateEncoder(nn.Module):
     Keyword Args:
         history (int, optional): number of stacked observations; the input is then
             ``[B, history, d_obs]``. Defaults to ``1`` (input ``[B, d_obs]``).
+        features (sequence of int, optional): the indices of one observation the context keeps,
+            in this order (:func:`~forge_tree.envs.state_entries.select_state_features` names them);
+            the input stays the whole observation. Defaults to ``None`` (all of it).
         instruction_encoder (nn.Module, optional): a frozen text encoder such as
             :class:`InstructionEncoder`. Defaults to ``None``.
 
@@ -79,6 +82,10 @@ class StateEncoder(nn.Module):
         torch.Size([3, 10])
         >>> encoder.context_dim
         10
+        >>> StateEncoder(5, history=2, features=[4, 0])(torch.arange(10.0).view(1, 2, 5))
+        tensor([[4., 0., 9., 5.]])
+        >>> StateEncoder.from_config(encoder.config).context_dim
+        10
     """
 
     def __init__(
@@ -86,14 +93,46 @@ class StateEncoder(nn.Module):
         observation_dim: int,
         *,
         history: int = 1,
+        features: Sequence[int] | None = None,
         instruction_encoder: nn.Module | None = None,
     ) -> None:
         super().__init__()
         self.observation_dim = int(observation_dim)
         self.history = int(history)
+        if features is not None:
+            features = tuple(int(i) for i in features)
+            outside = [i for i in features if not 0 <= i < self.observation_dim]
+            if not features or outside:
+                raise ValueError(
+                    f"StateEncoder features must be indices in [0, {self.observation_dim}) of the observation; "
+                    f"got {list(features)}"
+                )
+            self.register_buffer("_index", torch.tensor(features), persistent=False)
+        self.features = features
         self.instruction_encoder = instruction_encoder
         extra = instruction_encoder.context_dim if instruction_encoder is not None else 0
-        self.context_dim = self.observation_dim * self.history + extra
+        kept = self.observation_dim if features is None else len(features)
+        self.context_dim = kept * self.history + extra
+
+    @property
+    def config(self) -> dict:
+        """What :meth:`from_config` rebuilds this encoder from (stored in checkpoints as ``encoder``)."""
+        features = None if self.features is None else list(self.features)
+        return {"kind": "state", "observation_dim": self.observation_dim, "history": self.history, "features": features}
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any], *, observation_dim: int | None = None) -> StateEncoder:
+        """The encoder a checkpoint's ``encoder`` entry describes (one without ``features`` keeps all).
+
+        ``observation_dim`` overrides the stored size and stands in where the entry has none.
+        """
+        kind = config.get("kind", "state")
+        if kind != "state":
+            raise ValueError(f"not a StateEncoder config: kind={kind!r}")
+        dim = observation_dim if observation_dim is not None else config.get("observation_dim")
+        if dim is None:
+            raise ValueError("the encoder config has no observation_dim; pass observation_dim=")
+        return cls(int(dim), history=int(config.get("history", 1)), features=config.get("features"))
 
     def forward(
         self, observation: torch.Tensor, instruction: Sequence[str] | None = None
@@ -106,6 +145,8 @@ class StateEncoder(nn.Module):
                 f"StateEncoder expects observations ending in {list(tail)}, "
                 f"got {list(observation.shape)}."
             )
+        if self.features is not None:
+            observation = observation.index_select(-1, self._index.to(observation.device))
         context = observation.flatten(observation.dim() - len(tail))
         if self.instruction_encoder is None:
             return context

@@ -9,6 +9,7 @@ stride: 1
 action_frame: relative  # joint targets minus the window's first joint positions (absolute: the targets)
 control_mode: pd_joint_pos  # the demos' action space: pd_joint_pos or pd_ee_delta_pos (make_demos.py control_mode=)
 observation_history: 1  # observations per window, up to its first step (H > 1: a CatFrames stack at evaluation)
+observation_features: null  # what of the state the head sees: null (all), a feature set (placement_invariant) or entries by name (forge_tree/envs/state_entries.py)
 max_episodes: null    # train on the demos of the lowest seeds only (null: all)
 evaluate:             # recipes/evaluate.py task=stack_cube (or env_id=StackCube-v1): the settings chosen here
   heads:

@@ -52,6 +52,24 @@ def test_state_encoder_flattens_history():
         enc(torch.randn(2, 5))
 
 
+def test_state_encoder_keeps_the_chosen_features_of_every_observation_in_order():
+    encoder = StateEncoder(6, history=2, features=[5, 1, 2])
+    obs = torch.arange(24.0).view(2, 2, 6)  # [B, H, d_obs]
+    assert encoder.context_dim == 6
+    assert torch.equal(encoder(obs), torch.tensor([[5.0, 1, 2, 11, 7, 8], [17, 13, 14, 23, 19, 20]]))
+    rebuilt = StateEncoder.from_config(encoder.config)
+    assert rebuilt.features == (5, 1, 2) and torch.equal(rebuilt(obs), encoder(obs))
+    # a checkpoint written before features existed keeps the whole observation
+    old = StateEncoder.from_config({"kind": "state", "history": 2}, observation_dim=6)
+    assert old.features is None and torch.equal(old(obs), obs.flatten(1))
+
+
+@pytest.mark.parametrize("features", [[], [6], [-1]])
+def test_state_encoder_refuses_features_outside_the_observation(features):
+    with pytest.raises(ValueError, match=r"indices in \[0, 6\) of the observation"):
+        StateEncoder(6, features=features)
+
+
 def test_state_encoder_with_instruction():
     enc = StateEncoder(4, instruction_encoder=_Letters())
     obs = torch.randn(2, 4)
