@@ -41,12 +41,15 @@ RECIPE = (
     "task.control_mode=pd_ee_delta_pos", "task.padding=hold", "task.demo_dir=data/demos/StackCube-v1-ee-100",
     "task.max_episodes=100", "model.widths=[32,64,128]", "train.batch_size=256", "train.lr=1e-4",
     "train.weight_decay=1e-6", "train.warmup_steps=500", "train.steps=18000", "train.num_threads=2",
+    "task.observation_features=placement_invariant",
 )
 """ManiSkill's Diffusion Policy recipe here: its action space (demos made by ``recipes/make_demos.py
 env_id=StackCube-v1 num_episodes=100 num_procs=2 control_mode=pd_ee_delta_pos
-out_dir=data/demos/StackCube-v1-ee-100``), history 2, 16 tokens, hold padding, batch 256, and a UNet of
+out_dir=data/demos/StackCube-v1-ee-100``), history 2, 16 tokens, hold padding, batch 256, a UNet of
 half ManiSkill's widths (1.28M parameters, 2.7 times the windows per second of the 4.43M one on 2 cores:
-32% against 22% of 100 evaluation episodes after 30 minutes, docs/results.md)."""
+32% against 22% of 100 evaluation episodes after 30 minutes, docs/results.md), and a context of the 15
+placement-invariant state features (73% against 33% of 100 evaluation episodes after 60 minutes,
+docs/results.md; ``--train-args task.observation_features=null`` trains on the whole state)."""
 EVALUATION = (
     "task.observation_history=2", "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pos",
     "policy.execution.n_exec=8", "rules.commit_through_release=null", "rules.hold_when_satisfied=null",
