@@ -210,7 +210,7 @@ def build_policy(
         history, n_exec = int(ckpt.get("encoder", {}).get("history", 1)), 32
         frame = ckpt.get("action_frame", "absolute")
         observation_dim = norm["observation"]["mean"].numel()
-        encoder = ckpt.get("encoder", {"history": history})
+        encoder = ckpt.get("encoder", {})
     else:
         torch.manual_seed(0)
         head = UNetHead(context_dim=96, horizon=16).eval()

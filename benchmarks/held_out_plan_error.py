@@ -83,7 +83,7 @@ def main() -> None:
         observations, actions = cache[horizon, history]
         obs_norm = Normalizer.from_state_dict(ckpt["normalization"]["observation"])
         action_norm = Normalizer.from_state_dict(ckpt["normalization"]["action"])
-        encoder = StateEncoder.from_config(ckpt.get("encoder", {"history": history}), observation_dim=observations.shape[-1])
+        encoder = StateEncoder.from_config(ckpt.get("encoder", {}), observation_dim=observations.shape[-1])
         context = encoder(obs_norm.normalize(observations if history > 1 else observations[:, -1]))
         planned = plan(head, action_norm, context, horizon=horizon, action_dim=actions.shape[-1], eta=args.eta,
                        calls=args.calls, seed=args.seed)

@@ -134,8 +134,7 @@ def make_training_data(
 
 def _observation_features(task: DictConfig) -> tuple[int, ...] | None:
     """The indices of ``task.observation_features`` (a feature set's name or state entries), or None for all."""
-    spec = task.get("observation_features")
-    return state_features(str(task.name), spec if spec is None or isinstance(spec, str) else list(spec))
+    return state_features(str(task.name), task.get("observation_features"))
 
 
 def _demo_windows(task: DictConfig, path: str, **kwargs: Any) -> Any:

@@ -221,11 +221,10 @@ def make_policy(
     expect = {"horizon": execution.horizon, **(expect or {})}
     head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim, expect=expect)
     norm = ckpt["normalization"]
-    history = int(ckpt.get("encoder", {}).get("history", 1))
     reads_scene = scored or any(rule.needs_scene for rule in rules)
     return ForgeTreePolicy(
         head,
-        StateEncoder.from_config(ckpt.get("encoder", {"history": history}), observation_dim=observation_dim),
+        StateEncoder.from_config(ckpt.get("encoder", {}), observation_dim=observation_dim),
         Normalizer.from_state_dict(norm["action"]),
         planner=planner,
         scene_builder=scene_builder if reads_scene else None,
