@@ -19,6 +19,7 @@ Wilson interval, and ``--plot`` writes the curve. ManiSkill's own Diffusion Poli
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -36,25 +37,21 @@ ROOT = Path(__file__).resolve().parents[1]
 MANISKILL_DP_STACKCUBE = ((17, 0.42), (33, 0.54), (50, 0.70), (67, 0.70))
 """(training minutes, success) of ManiSkill's Diffusion Policy on StackCube-v1 from 100 demonstrations."""
 MINUTES = (15, 30, 45, 60)
-RECIPE = (
-    "model=unet", "loss=full_sequence", "task.observation_history=2", "task.action_frame=absolute",
-    "task.control_mode=pd_ee_delta_pos", "task.padding=hold", "task.demo_dir=data/demos/StackCube-v1-ee-100",
-    "task.max_episodes=100", "model.widths=[32,64,128]", "train.batch_size=256", "train.lr=1e-4",
-    "train.weight_decay=1e-6", "train.warmup_steps=500", "train.steps=18000", "train.num_threads=2",
-    "task.observation_features=placement_invariant",
-)
-"""ManiSkill's Diffusion Policy recipe here: its action space (demos made by ``recipes/make_demos.py
-env_id=StackCube-v1 num_episodes=100 num_procs=2 control_mode=pd_ee_delta_pos
-out_dir=data/demos/StackCube-v1-ee-100``), history 2, 16 tokens, hold padding, batch 256, a UNet of
-half ManiSkill's widths (1.28M parameters, 2.7 times the windows per second of the 4.43M one on 2 cores:
-32% against 22% of 100 evaluation episodes after 30 minutes, docs/results.md), and a context of the 15
-placement-invariant state features (73% against 33% of 100 evaluation episodes after 60 minutes,
-docs/results.md; ``--train-args task.observation_features=null`` trains on the whole state)."""
+RECIPE = ("preset=stack_cube_ee",)
+"""ManiSkill's Diffusion Policy recipe here (``recipes/config/preset/stack_cube_ee.yaml``): its action space
+(demos made by ``recipes/make_demos.py env_id=StackCube-v1 num_episodes=100 num_procs=2
+control_mode=pd_ee_delta_pos out_dir=data/demos/StackCube-v1-ee-100``), history 2, 16 tokens, hold padding,
+batch 256, a UNet of half ManiSkill's widths (1.28M parameters, 2.7 times the windows per second of the
+4.43M one on 2 cores: 32% against 22% of 100 evaluation episodes after 30 minutes, docs/results.md), and a
+context of the 15 placement-invariant state features (docs/results.md; ``--train-args
+task.observation_features=null`` trains on the whole state)."""
 EVALUATION = (
     "task.observation_history=2", "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pos",
-    "policy.execution.n_exec=8", "rules.commit_through_release=null", "rules.hold_when_satisfied=null",
+    "policy.execution.n_exec=8", "policy.sampling.stride=1", "rules.commit_through_release=null",
+    "rules.hold_when_satisfied=null",
 )
-"""How :data:`RECIPE`'s heads are evaluated: the plain sampler, 8 of 16 tokens executed, no execution rules."""
+"""How :data:`RECIPE`'s heads are evaluated: the plain sampler on every level of the 32-level grid (32
+network calls per plan), 8 of 16 tokens executed, no execution rules."""
 
 
 def _table(rows: list[dict]) -> str:
@@ -112,7 +109,8 @@ def _curve(run: Path, args: argparse.Namespace, pool: ThreadPoolExecutor) -> lis
 
     def row_of(ckpt: Path) -> dict:
         meta = torch.load(ckpt, map_location="cpu", weights_only=True)
-        out = run / "curve" / f"{ckpt.stem}_seed{args.seed}_n{args.episodes}"
+        settings = hashlib.sha1(" ".join(args.eval_args).encode()).hexdigest()[:8]  # one evaluation per settings
+        out = run / "curve" / f"{ckpt.stem}_seed{args.seed}_n{args.episodes}_{settings}"
         row = json.loads((out / "summary.json").read_text())[0] if (out / "summary.json").is_file() else None
         if row is None:
             row = _evaluate(ckpt, args.task, args.episodes, args.seed, out, args.eval_args)

@@ -18,6 +18,7 @@ from omegaconf import OmegaConf
 
 from forge_tree.data.episode import Episode
 from forge_tree.data.trajectories import write_trajectories
+from forge_tree.envs.state_entries import state_features
 from forge_tree.modules.diffusion.loss import DiffusionForcingLoss
 from forge_tree.modules.diffusion.transformer import DiffusionHead
 from forge_tree.modules.diffusion.encoders import ContextEncoderModule, StateEncoder
@@ -414,3 +415,19 @@ def test_demos_of_another_task_are_refused_naming_both_and_the_directory(tmp_pat
         recipe.make_training_data(task, horizon=16, batch_size=4, kinematics=PandaKinematics())
     task.name = "StackCube-v1"
     assert recipe.make_training_data(task, horizon=16, batch_size=4, kinematics=PandaKinematics()).num_windows > 0
+
+
+def test_the_stack_cube_ee_preset_is_the_recipe_of_the_results():
+    """``preset=stack_cube_ee``: ManiSkill's action space and windows, the half-width UNet, the 15
+    placement-invariant features; the command line still has the last word."""
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose(config_name="df_train", overrides=["preset=stack_cube_ee"])
+        whole = compose(config_name="df_train", overrides=["preset=stack_cube_ee", "task.observation_features=null"])
+    assert cfg.task.name == "StackCube-v1" and cfg.task.control_mode == "pd_ee_delta_pos"
+    assert (cfg.task.observation_history, cfg.task.action_frame, cfg.task.padding) == (2, "absolute", "hold")
+    assert cfg.task.max_episodes == 100
+    assert cfg.model.kind == "unet" and list(cfg.model.widths) == [32, 64, 128] and cfg.model.horizon == 16
+    assert cfg.loss.timestep_mode == "full_sequence"
+    assert (cfg.train.batch_size, cfg.train.lr, cfg.train.max_minutes) == (256, 1e-4, 60)
+    assert len(state_features("StackCube-v1", cfg.task.observation_features)) == 15
+    assert whole.task.observation_features is None and whole.task.control_mode == "pd_ee_delta_pos"
