@@ -257,6 +257,28 @@ def test_the_checkpoint_action_frame_reaches_the_policy(name):
     assert policy.action_frame == ckpt.get("action_frame", "absolute")
 
 
+def test_the_shipped_ee_head_runs_as_its_results_were_measured(tmp_path):
+    """checkpoints/StackCube-v1/ee100 (docs/results.md): 2 stacked observations, 15 of the 48 state
+    features, ``pd_ee_delta_pos``; the evaluation drives its env in that mode and refuses other settings."""
+    head = ROOT / "checkpoints" / "StackCube-v1" / "ee100" / "dp_full_sequence.pt"
+    _, ckpt = load_head(head, env_id="StackCube-v1", observation_dim=48, expect={
+        "observation_history": 2, "horizon": 16, "action_frame": "absolute", "control_mode": "pd_ee_delta_pos"})
+    assert len(ckpt["encoder"]["features"]) == 15
+    with pytest.raises(CheckpointError, match="observation_history=2.*observation_history=1"):
+        load_head(head, env_id="StackCube-v1", observation_dim=48, expect={"observation_history": 1})
+    result = _evaluate(
+        "task=stack_cube", "checkpoint_dir=checkpoints/StackCube-v1/ee100", "variants=[diffusion_policy]",
+        "task.observation_history=2", "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pos",
+        "policy.execution.n_exec=8", "policy.sampling.stride=1", "rules.commit_through_release=null",
+        "rules.hold_when_satisfied=null", "episodes=1", "max_steps=16", f"out_dir={tmp_path}",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    (row,) = json.loads((tmp_path / "summary.json").read_text())
+    assert row["checkpoint"] == "dp_full_sequence.pt" and row["options"]["policy"]["sampling"]["stride"] == 1
+    (episode,) = json.loads((tmp_path / "diffusion_policy.json").read_text())["episodes"]
+    assert episode["steps"] == 16 and episode["nfe"] == 2 * 32  # two plans of 8 executed tokens, 32 calls each
+
+
 def test_checkpoint_with_an_unknown_action_frame_is_refused(tmp_path):
     import torch
 
