@@ -5,7 +5,8 @@
 #   python recipes/df_train.py preset=stack_cube_ee out_dir=runs/stack_cube_ee
 # ManiSkill's Diffusion Policy recipe (its action space, 2 observations, 16 tokens, hold padding, batch 256,
 # lr 1e-4) with a UNet of half its widths (1.28M parameters) and a context of the 15 placement-invariant state
-# features. Evaluated with 8 of 16 tokens executed and no execution rules (docs/results.md).
+# features. Evaluated with 8 of 16 tokens executed, all 32 levels of the sampler's grid (policy.sampling.stride=1)
+# and no execution rules: benchmarks/success_vs_training_time.py's EVALUATION, docs/results.md.
 defaults:
   - override /task: stack_cube
   - override /model: unet
