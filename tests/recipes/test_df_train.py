@@ -423,6 +423,7 @@ def test_the_stack_cube_ee_preset_is_the_recipe_of_the_results():
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose(config_name="df_train", overrides=["preset=stack_cube_ee"])
         whole = compose(config_name="df_train", overrides=["preset=stack_cube_ee", "task.observation_features=null"])
+        forcing = compose(config_name="df_train", overrides=["preset=stack_cube_ee", "loss=random_all"])
     assert cfg.task.name == "StackCube-v1" and cfg.task.control_mode == "pd_ee_delta_pos"
     assert (cfg.task.observation_history, cfg.task.action_frame, cfg.task.padding) == (2, "absolute", "hold")
     assert cfg.task.max_episodes == 100
@@ -431,3 +432,6 @@ def test_the_stack_cube_ee_preset_is_the_recipe_of_the_results():
     assert (cfg.train.batch_size, cfg.train.lr, cfg.train.max_minutes) == (256, 1e-4, 60)
     assert len(state_features("StackCube-v1", cfg.task.observation_features)) == 15
     assert whole.task.observation_features is None and whole.task.control_mode == "pd_ee_delta_pos"
+    # a Diffusion Forcing head of the same recipe: per-token levels, the noise term alone
+    assert forcing.loss.timestep_mode == "random_all" and forcing.model.kind == "unet"
+    assert (forcing.loss.eot_coef, forcing.loss.stage_coef, forcing.loss.traj_coef, forcing.loss.smooth_coef) == (0, 0, 0, 0)
