@@ -16,6 +16,12 @@ from forge_tree.modules.scene.scorer import DEFAULT_WEIGHTS, PlanScorer
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints" / "StackCube-v1"
+EE100_EVALUATION = (
+    "task=stack_cube", "checkpoint_dir=checkpoints/StackCube-v1/ee100", "task.observation_history=2",
+    "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pos", "policy.execution.n_exec=8",
+    "policy.sampling.stride=1", "rules.commit_through_release=null", "rules.hold_when_satisfied=null",
+)
+"""How the ee100 heads' results were measured (docs/results.md): their recipe, 8 tokens executed, 32 levels, no rules."""
 
 
 def _evaluate(*overrides: str, timeout: int = 600) -> subprocess.CompletedProcess:
@@ -267,10 +273,7 @@ def test_the_shipped_ee_head_runs_as_its_results_were_measured(tmp_path):
     with pytest.raises(CheckpointError, match="observation_history=2.*observation_history=1"):
         load_head(head, env_id="StackCube-v1", observation_dim=48, expect={"observation_history": 1})
     result = _evaluate(
-        "task=stack_cube", "checkpoint_dir=checkpoints/StackCube-v1/ee100", "variants=[diffusion_policy]",
-        "task.observation_history=2", "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pos",
-        "policy.execution.n_exec=8", "policy.sampling.stride=1", "rules.commit_through_release=null",
-        "rules.hold_when_satisfied=null", "episodes=1", "max_steps=16", f"out_dir={tmp_path}",
+        "variants=[diffusion_policy]", *EE100_EVALUATION, "episodes=1", "max_steps=16", f"out_dir={tmp_path}",
     )
     assert result.returncode == 0, result.stderr[-3000:]
     (row,) = json.loads((tmp_path / "summary.json").read_text())
@@ -283,10 +286,7 @@ def test_the_shipped_ee_forcing_head_plans_segment_by_segment(tmp_path):
     """checkpoints/StackCube-v1/ee100/df_random_all.pt: the per-token-level head of the same recipe, planned by
     ``df`` (one segment at a time, the rest of the window at ``T``) as its results were measured."""
     result = _evaluate(
-        "task=stack_cube", "checkpoint_dir=checkpoints/StackCube-v1/ee100", "variants=[df]", "heads.df=random_all",
-        "task.observation_history=2", "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pos",
-        "policy.execution.n_exec=8", "policy.sampling.stride=1", "rules.commit_through_release=null",
-        "rules.hold_when_satisfied=null", "episodes=1", "max_steps=16", f"out_dir={tmp_path}",
+        "variants=[df]", "heads.df=random_all", *EE100_EVALUATION, "episodes=1", "max_steps=16", f"out_dir={tmp_path}",
     )
     assert result.returncode == 0, result.stderr[-3000:]
     (row,) = json.loads((tmp_path / "summary.json").read_text())
