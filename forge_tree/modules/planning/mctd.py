@@ -89,7 +89,7 @@ class PlanOutput:
         ...     reward_fn=lambda x0: -x0.abs().mean((-1, -2)), trace=True,
         ... )
         >>> out.action, out.trace[0]["visits"], out.fallback
-        (MetaAction(start=0, length=8, stride=8, guidance=0.0, temperature=1.0), 16, False)
+        (MetaAction(start=0, length=8, stride=8, guidance=0.0, temperature=1.0, to_level=0), 16, False)
     """
 
     x: torch.Tensor

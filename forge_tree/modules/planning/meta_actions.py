@@ -14,7 +14,10 @@ __all__ = ["MetaAction", "MetaActionBatch", "MetaActionSpace", "next_boundary", 
 class MetaAction:
     """One edit of a plan: partially denoise the segment ``[start, start + length)``.
 
-    The paper writes a meta-action as ``a = (k, m, s, w, tau)``; the fields keep that order.
+    The paper writes a meta-action as ``a = (k, m, s, w, tau)``; the fields keep that order. A sixth,
+    ``to_level``, stops the segment at a noise level instead of 0: the coarse pass of a plan whose
+    stage boundaries are read from a clean estimate at that level (see
+    :class:`~forge_tree.modules.planning.replanners.StageReplanner`).
 
     Args:
         start (int): first token of the segment, ``k``.
@@ -24,12 +27,14 @@ class MetaAction:
         guidance (float, optional): guidance weight ``w`` on the potential. Defaults to ``0.0``.
         temperature (float, optional): scale ``tau`` of the sampler's stochastic term.
             Defaults to ``1.0``.
+        to_level (int, optional): the level the segment's tokens are brought to; tokens already at
+            or below it stay. Defaults to ``0`` (clean).
 
     Examples:
         >>> from forge_tree.modules.planning.meta_actions import MetaAction
         >>> a = MetaAction(8, 12, 4, guidance=1.0, temperature=0.5)
-        >>> a.end
-        20
+        >>> a.end, a.to_level
+        (20, 0)
     """
 
     start: int
@@ -37,6 +42,7 @@ class MetaAction:
     stride: int
     guidance: float = 0.0
     temperature: float = 1.0
+    to_level: int = 0
 
     def __post_init__(self) -> None:
         if self.start < 0:
@@ -49,6 +55,8 @@ class MetaAction:
             raise ValueError(f"MetaAction guidance must be finite, got {self.guidance}.")
         if not (math.isfinite(self.temperature) and self.temperature >= 0):
             raise ValueError(f"MetaAction temperature must be finite and >= 0, got {self.temperature}.")
+        if self.to_level < 0:
+            raise ValueError(f"MetaAction to_level must be >= 0, got {self.to_level}.")
 
     @property
     def end(self) -> int:
@@ -63,6 +71,7 @@ class MetaAction:
             "stride": self.stride,
             "guidance": self.guidance,
             "temperature": self.temperature,
+            "to_level": self.to_level,
         }
 
 
@@ -81,6 +90,7 @@ class MetaActionBatch(NamedTuple):
     stride: torch.Tensor
     guidance: torch.Tensor
     temperature: torch.Tensor
+    to_level: torch.Tensor
 
     @classmethod
     def from_actions(
@@ -100,7 +110,9 @@ class MetaActionBatch(NamedTuple):
         def reals(name: str) -> torch.Tensor:
             return torch.tensor([getattr(a, name) for a in actions], dtype=dtype, device=device)
 
-        return cls(ints("start"), ints("length"), ints("stride"), reals("guidance"), reals("temperature"))
+        return cls(
+            ints("start"), ints("length"), ints("stride"), reals("guidance"), reals("temperature"), ints("to_level")
+        )
 
     @property
     def num_candidates(self) -> int:

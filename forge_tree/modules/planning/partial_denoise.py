@@ -56,7 +56,8 @@ class PartialDenoiseOutput(NamedTuple):
 
     Attributes:
         x (torch.Tensor): new tokens ``[B, L, D]``; bit-identical to the input off the segment.
-        t (torch.Tensor): new levels ``[B, L]``; 0 on the segment, unchanged elsewhere.
+        t (torch.Tensor): new levels ``[B, L]``; 0 (or the meta-action's ``to_level``) on the segment,
+            unchanged elsewhere.
         x0_hat (torch.Tensor): full-window clean prediction ``[B, L, D]`` for scoring: the new
             tokens where ``t == 0``, elsewhere the network's prediction at the candidate's last step.
         nfe (int): batched network calls spent (each evaluates all ``B`` candidates).
@@ -124,6 +125,8 @@ class PartialDenoise(nn.Module):
     ``j(t) = min{j : g_j >= t}`` moves to ``g_{max(j(t) - s, 0)}``. A segment at level ``T``
     therefore spends ``ceil(n / s)`` network evaluations (16, 8 and 4 for ``s = 2, 4, 8`` with
     ``n = 32``), in general ``ceil(j(t_max) / s)`` - about ``ceil(t_max / (s * T / n))``.
+    A meta-action's ``to_level`` stops its segment there instead (the jump that would pass it
+    lands on it), and its tokens at or below that level stay.
 
     Every step evaluates the eps-model once on the whole batch (all windows, all tokens at their
     current levels); candidates whose grid is already exhausted hold their level, and their
@@ -268,6 +271,13 @@ class PartialDenoise(nn.Module):
         j = torch.searchsorted(self.grid, t.contiguous())
         return self.grid[(j - stride.unsqueeze(-1)).clamp_min(0)]
 
+    def segment_levels(self, t: torch.Tensor, segment: torch.Tensor, actions: MetaActionBatch) -> torch.Tensor:
+        """Levels ``[B, L]`` after one step: segment tokens above their candidate's ``to_level`` jump
+        ``stride`` grid points, never below ``to_level``; every other token keeps its level."""
+        floor = actions.to_level.unsqueeze(-1)
+        lowered = self.next_levels(t, actions.stride).maximum(floor)
+        return torch.where(segment & (t > floor), lowered, t)
+
     def num_steps(
         self,
         t: torch.Tensor,
@@ -275,13 +285,16 @@ class PartialDenoise(nn.Module):
         *,
         prefix_len: int | torch.Tensor = 0,
     ) -> torch.Tensor:
-        """Network evaluations ``[B]`` each candidate needs to bring its segment to level 0."""
+        """Network evaluations ``[B]`` each candidate needs to bring its segment to its ``to_level`` (0 by default)."""
         actions = self._as_batch(actions, t.device)
         t = t.expand(actions.num_candidates, -1) if t.dim() == 1 else t
         mask = segment_mask(actions.start, actions.length, t.shape[-1], prefix_len=prefix_len)
         j = torch.searchsorted(self.grid, t.contiguous())
+        # the highest grid point at or below to_level: the jump that passes it lands on to_level
+        j_floor = torch.searchsorted(self.grid, actions.to_level.contiguous(), right=True).unsqueeze(-1) - 1
         stride = actions.stride.unsqueeze(-1)
-        steps = torch.div(j + stride - 1, stride, rounding_mode="floor")
+        steps = torch.div(j - j_floor + stride - 1, stride, rounding_mode="floor")
+        mask = mask & (t > actions.to_level.unsqueeze(-1))
         return torch.where(mask, steps, torch.zeros_like(steps)).amax(-1)
 
     @staticmethod
@@ -535,7 +548,7 @@ class PartialDenoise(nn.Module):
         live = list(range(len(problems)))  # the problems still denoising (all, on the first call)
         x0_hat = None
         while True:
-            t_to = torch.where(segment, self.next_levels(t, actions.stride), t)
+            t_to = self.segment_levels(t, segment, actions)
             moving = t_to != t
             active = moving.any(-1)
             if len(problems) == 1:

@@ -315,6 +315,15 @@ class StageReplanner(_Replanner):
     the length clipped to ``segment_lengths``; decisions repeat until the first ``n_exec`` tokens
     are clean.
 
+    With ``boundary_level``, a coarse pass first brings every noisy token above that level down to
+    it (one meta-action over the rest of the window, ``to_level=boundary_level``), and the
+    boundaries are read from that pass's clean estimate; the segments then go from there to 0
+    while the tokens after them wait at ``boundary_level``. An eps-predicting head's clean estimate
+    at ``T`` is the noise divided by ``sqrt(abar_T)`` (about 1e-2 for the cosine schedule) and
+    clipped, so its gripper is a random sign per token and every token reads as a boundary; at a
+    middle level it is the head's plan. A stage-aligned head trained with ``noisy_future`` saw
+    exactly these levels: its current stage below the stages after it.
+
     Args:
         denoiser (PartialDenoise): the segment operator.
 
@@ -323,6 +332,9 @@ class StageReplanner(_Replanner):
         guidance (float, optional): guidance weight on the potential (needs one). Defaults to ``0.0``.
         temperature (float, optional): scale of the sampler's stochastic term. Defaults to ``1.0``.
         segment_lengths (tuple of int, optional): ``(min, max)`` segment length. Defaults to ``(8, 16)``.
+        boundary_level (int, optional): the level of the coarse pass whose clean estimate gives the
+            boundaries; ``None``: no coarse pass, boundaries from the clean prediction at the
+            window's own levels. Defaults to ``None``.
 
     Examples:
         >>> import torch
@@ -334,6 +346,10 @@ class StageReplanner(_Replanner):
         >>> out = replanner.replan(fresh_window(16, 8, 1000), torch.zeros(1), boundaries_fn=lambda x0: [], n_exec=8)
         >>> out.decisions, out.nfe, out.window.t.tolist()[:9]  # 1 prediction + 2 segments x 4 steps
         (2, 9, [0, 0, 0, 0, 0, 0, 0, 0, 1000])
+        >>> coarse = StageReplanner(denoiser, stride=1, segment_lengths=(4, 16), boundary_level=500)
+        >>> out = coarse.replan(fresh_window(16, 8, 1000), torch.zeros(1), boundaries_fn=lambda x0: [5], n_exec=8)
+        >>> out.decisions, out.nfe, out.window.t.tolist()  # 4 steps to 500, 4 on [0, 6), 4 on [6, 16)
+        (2, 12, [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0])
     """
 
     warm_start = True
@@ -346,21 +362,42 @@ class StageReplanner(_Replanner):
         guidance: float = 0.0,
         temperature: float = 1.0,
         segment_lengths: tuple[int, int] = (8, 16),
+        boundary_level: int | None = None,
     ) -> None:
         low, high = (int(v) for v in segment_lengths)
         if not 1 <= low <= high:
             raise ValueError(f"segment_lengths must be (min, max) with 1 <= min <= max, got {segment_lengths}.")
         MetaAction(0, low, stride, guidance, temperature)  # validates the values
+        num_timesteps = denoiser.schedule.num_timesteps
+        if boundary_level is not None and not 1 <= int(boundary_level) < num_timesteps:
+            raise ValueError(
+                f"boundary_level must lie in [1, {num_timesteps - 1}] (a level strictly between clean and T) "
+                f"or be None, got {boundary_level}."
+            )
         super().__init__()
         self.denoiser = denoiser
         self.stride = int(stride)
         self.guidance = float(guidance)
         self.temperature = float(temperature)
         self.segment_lengths = (low, high)
+        self.boundary_level = None if boundary_level is None else int(boundary_level)
 
     @property
     def uses_scene(self) -> bool:
         return self.guidance != 0
+
+    def coarse_pass(self, window: PlanWindow) -> MetaAction | None:
+        """The meta-action that brings the window's noisy tokens down to ``boundary_level``; ``None``
+        when there is no such level or no token above it."""
+        if self.boundary_level is None:
+            return None
+        above = (window.t > self.boundary_level).nonzero()
+        if above.numel() == 0:
+            return None
+        start = int(above[0])
+        return MetaAction(
+            start, window.horizon - start, self.stride, self.guidance, self.temperature, to_level=self.boundary_level
+        )
 
     def segment(self, window: PlanWindow, boundaries: Sequence[int]) -> MetaAction | None:
         """The next segment edit of ``window``; ``None`` when every token is clean."""
@@ -388,7 +425,14 @@ class StageReplanner(_Replanner):
             raise ValueError("StageReplanner: guidance != 0 needs objectives with a potential_fn.")
         nfe, plan_nfe, decisions, entries = 0, 0, 0, []
         while not window.committed_clean(n_exec):
-            if window.x0_hat is None:
+            coarse = self.coarse_pass(window)
+            if coarse is not None:
+                out = yield Denoise(self.denoiser, DenoiseRequest(
+                    window.x, window.t, context, [coarse], potential_fn=potential_fn, generator=generator
+                ))
+                window = PlanWindow(out.x[0], out.t[0], out.x0_hat[0])
+                nfe, plan_nfe = nfe + out.nfe, plan_nfe + out.plan_nfe
+            elif window.x0_hat is None:
                 x0_hat = yield Predict(self.denoiser, window.x, window.t, context)
                 window = PlanWindow(window.x, window.t, x0_hat)
                 nfe, plan_nfe = nfe + 1, plan_nfe + 1

@@ -312,3 +312,27 @@ class TestRefine:
             PartialDenoise(lambda x, t, c: x, schedule, refine_mode="adam")
         with pytest.raises(ValueError, match="refine_max_step bounds smoothed steps"):
             PartialDenoise(lambda x, t, c: x, schedule, refine_mode="normalized", refine_max_step=0.1)
+
+
+@pytest.mark.parametrize("stride, to_level, steps, rest", [(1, 500, 16, 16), (3, 500, 6, 6), (1, 510, 16, 17), (4, 510, 4, 5)])
+def test_to_level_stops_the_segment_there_and_leaves_lower_tokens(schedule, stride, to_level, steps, rest):
+    """Level 500 is grid point 16 of 32: from T, 16 grid points at stride 1, ceil(16 / 3) = 6 at stride 3.
+    510 lies between grid points 16 (500) and 17 (531): the jump that would pass it lands on it, and from
+    there to 0 is j(510) = 17 grid points, ceil(17 / s) steps."""
+    sampler = PartialDenoise(_TinyEps(), schedule)
+    t = torch.full((L,), 1000)
+    t[:4] = 0
+    t[16:20] = 250  # already below the level: they stay
+    x = torch.randn(L, D, generator=torch.Generator().manual_seed(0))
+    action = MetaAction(4, 20, stride, to_level=to_level)
+    out = sampler(x, t, torch.zeros(C), [action], prefix_len=4)
+    assert out.t[0, 4:16].tolist() == [to_level] * 12 and out.t[0, 20:].tolist() == [to_level] * 4
+    assert torch.equal(out.t[0, 16:20], t[16:20]) and torch.equal(out.x[0, 16:20], x[16:20])
+    assert torch.equal(out.x[0, :4], x[:4])
+    assert out.nfe == steps == int(sampler.num_steps(t, [action], prefix_len=4))
+    # the segment's tokens moved; a second edit brings them from the level to 0
+    assert not torch.equal(out.x[0, 4:16], x[4:16])
+    finish = MetaAction(4, 20, stride)
+    assert int(sampler.num_steps(out.t[0], [finish], prefix_len=4)) == rest
+    with pytest.raises(ValueError, match="to_level must be >= 0"):
+        MetaAction(0, 8, 1, to_level=-1)

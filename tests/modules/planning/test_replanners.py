@@ -12,7 +12,7 @@ from forge_tree.modules.planning.mctd import MCTDPlanner
 from forge_tree.modules.planning.meta_actions import MetaAction, MetaActionSpace
 from forge_tree.modules.planning.objectives import PlanObjectives, smoothness_objectives
 from forge_tree.modules.planning.partial_denoise import DenoiseRequest, PartialDenoise
-from forge_tree.modules.planning.plan_window import PlanWindow, fresh_window
+from forge_tree.modules.planning.plan_window import PlanWindow, fresh_window, shift_window
 from forge_tree.modules.planning.replanners import (
     BestOfNReplanner,
     FullSequenceReplanner,
@@ -150,6 +150,52 @@ def test_best_of_n_is_validated():
         BestOfNReplanner(_denoiser(), candidates=2).replan(_window(0), _context(0), n_exec=4)
 
 
+# ------------------------------------------------------------------------------ stage segments
+def test_boundary_level_reads_the_boundaries_from_the_coarse_pass_and_leaves_the_tail_there():
+    """A coarse pass 1000 -> 500 (4 of the 8 grid points), then two 4-token segments 500 -> 0 (4 steps
+    each); the tokens after the executed 8 wait at 500, and the boundaries came from the pass's estimate."""
+    eps = RowwiseEps()
+    denoiser = _denoiser(eps)
+    window, context = _window(0), _context(0)
+    seen = []
+
+    def boundaries(x0_hat: torch.Tensor) -> list[int]:
+        seen.append(x0_hat.clone())
+        return [5]
+
+    replanner = StageReplanner(denoiser, stride=1, segment_lengths=(4, 4), boundary_level=500)
+    out = replanner.replan(window, context, boundaries_fn=boundaries, n_exec=8, generator=_rng(0), trace=True)
+    coarse = denoiser(window.x, window.t, context, [MetaAction(0, L, 1, to_level=500)], generator=_rng(0))
+    assert torch.equal(seen[0], coarse.x0_hat[0])
+    assert out.window.t.tolist() == [0] * 8 + [500] * 8
+    assert (out.nfe, out.decisions) == (4 + 4 + 4, 2)
+    assert [(e["start"], e["length"], e["to_level"]) for e in out.trace] == [(0, 4, 0), (4, 4, 0)]
+    # warm-started after 8 executed tokens: the carried tokens wait at 500, so the coarse pass takes only
+    # the 8 fresh ones (from token 8 on), then the two segments
+    shifted = shift_window(out.window, 8, CosineSchedule(), level=0, generator=_rng(1))
+    again = replanner.replan(shifted, context, boundaries_fn=boundaries, n_exec=8, generator=_rng(2), trace=True)
+    assert (again.nfe, again.decisions) == (12, 2)
+    assert again.window.t.tolist() == [0] * 8 + [500] * 8
+
+
+def test_without_boundary_level_the_boundaries_come_from_the_prediction_at_the_window_s_levels():
+    eps = RowwiseEps()
+    denoiser = _denoiser(eps)
+    window, context = _window(0), _context(0)
+    seen = []
+    out = StageReplanner(denoiser, stride=1, segment_lengths=(4, 4)).replan(
+        window, context, boundaries_fn=lambda x0: seen.append(x0.clone()) or [5], n_exec=8, generator=_rng(0)
+    )
+    assert torch.equal(seen[0], denoiser.predict_batch([(window.x, window.t, context)])[0])
+    assert out.window.t.tolist() == [0] * 8 + [1000] * 8 and out.nfe == 1 + 8 + 8
+
+
+@pytest.mark.parametrize("level", [0, 1000, -3])
+def test_a_boundary_level_outside_the_open_range_is_refused(level):
+    with pytest.raises(ValueError, match=r"boundary_level must lie in \[1, 999\]"):
+        StageReplanner(_denoiser(), boundary_level=level)
+
+
 # ------------------------------------------------------------------------- many envs, one batch
 def _potential(x0_hat: torch.Tensor) -> torch.Tensor:
     return (x0_hat - 0.5).square().sum((-1, -2))
@@ -168,6 +214,7 @@ def _replanners(eps) -> dict[str, object]:
         "best_of_n": BestOfNReplanner(_denoiser(eps), candidates=3, stride=2),
         "random_of_n": BestOfNReplanner(_denoiser(eps), candidates=3, stride=2, select="random"),
         "df": StageReplanner(guided, stride=2, guidance=1.0, segment_lengths=(4, 8)),
+        "df_coarse": StageReplanner(guided, stride=2, guidance=1.0, segment_lengths=(4, 8), boundary_level=500),
         "mctd": SearchReplanner(MCTDPlanner(guided, meta_actions=grid, num_simulations=5, max_children=3),
                                 StageReplanner(guided, stride=2)),
     }
@@ -177,7 +224,7 @@ def _boundaries(x0_hat: torch.Tensor) -> list[int]:
     return [7] if float(x0_hat[0, 0]) > 0 else [11]
 
 
-@pytest.mark.parametrize("name", ["diffusion_policy", "best_of_n", "random_of_n", "df", "mctd"])
+@pytest.mark.parametrize("name", ["diffusion_policy", "best_of_n", "random_of_n", "df", "df_coarse", "mctd"])
 def test_a_batch_of_envs_plans_as_each_env_alone(name):
     """Three envs (windows, contexts, generators of their own) in one batch: each gets what it gets alone,
     bit for bit (the eps-model is row-wise), from one network call per step for all."""
