@@ -282,19 +282,21 @@ def test_the_shipped_ee_head_runs_as_its_results_were_measured(tmp_path):
     assert episode["steps"] == 16 and episode["nfe"] == 2 * 32  # two plans of 8 executed tokens, 32 calls each
 
 
-def test_the_shipped_ee_forcing_head_plans_segment_by_segment(tmp_path):
-    """checkpoints/StackCube-v1/ee100/df_random_all.pt: the per-token-level head of the same recipe, planned by
-    ``df`` (one segment at a time, the rest of the window at ``T``) as its results were measured."""
+@pytest.mark.parametrize("head", ["random_all", "stage"])
+def test_the_shipped_ee_forcing_heads_plan_segment_by_segment(tmp_path, head):
+    """checkpoints/StackCube-v1/ee100/df_{random_all,stage}.pt: the per-token-level heads of the same recipe
+    (independent and stage-aligned levels), planned by ``df`` (one segment at a time, the rest of the window at
+    the boundary level) as their results were measured."""
     result = _evaluate(
-        "variants=[df]", "heads.df=random_all", *EE100_EVALUATION, "episodes=1", "max_steps=16", f"out_dir={tmp_path}",
+        "variants=[df]", f"heads.df={head}", *EE100_EVALUATION, "episodes=1", "max_steps=16", f"out_dir={tmp_path}",
     )
     assert result.returncode == 0, result.stderr[-3000:]
     (row,) = json.loads((tmp_path / "summary.json").read_text())
-    assert row["checkpoint"] == "df_random_all.pt" and row["variant"] == "df"
+    assert row["checkpoint"] == f"df_{head}.pt" and row["variant"] == "df"
     (episode,) = json.loads((tmp_path / "df.json").read_text())["episodes"]
-    # two plans of 8 executed tokens: one clean prediction (for the stage boundaries), then one segment from
-    # the frontier (at least the 8 executed tokens) denoised on all 32 levels
-    assert episode["steps"] == 16 and episode["nfe"] == 2 * (1 + 32)
+    # two plans of 8 executed tokens: the coarse pass T -> 250 (24 of the 32 levels, for the stage boundaries),
+    # then one segment from the frontier (at least the 8 executed tokens) on the 8 levels from 250 to 0
+    assert episode["steps"] == 16 and episode["nfe"] == 2 * (24 + 8)
 
 
 def test_checkpoint_with_an_unknown_action_frame_is_refused(tmp_path):

@@ -76,6 +76,11 @@ class SamplingOptions:
         guidance: ``"df"``'s guidance weight (needs a scorer).
         temperature: scale of the stochastic term of ``"df"`` and of the completion.
         segment_lengths: ``(min, max)`` segment of ``"df"`` and of the completion.
+        boundary_level: ``"df"``'s coarse pass: the window is first denoised to this level and its stage
+            boundaries read there (:class:`~forge_tree.modules.planning.replanners.StageReplanner`);
+            ``None``: from the clean prediction at the window's own levels, at ``T`` a random gripper
+            sign per token. On StackCube's stage-aligned ``pd_ee_delta_pos`` head 250 took ``"df"``
+            from 0 to 76 of 100 episodes (docs/results.md).
 
     Examples:
         >>> SamplingOptions(refine_steps=15).refine_rate
@@ -90,6 +95,7 @@ class SamplingOptions:
     guidance: float = 0.0
     temperature: float = 1.0
     segment_lengths: tuple[int, int] = (8, 16)
+    boundary_level: int | None = 250
 
     def __post_init__(self) -> None:
         if int(self.refine_steps) < 0:

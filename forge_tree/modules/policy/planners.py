@@ -143,7 +143,7 @@ def make_replanner(
     if name == "df":
         return StageReplanner(
             guided, stride=sampling.stride, guidance=sampling.guidance, temperature=sampling.temperature,
-            segment_lengths=tuple(sampling.segment_lengths),
+            segment_lengths=tuple(sampling.segment_lengths), boundary_level=sampling.boundary_level,
         )
     planner = MCTDPlanner(
         guided, meta_actions=_grid(search.meta_actions, scored), num_simulations=search.num_simulations,

@@ -156,7 +156,9 @@ def test_committed_tokens_do_not_change_until_the_next_replan(variant):
 
 def test_replan_warm_starts_from_the_remaining_tokens():
     generator = torch.Generator().manual_seed(5)
-    policy = make_policy("df", generator=generator, seed=None, execution={"warm_start_level": 600})
+    # no coarse pass: it would move every noisy token, and this test reads the warm start off the untouched ones
+    policy = make_policy("df", generator=generator, seed=None, execution={"warm_start_level": 600},
+                         sampling={"boundary_level": None})
     td = observation_td((1,))
     for _ in range(N_EXEC):
         policy(td.clone())
@@ -885,6 +887,13 @@ def test_refine_options_reach_the_guided_samplers_only():
     assert make_policy("diffusion_policy", sampling={"refine_steps": 3}).replanner.denoiser.refine_steps == 0  # no potential
     with pytest.raises(ValueError, match="refine_steps"):
         make_policy("mctd", sampling={"refine_steps": -1})
+
+
+def test_the_boundary_level_reaches_the_stage_replanner_of_df_only():
+    assert make_policy("df", sampling={"boundary_level": 250}).replanner.boundary_level == 250
+    assert make_policy("mctd", sampling={"boundary_level": 250}).replanner.completion.boundary_level is None
+    with pytest.raises(ValueError, match="boundary_level must lie in"):
+        make_policy("df", sampling={"boundary_level": 1000})
 
 
 REACH_ONLY = PlanScorer.from_weights({"collision": 0.0, "roughness": 0.0})  # another return over the same plans
