@@ -435,3 +435,14 @@ def test_the_stack_cube_ee_preset_is_the_recipe_of_the_results():
     # a Diffusion Forcing head of the same recipe: per-token levels, the noise term alone
     assert forcing.loss.timestep_mode == "random_all" and forcing.model.kind == "unet"
     assert (forcing.loss.eot_coef, forcing.loss.stage_coef, forcing.loss.traj_coef, forcing.loss.smooth_coef) == (0, 0, 0, 0)
+
+
+def test_the_pick_cube_ee_preset_is_the_stack_cube_recipe_on_pick_cube_s_whole_state():
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        pick = compose(config_name="df_train", overrides=["preset=pick_cube_ee"])
+        stack = compose(config_name="df_train", overrides=["preset=stack_cube_ee"])
+    assert pick.task.name == "PickCube-v1" and pick.task.demo_dir == "data/demos/PickCube-v1-ee-100"
+    assert pick.task.observation_features is None
+    same = ("control_mode", "observation_history", "action_frame", "padding", "max_episodes")
+    assert [pick.task[k] for k in same] == [stack.task[k] for k in same]
+    assert pick.model == stack.model and pick.loss == stack.loss and pick.train == stack.train
