@@ -319,9 +319,9 @@ class StageReplanner(_Replanner):
     it (one meta-action over the rest of the window, ``to_level=boundary_level``), and the
     boundaries are read from that pass's clean estimate; the segments then go from there to 0
     while the tokens after them wait at ``boundary_level``. An eps-predicting head's clean estimate
-    at ``T`` is the noise divided by ``sqrt(abar_T)`` (about 1e-2 for the cosine schedule) and
-    clipped, so its gripper is a random sign per token and every token reads as a boundary; at a
-    middle level it is the head's plan. A stage-aligned head trained with ``noisy_future`` saw
+    at ``T`` is the input minus the predicted noise, divided by ``sqrt(abar_T)`` (4.9e-5 for the
+    cosine schedule at ``T = 1000``) and clipped: its gripper is the network's residual amplified
+    some 2e4 times, so boundaries read there are noise; at a middle level it is the head's plan. A stage-aligned head trained with ``noisy_future`` saw
     exactly these levels: its current stage below the stages after it.
 
     Args:

@@ -78,8 +78,7 @@ class SamplingOptions:
         segment_lengths: ``(min, max)`` segment of ``"df"`` and of the completion.
         boundary_level: ``"df"``'s coarse pass: the window is first denoised to this level and its stage
             boundaries read there (:class:`~forge_tree.modules.planning.replanners.StageReplanner`);
-            ``None``: from the clean prediction at the window's own levels, at ``T`` a random gripper
-            sign per token. On StackCube's stage-aligned ``pd_ee_delta_pos`` head 250 took ``"df"``
+            ``None``: from the clean prediction at the window's own levels, which at ``T`` is noise. On StackCube's stage-aligned ``pd_ee_delta_pos`` head 250 took ``"df"``
             from 0 to 76 of 100 episodes (docs/results.md).
 
     Examples:
