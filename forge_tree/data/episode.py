@@ -21,7 +21,8 @@ class Episode:
 
     Attributes:
         actions: ``[T, A]`` float32 actions of ``control_mode``: ``pd_joint_pos`` targets (7 joints and
-            the gripper) or ``pd_ee_delta_pos`` TCP displacements (3 and the gripper).
+            the gripper), ``pd_ee_delta_pos`` TCP displacements (3 and the gripper) or ``pd_ee_delta_pose``
+            displacements and turns (3, 3 and the gripper).
         observations: ``[T+1, D]`` float32 state observations (the last one follows the last action).
         success: ``[T]`` bool success flag after each action.
         stage_id: ``[T]`` int64 stage index of each action, or None when the file has no labels.

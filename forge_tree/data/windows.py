@@ -3,7 +3,7 @@
 A window starts at step ``s`` of an episode and holds the next ``L`` action tokens, the observation at
 ``s`` as conditioning, and for every token its stage, whether it ends its stage, and the TCP position at
 the end of its stage. Tokens past the episode end hold still with the last gripper command: joint
-targets repeat the last one, ``pd_ee_delta_pos`` displacements are zero (as ManiSkill pads them). With
+targets repeat the last one, end-effector displacements (and turns) are zero (as ManiSkill pads them). With
 ``padding="masked"`` they are padding (``valid`` False: no loss, zeroed at the head's input); with
 ``padding="hold"`` they are trained like demonstrated tokens (``valid`` True), as ManiSkill's Diffusion
 Policy baseline trains them, so the head learns what follows the end of a task and never sees a
@@ -123,7 +123,7 @@ def _episode_windows(
 def _held_past_the_end(action: np.ndarray, real: np.ndarray, control_mode: str) -> np.ndarray:
     """Tokens ``[W, L, D]`` past the end (``real`` False) repeat the last action; a displacement
     controller holds still with a zero displacement and the last gripper command instead."""
-    if control_mode != "pd_ee_delta_pos":
+    if control_mode == "pd_joint_pos":
         return action
     still = action.copy()
     still[..., :-1] = 0.0

@@ -21,7 +21,7 @@ import numpy as np
 
 from forge_tree.data.episode import PHASES, Episode
 from forge_tree.data.trajectories import write_trajectories
-from forge_tree.envs.control_modes import check_control_mode, replay_as_ee_delta_pos
+from forge_tree.envs.control_modes import check_control_mode, replay_as_ee_delta
 from forge_tree.envs.demo_manifest import ShardLayout, check_shard_layout
 from forge_tree.envs.maniskill import scene_state
 from forge_tree.envs.task_specs import get_task_spec
@@ -294,9 +294,11 @@ def record_episode(env_id: str, seed: int, *, env: Any | None = None) -> Episode
 
 
 def replay_episode(episode: Episode, env: Any) -> Episode | None:
-    """``episode`` (``pd_joint_pos``) replayed in ``env``, a ``pd_ee_delta_pos`` env of its task.
+    """``episode`` (``pd_joint_pos``) replayed in ``env``, a ``pd_ee_delta_pos`` or ``pd_ee_delta_pose`` env
+    of its task.
 
-    The actions become TCP displacements (:func:`~forge_tree.envs.control_modes.replay_as_ee_delta_pos`);
+    The actions become TCP displacements, and turns in ``pd_ee_delta_pose``
+    (:func:`~forge_tree.envs.control_modes.replay_as_ee_delta`);
     the observations, scene and TCP path are recorded anew and every step keeps the stage of the joint
     target it moved toward. Every joint target is replayed, so the episode may go on past its first
     success (the ee controller often gets there a few steps earlier), as ManiSkill's converted
@@ -304,7 +306,7 @@ def replay_episode(episode: Episode, env: Any) -> Episode | None:
     1 StackCube demo in 100 the same way).
     """
     recorder = _Recorder(env, episode.env_id)
-    source = np.asarray(replay_as_ee_delta_pos(recorder, list(episode.actions), seed=int(episode.seed)))
+    source = np.asarray(replay_as_ee_delta(recorder, list(episode.actions), seed=int(episode.seed)))
     success = np.asarray(recorder.success)
     if not success.any():
         return None
@@ -319,7 +321,7 @@ def replay_episode(episode: Episode, env: Any) -> Episode | None:
         scene=_stack(recorder.scene),
         env_states=_stack(recorder.states),
         env_id=episode.env_id,
-        control_mode="pd_ee_delta_pos",
+        control_mode=str(env.unwrapped.control_mode),
         seed=episode.seed,
     )
 

@@ -24,6 +24,7 @@ logger = logging.getLogger(__name__)
 _ACTION_LAYOUT = {
     "pd_joint_pos": "7 arm joint targets + 1 gripper",
     "pd_ee_delta_pos": "3 TCP displacements + 1 gripper",
+    "pd_ee_delta_pose": "3 TCP displacements + 3 TCP turns + 1 gripper",
 }
 
 
@@ -85,8 +86,9 @@ class ManiSkillEnv(EnvBase):
             else ``sparse``.
         render_mode: ``None`` (no rendering) or ``"rgb_array"`` for videos.
         control_mode: ``"pd_joint_pos"`` (7 absolute joint targets and the gripper, what the motion
-            planner drives) or ``"pd_ee_delta_pos"`` (a TCP displacement of up to 10 cm per axis and
-            the gripper, what ManiSkill's Diffusion Policy baseline drives).
+            planner drives), ``"pd_ee_delta_pos"`` (a TCP displacement of up to 10 cm per axis and
+            the gripper, what ManiSkill's Diffusion Policy baseline drives) or ``"pd_ee_delta_pose"``
+            (the displacement, a turn of up to 0.1 rad per axis and the gripper).
         terminate_on_success: end an episode as soon as ``success`` is reached.
         reconfigure_on_reset: rebuild the simulated scene at every full reset (ManiSkill's
             ``reconfigure`` option, about 0.3 s on the CPU backend). Without it an episode's dynamics

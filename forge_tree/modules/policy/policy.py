@@ -165,9 +165,10 @@ class ForgeTreePolicy(KeyedModule):
         action_frame (str, optional): ``"absolute"`` or ``"relative"`` tokens, as the head was
             trained. Defaults to ``"absolute"``.
         control_mode (str, optional): the env's action space, as the head was trained:
-            ``"pd_joint_pos"`` or ``"pd_ee_delta_pos"`` (TCP displacements, which the scorer and the
+            ``"pd_joint_pos"``, ``"pd_ee_delta_pos"`` (TCP displacements, which the scorer and the
             rules see as the joint targets inverse kinematics gives,
-            :class:`~forge_tree.modules.robot.action_spaces.EEDisplacements`). Defaults to
+            :class:`~forge_tree.modules.robot.action_spaces.EEDisplacements`) or ``"pd_ee_delta_pose"``
+            (displacements and turns, :class:`~forge_tree.modules.robot.action_spaces.EEPoseDisplacements`). Defaults to
             ``"pd_joint_pos"``.
         observation_normalizer (Normalizer, optional): applied to observations before the encoder.
         use_instruction (bool, optional): pass instructions to the encoder. Defaults to ``False``.

@@ -75,7 +75,7 @@ class Observed(NamedTuple):
         graph: the scene graph of the observed scene (``None`` where no rule needs one).
         joints: ``[D]`` the action that keeps the arm where it is observed, and a 0 for the gripper:
             the observed arm joints (the current frame's first 7 observation entries) for
-            ``pd_joint_pos``, no displacement for ``pd_ee_delta_pos``
+            ``pd_joint_pos``, no displacement for the end-effector modes
             (:meth:`~forge_tree.modules.robot.action_spaces.ActionSpace.still`).
         last_action: ``[D]`` the joint targets sent on the previous step (``None`` at an episode's start).
         holding: ``[D]`` what the env's current hold sends (``None``: not holding).

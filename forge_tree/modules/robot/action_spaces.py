@@ -13,6 +13,10 @@ its actions reaches from the observed joints:
   :meth:`EEDisplacements.joint_targets` does the same along a plan with damped least squares
   (``iterations`` per token, a finite-difference Jacobian), token after token from the observed
   joints, so a plan of displacements is scored like a plan of joint targets.
+- :class:`EEPoseDisplacements` (``pd_ee_delta_pose``): the same displacement, a turn of the TCP and
+  the gripper. ManiSkill's controller reads the turn as XYZ Euler angles of ``-rot_limit`` rad per unit
+  (its ``rot_lower``, the vector clipped to norm 1) applied about the root frame's axes at the TCP;
+  the inverse kinematics then aims at the turned orientation instead of the kept one.
 """
 from __future__ import annotations
 
@@ -24,7 +28,9 @@ from torch import Tensor
 from forge_tree.modules.robot.action_frames import action_reference
 from forge_tree.modules.robot.kinematics import PandaKinematics
 
-__all__ = ["ACTION_SPACES", "ActionSpace", "EEDisplacements", "JointTargets", "action_space"]
+__all__ = [
+    "ACTION_SPACES", "ActionSpace", "EEDisplacements", "EEPoseDisplacements", "JointTargets", "action_space", "euler_xyz_matrix",
+]
 
 _NUM_JOINTS = 7
 _GRIPPER_RANGE = (-1.0, 1.0)  # both control modes' gripper command: -1 closed, 1 open
@@ -145,9 +151,14 @@ class EEDisplacements(ActionSpace):
         jacobian = ((poses[..., 1:, :] - pose.unsqueeze(-2)) / eps).detach().transpose(-1, -2)
         return pose, jacobian
 
+    def _goal(self, pose: Tensor, step: Tensor) -> Tensor:
+        """The pose ``[..., 9]`` (:meth:`_pose`'s layout) that token ``step`` aims the TCP at from ``pose``:
+        moved by the displacement, its orientation where the token starts."""
+        return torch.cat([pose[..., :3] + self.step_limit * step[..., :3].clamp(-1, 1), pose[..., 3:]], dim=-1)
+
     def joint_targets(self, actions: Tensor, observation: Tensor) -> Tensor:
         if actions.shape[-1] != self.dim:
-            raise ValueError(f"pd_ee_delta_pos plans have {self.dim}-D actions, got shape {tuple(actions.shape)}")
+            raise ValueError(f"{self.control_mode} plans have {self.dim}-D actions, got shape {tuple(actions.shape)}")
         q = _joints(observation).to(actions.dtype).expand(*actions.shape[:-2], _NUM_JOINTS)
         low, high = (b.to(actions) for b in self.kinematics.joint_limits)
         eye = torch.eye(9, dtype=actions.dtype, device=actions.device)
@@ -156,17 +167,82 @@ class EEDisplacements(ActionSpace):
             goal = None
             for _ in range(self.iterations):
                 pose, jac = self._pose_and_jacobian(q)
-                if goal is None:  # the TCP moved by the displacement, its orientation where the token starts
-                    goal = torch.cat([pose[..., :3] + self.step_limit * step[..., :3].clamp(-1, 1), pose[..., 3:]], dim=-1)
+                if goal is None:
+                    goal = self._goal(pose, step)
                 error = goal - pose
                 gram = jac @ jac.transpose(-1, -2) + self.damping**2 * eye
                 dq = (jac.transpose(-1, -2) @ torch.linalg.solve(gram, error.unsqueeze(-1))).squeeze(-1)
                 q = torch.minimum(torch.maximum(q + dq, low), high)
-            targets.append(torch.cat([q, step[..., 3:]], dim=-1))
+            targets.append(torch.cat([q, step[..., -1:]], dim=-1))
         return torch.stack(targets, dim=-2)
 
 
-ACTION_SPACES: dict[str, type[ActionSpace]] = {"pd_joint_pos": JointTargets, "pd_ee_delta_pos": EEDisplacements}
+class EEPoseDisplacements(EEDisplacements):
+    """``pd_ee_delta_pose``: a TCP displacement, a turn of the TCP and the gripper (7 entries).
+
+    The turn ``r = action[3:6]`` is ManiSkill's: clipped to norm 1, scaled by ``-rot_limit`` (the
+    controller multiplies by its ``rot_lower``) and read as XYZ Euler angles, ``R = Rx Ry Rz``, that turn
+    the TCP about the root frame's axes: ``R_target = R R_tcp``. The other options are
+    :class:`EEDisplacements`'s.
+
+    Keyword Args:
+        rot_limit: radians per unit of the turn (ManiSkill's Panda: 0.1).
+
+    Examples:
+        >>> import torch
+        >>> kin = PandaKinematics()
+        >>> space = EEPoseDisplacements(kin)
+        >>> joints = torch.tensor([0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.785])
+        >>> plan = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0]]).repeat(3, 1)  # 0.1 rad about +z, 3 steps
+        >>> targets = space.joint_targets(plan, joints)
+        >>> before, _ = kin.frames(joints, ["panda_hand_tcp"])
+        >>> after, _ = kin.frames(targets[-1], ["panda_hand_tcp"])
+        >>> turn = after[0] @ before[0].transpose(-1, -2)  # R_target R_tcp^T: 0.3 rad about z
+        >>> round(float(torch.atan2(turn[1, 0], turn[0, 0])), 2)
+        0.3
+    """
+
+    control_mode = "pd_ee_delta_pose"
+    dim = 7
+
+    def __init__(self, kinematics: PandaKinematics, *, rot_limit: float = 0.1, **options: float) -> None:
+        super().__init__(kinematics, **options)
+        self.rot_limit = float(rot_limit)
+
+    def _goal(self, pose: Tensor, step: Tensor) -> Tensor:
+        turn = step[..., 3:6]
+        norm = turn.norm(dim=-1, keepdim=True)
+        turn = torch.where(norm > 1, turn / norm.clamp_min(1e-12), turn)
+        rotation = euler_xyz_matrix(-self.rot_limit * turn)
+        axes = pose[..., 3:].unflatten(-1, (2, 3)).unsqueeze(-1)  # the weighted x and z axes, as columns
+        turned = (rotation.unsqueeze(-3) @ axes).squeeze(-1).flatten(-2)
+        return torch.cat([pose[..., :3] + self.step_limit * step[..., :3].clamp(-1, 1), turned], dim=-1)
+
+
+def euler_xyz_matrix(angles: Tensor) -> Tensor:
+    """Rotation matrices ``[..., 3, 3]`` of XYZ Euler angles ``[..., 3]``: ``Rx(a) Ry(b) Rz(c)``, the
+    convention of ManiSkill's (PyTorch3D's) ``euler_angles_to_matrix(angles, "XYZ")``.
+
+    Examples:
+        >>> import math, torch
+        >>> (euler_xyz_matrix(torch.tensor([0.0, 0.0, math.pi / 2])).round() + 0.0).tolist()
+        [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    """
+    cos, sin = angles.cos().unbind(-1), angles.sin().unbind(-1)
+    one, zero = torch.ones_like(angles[..., 0]), torch.zeros_like(angles[..., 0])
+
+    def matrix(*rows: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+        return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)
+
+    rx = matrix((one, zero, zero), (zero, cos[0], -sin[0]), (zero, sin[0], cos[0]))
+    ry = matrix((cos[1], zero, sin[1]), (zero, one, zero), (-sin[1], zero, cos[1]))
+    rz = matrix((cos[2], -sin[2], zero), (sin[2], cos[2], zero), (zero, zero, one))
+    return rx @ ry @ rz
+
+
+ACTION_SPACES: dict[str, type[ActionSpace]] = {
+    "pd_joint_pos": JointTargets, "pd_ee_delta_pos": EEDisplacements, "pd_ee_delta_pose": EEPoseDisplacements,
+}
 
 
 def action_space(control_mode: str, kinematics: PandaKinematics | None = None) -> ActionSpace:

@@ -1,7 +1,13 @@
 import pytest
 import torch
 
-from forge_tree.modules.robot.action_spaces import EEDisplacements, JointTargets, action_space
+from forge_tree.modules.robot.action_spaces import (
+    EEDisplacements,
+    EEPoseDisplacements,
+    JointTargets,
+    action_space,
+    euler_xyz_matrix,
+)
 from forge_tree.modules.robot.kinematics import PandaKinematics
 
 _READY = torch.tensor([0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.785])  # a grasp-ready Panda pose
@@ -61,3 +67,37 @@ def test_still_and_bounds_per_control_mode(kinematics):
         action_space("pd_joint_vel", kinematics)
     with pytest.raises(ValueError, match="4-D actions"):
         ee.joint_targets(torch.zeros(3, 8), observation)
+
+
+def test_a_pose_plan_without_turns_is_the_displacement_plan(kinematics):
+    plan = torch.tensor([[0.2, 0.0, 0.0, 1.0], [0.0, -0.3, 0.1, 1.0], [0.0, 0.0, -0.4, -1.0]])
+    turnless = torch.cat([plan[:, :3], torch.zeros(3, 3), plan[:, 3:]], dim=-1)
+    pose = action_space("pd_ee_delta_pose", kinematics)
+    assert pose.dim == 7 and pose.still(torch.arange(48.0)).tolist() == [0.0] * 7
+    assert torch.allclose(pose.joint_targets(turnless, _READY), EEDisplacements(kinematics).joint_targets(plan, _READY))
+    with pytest.raises(ValueError, match="pd_ee_delta_pose plans have 7-D actions"):
+        pose.joint_targets(plan, _READY)
+
+
+def test_turns_rotate_the_tcp_about_the_root_axes_as_maniskill_reads_them(kinematics):
+    """Two tokens turning 0.05 rad about x, then a clipped turn (norm 2) about y: R_target = Ry(-0.1) Rx(-0.1) R,
+    from ManiSkill's -rot_limit per unit and its norm clip."""
+    from mani_skill.utils.geometry.rotation_conversions import euler_angles_to_matrix
+
+    space = EEPoseDisplacements(kinematics)
+    plan = torch.tensor([[0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 1.0]] * 2 + [[0.0, 0.0, 0.0, 0.0, 2.0, 0.0, 1.0]])
+    targets = space.joint_targets(plan, _READY)
+    start = _axes(kinematics, _READY)
+    expected = euler_angles_to_matrix(torch.tensor([0.0, -0.1, 0.0]), "XYZ") @ euler_angles_to_matrix(
+        torch.tensor([-0.1, 0.0, 0.0]), "XYZ") @ start
+    assert torch.allclose(_axes(kinematics, targets[-1]), expected, atol=3e-3)
+    assert torch.allclose(kinematics.tcp_position(targets[-1]), kinematics.tcp_position(_READY), atol=2e-3)
+    angles = torch.randn(5, 3)
+    assert torch.allclose(euler_xyz_matrix(angles), euler_angles_to_matrix(angles, "XYZ"), atol=1e-6)
+
+
+def test_turn_tokens_carry_gradients_to_the_tcp_orientation(kinematics):
+    space = EEPoseDisplacements(kinematics)
+    plan = torch.zeros(2, 7, requires_grad=True)
+    _axes(kinematics, space.joint_targets(plan, _READY))[..., 0, 1].sum().backward()  # the x axis's y entry
+    assert plan.grad[:, 5].abs().min() > 0  # a turn about z moves it
