@@ -6,9 +6,11 @@ features to see by name (``"tcp_to_cubeA_pos"``, ``"qpos[7:9]"``) instead of by 
 :func:`select_state_features` turns the names into indices for
 :class:`~forge_tree.modules.diffusion.encoders.StateEncoder`.
 
-StackCube's placement-invariant features (:data:`PLACEMENT_INVARIANT`) are the ones that do not change
-when the scene is moved or the cubes are turned on the table: the fingers, the heights of the TCP and
-cubeA, and the three relative vectors. Everything the ``pd_ee_delta_pos`` task needs is in them; what
+The placement-invariant features (:data:`PLACEMENT_INVARIANT`) are the ones that do not change when the
+scene is moved or the cubes are turned on the table: on StackCube the fingers, the heights of the TCP and
+cubeA, and the three relative vectors; on PickCube the fingers, the grasp flag, the heights of the TCP and
+the cube, and the vectors from the TCP to the cube and from the cube to the goal; on StackPyramid the
+fingers, the heights of the TCP and the three cubes, and the six relative vectors. Everything the ``pd_ee_delta_pos`` task needs is in them; what
 they leave out (the arm's joints, the absolute positions, the orientations) tells demonstrations apart
 without telling the policy what to do.
 """
@@ -28,6 +30,11 @@ STATE_ENTRIES: dict[str, tuple[tuple[str, int], ...]] = {
         ("qpos", 9), ("qvel", 9), ("is_grasped", 1), ("tcp_pose", 7), ("goal_pos", 3), ("obj_pose", 7),
         ("tcp_to_obj_pos", 3), ("obj_to_goal_pos", 3),
     ),
+    "StackPyramid-v1": (
+        ("qpos", 9), ("qvel", 9), ("tcp_pose", 7), ("cubeA_pose", 7), ("cubeB_pose", 7), ("cubeC_pose", 7),
+        ("tcp_to_cubeA_pos", 3), ("tcp_to_cubeB_pos", 3), ("tcp_to_cubeC_pos", 3),
+        ("cubeA_to_cubeB_pos", 3), ("cubeB_to_cubeC_pos", 3), ("cubeA_to_cubeC_pos", 3),
+    ),
 }
 """Each task's state entries in ManiSkill's order, with their sizes (a pose is a position and a wxyz
 quaternion; the Panda's ``qpos`` and ``qvel`` are 7 arm joints and 2 fingers)."""
@@ -36,6 +43,14 @@ PLACEMENT_INVARIANT: dict[str, tuple[str, ...]] = {
     "StackCube-v1": (
         "qpos[7:9]", "qvel[7:9]", "tcp_pose[2]", "cubeA_pose[2]",
         "tcp_to_cubeA_pos", "tcp_to_cubeB_pos", "cubeA_to_cubeB_pos",
+    ),
+    "PickCube-v1": (
+        "qpos[7:9]", "qvel[7:9]", "is_grasped", "tcp_pose[2]", "obj_pose[2]", "tcp_to_obj_pos", "obj_to_goal_pos",
+    ),
+    "StackPyramid-v1": (
+        "qpos[7:9]", "qvel[7:9]", "tcp_pose[2]", "cubeA_pose[2]", "cubeB_pose[2]", "cubeC_pose[2]",
+        "tcp_to_cubeA_pos", "tcp_to_cubeB_pos", "tcp_to_cubeC_pos",
+        "cubeA_to_cubeB_pos", "cubeB_to_cubeC_pos", "cubeA_to_cubeC_pos",
     ),
 }
 """Per task, the features that stay the same when the scene is moved or the objects turned on the table."""

@@ -21,6 +21,12 @@ def test_selectors_pick_entries_components_and_slices_in_their_order():
     assert state_features("StackCube-v1", None) is None
     assert state_features("StackCube-v1", "placement_invariant") == (
         7, 8, 16, 17, 20, 27, 39, 40, 41, 42, 43, 44, 45, 46, 47)
+    # PickCube: qpos 0-8, qvel 9-17, is_grasped 18, tcp_pose 19-25, goal_pos 26-28, obj_pose 29-35, then 36-38, 39-41
+    assert state_features("PickCube-v1", "placement_invariant") == (
+        7, 8, 16, 17, 18, 21, 31, 36, 37, 38, 39, 40, 41)
+    # StackPyramid: tcp_pose 18-24, cubeA/B/C_pose 25-31, 32-38, 39-45, then six vectors 46-63
+    assert state_features("StackPyramid-v1", "placement_invariant") == (
+        7, 8, 16, 17, 20, 27, 34, 41, *range(46, 64))
 
 
 @pytest.mark.parametrize(
@@ -31,7 +37,6 @@ def test_selectors_pick_entries_components_and_slices_in_their_order():
         ("StackCube-v1", ["qpos[4:2]"], "selects nothing"),
         ("StackCube-v1", ["qpos", "qpos[8]"], r"name the indices \[8\] more than once"),
         ("StackCube-v1", "invariant", r"unknown feature set 'invariant': name one of \['placement_invariant'\]"),
-        ("PickCube-v1", "placement_invariant", "defined for \\['StackCube-v1'\\], not 'PickCube-v1'"),
         ("PegInsertionSide-v1", ["qpos"], "no state layout for 'PegInsertionSide-v1'"),
     ],
 )
@@ -72,6 +77,15 @@ def test_the_entries_are_where_maniskill_writes_them(env_id):
         np.testing.assert_allclose(got["tcp_to_cubeA_pos"], a[:3] - tcp[:3], atol=1e-5)
         np.testing.assert_allclose(got["tcp_to_cubeB_pos"], b[:3] - tcp[:3], atol=1e-5)
         np.testing.assert_allclose(got["cubeA_to_cubeB_pos"], b[:3] - a[:3], atol=1e-5)
+    elif env_id == "StackPyramid-v1":
+        a, b, c = _p(u.cubeA.pose), _p(u.cubeB.pose), _p(u.cubeC.pose)
+        for name, pose in (("cubeA_pose", a), ("cubeB_pose", b), ("cubeC_pose", c)):
+            np.testing.assert_allclose(got[name], pose, atol=1e-5)
+        for name, (start, end) in {
+            "tcp_to_cubeA_pos": (tcp, a), "tcp_to_cubeB_pos": (tcp, b), "tcp_to_cubeC_pos": (tcp, c),
+            "cubeA_to_cubeB_pos": (a, b), "cubeB_to_cubeC_pos": (b, c), "cubeA_to_cubeC_pos": (a, c),
+        }.items():
+            np.testing.assert_allclose(got[name], end[:3] - start[:3], atol=1e-5)
     else:
         cube, goal = _p(u.cube.pose), u.goal_site.pose.p.cpu().numpy()[0]
         np.testing.assert_allclose(got["obj_pose"], cube, atol=1e-5)
@@ -81,13 +95,22 @@ def test_the_entries_are_where_maniskill_writes_them(env_id):
     env.close()
 
 
-def test_placement_invariant_features_do_not_change_when_the_scene_moves_or_the_cubes_turn():
-    """The same StackCube scene, moved on the table (the robot with it) and with both cubes turned about the
-    vertical: the placement-invariant features agree, the absolute ones do not."""
+_MOVED = {  # per task: the actors moved and turned with the robot, and the flat indices of their x, y and quaternions
+    "StackCube-v1": (("cubeA", "cubeB"), [18, 19, 25, 26, 32, 33], [28, 31, 35, 38]),
+    "PickCube-v1": (("cube",), [19, 20, 26, 27, 29, 30], [32, 35]),
+    "StackPyramid-v1": (("cubeA", "cubeB", "cubeC"), [18, 19, 25, 26, 32, 33, 39, 40], [28, 31, 35, 38, 42, 45]),
+}
+
+
+@pytest.mark.parametrize("env_id", sorted(_MOVED))
+def test_placement_invariant_features_do_not_change_when_the_scene_moves_or_the_cubes_turn(env_id):
+    """The same scene, moved on the table (the robot, the goal and the objects with it) and with the cubes turned
+    about the vertical: the placement-invariant features agree, the absolute ones do not."""
     import torch
     from mani_skill.utils.structs.pose import Pose
 
-    env = gym.make("StackCube-v1", obs_mode="state", control_mode="pd_ee_delta_pos", sim_backend="cpu")
+    actors, positions, orientations = _MOVED[env_id]
+    env = gym.make(env_id, obs_mode="state", control_mode="pd_ee_delta_pos", sim_backend="cpu")
     u = env.unwrapped
     shift = torch.tensor([[0.05, -0.04, 0.0]])
     turn = torch.tensor([[np.cos(0.3), 0.0, 0.0, np.sin(0.3)]], dtype=torch.float32)  # 0.6 rad about z
@@ -97,12 +120,15 @@ def test_placement_invariant_features_do_not_change_when_the_scene_moves_or_the_
         if moved:
             robot = u.agent.robot
             robot.set_pose(Pose.create_from_pq(robot.pose.p + shift, robot.pose.q))
-            for cube in (u.cubeA, u.cubeB):
-                cube.set_pose(Pose.create_from_pq(cube.pose.p + shift, turn))
+            for name in actors:
+                actor = getattr(u, name)
+                actor.set_pose(Pose.create_from_pq(actor.pose.p + shift, turn))
+            if hasattr(u, "goal_site"):
+                u.goal_site.set_pose(Pose.create_from_pq(u.goal_site.pose.p + shift, u.goal_site.pose.q))
         rows.append(np.asarray(u.get_obs(), dtype=np.float64).reshape(-1))
     env.close()
     change = np.abs(rows[1] - rows[0])
-    index = list(state_features("StackCube-v1", "placement_invariant"))
+    index = list(state_features(env_id, "placement_invariant"))
     assert change[index].max() < 1e-5
-    assert change[[18, 19, 25, 26, 32, 33]].min() > 0.03  # the TCP's and the cubes' x, y
-    assert change[[28, 31, 35, 38]].min() > 0.01  # the cubes' orientations
+    assert change[positions].min() > 0.03  # the TCP's, the goal's and the objects' x, y
+    assert change[orientations].min() > 0.01  # the cubes' orientations
