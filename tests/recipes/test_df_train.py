@@ -437,12 +437,23 @@ def test_the_stack_cube_ee_preset_is_the_recipe_of_the_results():
     assert (forcing.loss.eot_coef, forcing.loss.stage_coef, forcing.loss.traj_coef, forcing.loss.smooth_coef) == (0, 0, 0, 0)
 
 
-def test_the_pick_cube_ee_preset_is_the_stack_cube_recipe_on_pick_cube_s_whole_state():
+def test_the_pick_cube_ee_preset_is_the_stack_cube_recipe_on_pick_cube():
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         pick = compose(config_name="df_train", overrides=["preset=pick_cube_ee"])
         stack = compose(config_name="df_train", overrides=["preset=stack_cube_ee"])
     assert pick.task.name == "PickCube-v1" and pick.task.demo_dir == "data/demos/PickCube-v1-ee-100"
-    assert pick.task.observation_features is None
-    same = ("control_mode", "observation_history", "action_frame", "padding", "max_episodes")
+    same = ("control_mode", "observation_history", "action_frame", "padding", "max_episodes", "observation_features")
     assert [pick.task[k] for k in same] == [stack.task[k] for k in same]
     assert pick.model == stack.model and pick.loss == stack.loss and pick.train == stack.train
+
+
+def test_the_stack_pyramid_ee_preset_is_the_stack_cube_recipe_on_200_turning_demonstrations():
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        pyramid = compose(config_name="df_train", overrides=["preset=stack_pyramid_ee"])
+        stack = compose(config_name="df_train", overrides=["preset=stack_cube_ee"])
+    assert pyramid.task.name == "StackPyramid-v1" and pyramid.task.demo_dir == "data/demos/StackPyramid-v1-ee-pose-200"
+    assert pyramid.task.max_episodes == 200 and pyramid.task.observation_features == "placement_invariant"
+    assert pyramid.task.control_mode == "pd_ee_delta_pose"
+    same = ("observation_history", "action_frame", "padding")
+    assert [pyramid.task[k] for k in same] == [stack.task[k] for k in same]
+    assert pyramid.model == stack.model and pyramid.loss == stack.loss and pyramid.train == stack.train
