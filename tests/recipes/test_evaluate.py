@@ -282,6 +282,25 @@ def test_the_shipped_ee_head_runs_as_its_results_were_measured(tmp_path):
     assert episode["steps"] == 16 and episode["nfe"] == 2 * 32  # two plans of 8 executed tokens, 32 calls each
 
 
+def test_the_shipped_turning_head_drives_pd_ee_delta_pose_and_its_plans_are_scored(tmp_path):
+    """checkpoints/StackPyramid-v1/ee_pose200: 7-entry actions (displacement, turn, gripper) in a
+    ``pd_ee_delta_pose`` env; MCTD's scene graph scores its plans through the turning IK."""
+    result = _evaluate(
+        "task=stack_pyramid", "checkpoint_dir=checkpoints/StackPyramid-v1/ee_pose200", "task.observation_history=2",
+        "task.action_frame=absolute", "task.control_mode=pd_ee_delta_pose", "policy.execution.n_exec=8",
+        "rules.commit_through_release=null", "rules.hold_when_satisfied=null", "variants=[diffusion_policy,mctd]",
+        "budgets=[1]", "policy.search.max_children=2", "policy.sampling.refine_steps=0", "episodes=1", "max_steps=8",
+        f"out_dir={tmp_path}",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    assert [(r["variant"], r["checkpoint"]) for r in rows] == [("diffusion_policy", "dp_full_sequence.pt")] * 1 + [
+        ("mctd", "dp_full_sequence.pt")]
+    for name in ("diffusion_policy", "mctd_b1"):
+        (episode,) = json.loads((tmp_path / f"{name}.json").read_text())["episodes"]
+        assert episode["steps"] == 8 and episode["actions"] == 8
+
+
 @pytest.mark.parametrize("head", ["random_all", "stage"])
 def test_the_shipped_ee_forcing_heads_plan_segment_by_segment(tmp_path, head):
     """checkpoints/StackCube-v1/ee100/df_{random_all,stage}.pt: the per-token-level heads of the same recipe
