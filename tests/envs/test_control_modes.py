@@ -58,38 +58,38 @@ def test_a_replayed_demo_is_labelled_and_successful(stackcube_episodes, control_
     assert len(episode.observations) == len(episode) + 1
 
 
-def test_the_ik_of_a_plan_lands_where_maniskills_controller_aims():
-    env = ManiSkillEnv("StackCube-v1", control_mode="pd_ee_delta_pos")
-    space = EEDisplacements(PandaKinematics())
-    kinematics = space.kinematics
+def _ours_and_aimed(space, action: torch.Tensor):
+    """Our joint targets for one ``action`` from a StackCube reset, the ones ManiSkill's controller aims at
+    for it, and the joints it started from."""
+    env = ManiSkillEnv("StackCube-v1", control_mode=space.control_mode)
     td = env.reset()
-    action = torch.tensor([[0.3, -0.2, -0.25, 1.0]])
-    ours = space.joint_targets(action, td["observation"][0])[0]
+    start = td["observation"][0].clone()
+    ours = space.joint_targets(action, start)[0]
     td["action"] = action
     env.step(td)
     aimed = env.unwrapped.agent.controller.controllers["arm"]._target_qpos[0].float()
     env.close()
+    return ours, aimed, start[:7]
+
+
+def test_the_ik_of_a_plan_lands_where_maniskills_controller_aims():
+    space = EEDisplacements(PandaKinematics())
+    ours, aimed, _ = _ours_and_aimed(space, torch.tensor([[0.3, -0.2, -0.25, 1.0]]))
+    kinematics = space.kinematics
     assert torch.allclose(kinematics.tcp_position(ours), kinematics.tcp_position(aimed), atol=1e-3)
 
 
 def test_the_ik_of_a_turning_plan_lands_where_maniskills_pose_controller_aims():
     """A displacement and a turn of the TCP: our joint targets put the TCP where the controller's own IK
     target does, in position and orientation."""
-    env = ManiSkillEnv("StackCube-v1", control_mode="pd_ee_delta_pose")
     space = EEPoseDisplacements(PandaKinematics())
+    ours, aimed, start = _ours_and_aimed(space, torch.tensor([[0.3, -0.2, -0.25, 0.4, -0.3, 0.6, 1.0]]))
     kinematics = space.kinematics
-    td = env.reset()
-    action = torch.tensor([[0.3, -0.2, -0.25, 0.4, -0.3, 0.6, 1.0]])
-    ours = space.joint_targets(action, td["observation"][0])[0]
-    td["action"] = action
-    env.step(td)
-    aimed = env.unwrapped.agent.controller.controllers["arm"]._target_qpos[0].float()
-    env.close()
     assert torch.allclose(kinematics.tcp_position(ours), kinematics.tcp_position(aimed), atol=1e-3)
     ours_r, _ = kinematics.frames(ours[:7], ["panda_hand_tcp"])
     aimed_r, _ = kinematics.frames(aimed, ["panda_hand_tcp"])
     assert (ours_r - aimed_r).abs().max() < 5e-3
-    start_r, _ = kinematics.frames(td["observation"][0, :7], ["panda_hand_tcp"])
+    start_r, _ = kinematics.frames(start, ["panda_hand_tcp"])
     assert (aimed_r - start_r).abs().max() > 0.05  # the turn is large enough to tell a kept orientation apart
 
 
