@@ -214,9 +214,10 @@ class EEPoseDisplacements(EEDisplacements):
         norm = turn.norm(dim=-1, keepdim=True)
         turn = torch.where(norm > 1, turn / norm.clamp_min(1e-12), turn)
         rotation = euler_xyz_matrix(-self.rot_limit * turn)
-        axes = pose[..., 3:].unflatten(-1, (2, 3)).unsqueeze(-1)  # the weighted x and z axes, as columns
+        moved = super()._goal(pose, step)  # displaced, orientation kept
+        axes = moved[..., 3:].unflatten(-1, (2, 3)).unsqueeze(-1)  # the weighted x and z axes, as columns
         turned = (rotation.unsqueeze(-3) @ axes).squeeze(-1).flatten(-2)
-        return torch.cat([pose[..., :3] + self.step_limit * step[..., :3].clamp(-1, 1), turned], dim=-1)
+        return torch.cat([moved[..., :3], turned], dim=-1)
 
 
 def euler_xyz_matrix(angles: Tensor) -> Tensor:
