@@ -63,6 +63,7 @@ def replay_as_ee_delta(
     from mani_skill.trajectory.utils.actions.conversion import delta_pose_to_pd_ee_delta
     from mani_skill.utils.structs.pose import Pose
 
+    env.reset(seed=seed)  # first: a task that reconfigures on reset (PegInsertionSide) builds a new agent
     u = env.unwrapped
     arm = u.agent.controller.controllers["arm"]
     kind = type(arm).__name__
@@ -72,7 +73,6 @@ def replay_as_ee_delta(
             f"controller is {kind}"
         )
     pos_only = kind == "PDEEPosController"
-    env.reset(seed=seed)
     robot = u.agent.robot
     pin = robot.create_pinocchio_model()
     arm_joints = arm.active_joint_indices.cpu().numpy()

@@ -104,3 +104,17 @@ def test_the_env_takes_the_control_mode_and_names_a_wrong_action():
     env.close()
     with pytest.raises(ValueError, match="unsupported control_mode 'pd_ee_pose'"):
         ManiSkillEnv("StackCube-v1", control_mode="pd_ee_pose")
+
+
+def test_the_replay_steers_the_agent_of_a_task_that_rebuilds_its_scene_on_reset():
+    """PegInsertionSide builds a new scene (and agent) on every seeded reset: the replay must read the TCP of
+    the new agent, so a slow turn of the base joint replays one ee step per joint target."""
+    env = gym.make("PegInsertionSide-v1", obs_mode="state", control_mode="pd_ee_delta_pose", sim_backend="cpu")
+    env.reset(seed=3)
+    start = env.unwrapped.agent.robot.get_qpos()[0, :7].numpy()
+    joint_actions = [np.r_[start + [0.01 * (t + 1), 0, 0, 0, 0, 0, 0], 1.0] for t in range(20)]
+    source = replay_as_ee_delta(env, joint_actions, seed=3)
+    reached = env.unwrapped.agent.robot.get_qpos()[0, :7].numpy()
+    env.close()
+    assert source == list(range(20))  # a stale TCP would leave the new targets out of reach: repeated, clipped steps
+    assert reached[0] - start[0] > 0.1  # the base turns after the targets (0.2 rad), lagging as PD control does
