@@ -10,7 +10,12 @@ commit-through-release and hold rules). Two heads of the shipped sizes:
 - ``transformer``: ``checkpoints/StackCube-v1/dp_full_sequence.pt`` (a transformer over 64 tokens,
   ``n_exec = 32``);
 - ``unet``: an untrained ``UNetHead(context_dim=96, horizon=16)`` (Diffusion Policy's CNN shape over
-  16 tokens, a history of 2 observations, ``n_exec = 8``): speed does not depend on the weights.
+  16 tokens, a history of 2 observations, ``n_exec = 8``): speed does not depend on the weights;
+- ``ee``: ``checkpoints/StackCube-v1/ee100/df_random_all.pt`` (a UNet over 16 ``pd_ee_delta_pos``
+  tokens, per-token levels) with the settings its evaluations use (``docs/results.md``): 8 tokens
+  executed, all 32 levels of the grid, no execution rules, and for MCTD a grid of segment edits from
+  the frontier (:data:`EE_META_ACTIONS`, 8 children per expansion). Its plans are TCP displacements:
+  every score first turns them into joint targets by inverse kinematics (``ik`` column).
 
 Rows: the Diffusion Policy (``diffusion_policy``), best-of-N and random-of-N at the N that matches
 MCTD's plan evaluations (``best_of_n``, ``random_of_n``, where the library has them), and MCTD at
@@ -19,6 +24,7 @@ plans ``E`` envs; ``per env`` divides it by ``E``) and its breakdown, each the m
 of the time spent, exclusive of what the other columns count:
 
 - ``network``: the head's forward calls inside the replan;
+- ``ik``: the ee head's plans turned into joint targets (``EEDisplacements.joint_targets``);
 - ``scoring``: forward kinematics and the scene graph (the scorer's return, potential and terms, the
   prior's and fast reward's TCP positions), forward passes only;
 - ``guidance bwd``: ``torch.autograd.grad`` (the backward of guidance and refinement);
@@ -43,7 +49,15 @@ hand-composed kinematics (commits 5948d7f, 6ef462b), 407 ms (2.7) after; UNet 43
 replan (8 guided denoising steps, 15 refinement steps) of about 7 ms each, most of it the fixed
 cost of a few hundred small tensor operations per evaluation, whatever the batch.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_replan_latency.py [--heads transformer unet]
+Measured 2026-12-25 on the 2 cores with nothing else running, the ``ee`` head (``--heads ee --planners
+diffusion_policy best_of_n mctd --budgets 1 16 --repeats 3 --floor-repeats 3``), before and after
+``EEDisplacements.joint_targets`` solved all tokens at once with the implicit derivative (commit after
+cb5813c; the "before" a checkout of cb5813c on ``PYTHONPATH``): MCTD b1 1663 -> 388 ms per replan
+(``ik`` 527 -> 102, ``guidance bwd`` 799 -> 94), b16 1602 -> 588 ms; the Diffusion Policy 108 and 106 ms
+(ratio 1.2 and 1.1). Both budgets make 9 network calls: the 8 children of the root are visited, and
+the simulations after them return to the whole-window children, which are terminal.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_replan_latency.py [--heads transformer unet ee]
         [--budgets 1 4 16 64] [--planners ...] [--repeats 5] [--envs 1] [--refine-steps 15] [--threads 1]
 """
 from __future__ import annotations
@@ -68,12 +82,18 @@ from forge_tree.modules.planning import search_tree as tree_module
 from forge_tree.modules.policy import ForgeTreePolicy
 from forge_tree.modules.policy.planners import PLANNERS
 from forge_tree.modules.policy.rules import CommitThroughRelease, HoldWhenSatisfied
+from forge_tree.modules.robot.action_spaces import EEDisplacements
 from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.modules.scene.scorer import PlanScorer
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "StackCube-v1" / "dp_full_sequence.pt"
 ENV_ID = "StackCube-v1"
-COLUMNS = ("network", "scoring", "guidance bwd", "tree", "sampler", "other")
+EE_CHECKPOINT = CHECKPOINT.parent / "ee100" / "df_random_all.pt"
+EE_META_ACTIONS = {
+    "lengths": [8, 16], "strides": [4], "guidance": [0.0, 1.0], "temperatures": [1.0, 0.5], "start_window": 0,
+}
+"""MCTD's grid on the ee head: segments of 8 or 16 tokens from the frontier, guided or not, at two temperatures."""
+COLUMNS = ("network", "ik", "scoring", "guidance bwd", "tree", "sampler", "other")
 
 
 class Breakdown:
@@ -136,6 +156,7 @@ def instrument(breakdown: Breakdown) -> None:
         breakdown.patch(PlanScorer, name, "scoring")
     for name in ("tcp_position", "arm_geometry", "link_capsules", "tcp_pose"):
         breakdown.patch(PandaKinematics, name, "scoring")
+    breakdown.patch(EEDisplacements, "joint_targets", "ik")
     torch.autograd.grad = breakdown.wrap(torch.autograd.grad, "guidance bwd")
     for name in ("select", "update", "expand", "add_children", "child", "puct"):
         breakdown.patch(tree_module.SearchNode, name, "tree")
@@ -202,8 +223,10 @@ def build_policy(
     adapter = scene_graph_for(ENV_ID)
     scorer = adapter.scorer()
     ranker = scorer.replace(tolerances={"on_top_horizontal_tolerance": 0.01}, dynamics={"tracking_gain": 0.4})
-    if head_kind == "transformer":
-        head, ckpt = load_diffusion_head(CHECKPOINT)
+    rules = [CommitThroughRelease(), HoldWhenSatisfied(tolerances=scorer.tolerances)]
+    sampling, search, control_mode = {"refine_steps": refine_steps}, {}, "pd_joint_pos"
+    if head_kind in ("transformer", "ee"):
+        head, ckpt = load_diffusion_head(CHECKPOINT if head_kind == "transformer" else EE_CHECKPOINT)
         norm = ckpt["normalization"]
         action_normalizer = Normalizer.from_state_dict(norm["action"])
         observation_normalizer = Normalizer.from_state_dict(norm["observation"])
@@ -211,6 +234,11 @@ def build_policy(
         frame = ckpt.get("action_frame", "absolute")
         observation_dim = norm["observation"]["mean"].numel()
         encoder = ckpt.get("encoder", {})
+        if head_kind == "ee":
+            n_exec, rules, control_mode = 8, [], ckpt["control_mode"]
+            sampling["stride"] = 1
+            if planner == "mctd":  # best-of-N samples whole windows: N is the whole-window grid's 8
+                search["meta_actions"] = EE_META_ACTIONS
     else:
         torch.manual_seed(0)
         head = UNetHead(context_dim=96, horizon=16).eval()
@@ -218,16 +246,17 @@ def build_policy(
         observation_normalizer, history, n_exec, frame, observation_dim = None, 2, 8, "relative", 48
         encoder = {"history": history}
     scored = planner in ("mctd", "best_of_n")  # random_of_n reads no scene (its rules do)
-    search = {} if budget is None else {"num_simulations": budget}
+    if budget is not None:
+        search["num_simulations"] = budget
     if candidates is not None:
         search["candidates"] = candidates
     policy = ForgeTreePolicy(
         TimedHead(head, breakdown), StateEncoder.from_config(encoder, observation_dim=observation_dim), action_normalizer,
         planner=planner, scene_builder=adapter, scorer=scorer if scored else None,
         ranker=ranker if scored else None,
-        rules=[CommitThroughRelease(), HoldWhenSatisfied(tolerances=scorer.tolerances)],
-        execution={"n_exec": n_exec}, sampling={"refine_steps": refine_steps}, search=search,
-        observation_normalizer=observation_normalizer, action_frame=frame, seed=0, episode_resets="manual",
+        rules=rules, execution={"n_exec": n_exec}, sampling=sampling, search=search,
+        observation_normalizer=observation_normalizer, action_frame=frame, control_mode=control_mode, seed=0,
+        episode_resets="manual",
     )
     return policy, head, history
 
@@ -263,7 +292,7 @@ def measure(policy: ForgeTreePolicy, head: torch.nn.Module, td, breakdown: Break
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--heads", nargs="+", default=["transformer", "unet"], choices=["transformer", "unet"])
+    parser.add_argument("--heads", nargs="+", default=["transformer", "unet"], choices=["transformer", "unet", "ee"])
     parser.add_argument("--budgets", type=int, nargs="+", default=[1, 4, 16, 64])
     parser.add_argument("--planners", nargs="+", default=None, help="default: every one the library has")
     parser.add_argument("--repeats", type=int, default=5)

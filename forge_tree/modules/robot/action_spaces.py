@@ -10,9 +10,10 @@ its actions reaches from the observed joints:
 - :class:`EEDisplacements` (``pd_ee_delta_pos``): a TCP displacement in the robot's root frame,
   ``[-1, 1]`` for ``[-step_limit, step_limit]`` m per axis, and the gripper. ManiSkill's controller
   moves the TCP there and keeps its orientation, by inverse kinematics from the current joints;
-  :meth:`EEDisplacements.joint_targets` does the same along a plan with damped least squares
-  (``iterations`` per token, a finite-difference Jacobian), token after token from the observed
-  joints, so a plan of displacements is scored like a plan of joint targets.
+  :meth:`EEDisplacements.joint_targets` does the same along a plan with damped least squares (a
+  finite-difference Jacobian): the tokens' goals compose from the observed TCP, a few solves walk the
+  plan from the observed joints, and then all tokens are solved at once, so a plan of displacements is
+  scored like a plan of joint targets at the cost of a few forward-kinematics passes.
 - :class:`EEPoseDisplacements` (``pd_ee_delta_pose``): the same displacement, a turn of the TCP and
   the gripper. ManiSkill's controller reads the turn as XYZ Euler angles of ``-rot_limit`` rad per unit
   (its ``rot_lower``, the vector clipped to norm 1) applied about the root frame's axes at the TCP;
@@ -92,10 +93,12 @@ class EEDisplacements(ActionSpace):
 
     Keyword Args:
         step_limit: metres per axis that the action 1 stands for (ManiSkill's Panda: 0.1).
-        iterations: damped least-squares steps per token.
+        iterations: damped least-squares steps at each knot and over the whole plan.
         damping: the damping ``lambda`` of ``dq = J^T (J J^T + lambda^2 I)^-1 e``.
         orientation_weight: metres per unit of axis error (the TCP's x and z axes against the ones
             the token starts from): how strongly the orientation is kept.
+        knot_spacing: tokens between the knots that inverse kinematics solves along the plan before it
+            solves all tokens at once (:meth:`joint_targets`).
 
     Examples:
         >>> import torch
@@ -120,9 +123,13 @@ class EEDisplacements(ActionSpace):
         iterations: int = 2,
         damping: float = 1e-3,
         orientation_weight: float = 0.1,
+        knot_spacing: int = 8,
     ) -> None:
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if knot_spacing < 1:
+            raise ValueError(f"knot_spacing must be >= 1, got {knot_spacing}")
+        self.knot_spacing = int(knot_spacing)
         self.kinematics = kinematics
         self.step_limit = float(step_limit)
         self.iterations = int(iterations)
@@ -156,25 +163,62 @@ class EEDisplacements(ActionSpace):
         moved by the displacement, its orientation where the token starts."""
         return torch.cat([pose[..., :3] + self.step_limit * step[..., :3].clamp(-1, 1), pose[..., 3:]], dim=-1)
 
+    def _goals(self, pose: Tensor, actions: Tensor) -> Tensor:
+        """The poses ``[..., L, 9]`` that the tokens of ``actions`` aim the TCP at, one after another from
+        ``pose`` (:meth:`_goal` composed along the plan; no kinematics)."""
+        goals = []
+        for step in actions.unbind(-2):
+            pose = self._goal(pose, step)
+            goals.append(pose)
+        return torch.stack(goals, dim=-2)
+
+    def _ik_step(self, q: Tensor, goal: Tensor) -> Tensor:
+        """One damped least-squares step of the joints ``q [..., 7]`` toward ``goal [..., 9]``, within the limits."""
+        pose, jac = self._pose_and_jacobian(q)
+        eye = torch.eye(9, dtype=q.dtype, device=q.device)
+        gram = jac @ jac.transpose(-1, -2) + self.damping**2 * eye
+        dq = (jac.transpose(-1, -2) @ torch.linalg.solve(gram, (goal - pose).unsqueeze(-1))).squeeze(-1)
+        low, high = (b.to(q) for b in self.kinematics.joint_limits)
+        return torch.minimum(torch.maximum(q + dq, low), high)
+
     def joint_targets(self, actions: Tensor, observation: Tensor) -> Tensor:
+        """Joint targets of a plan, solved for all tokens at once after a few solves along it.
+
+        The tokens' goals compose from the observed TCP (:meth:`_goals`). Inverse kinematics then walks the
+        plan from the observed joints through every ``knot_spacing``-th token (and the last), ``iterations``
+        steps at each; the joints between knots start where the straight line between the knots' joints puts
+        them, and ``iterations`` steps over all tokens at once refine every token to its goal. A
+        forward-kinematics pass per step serves the whole plan, instead of one per token.
+
+        Gradients reach the tokens through the goals of the last step alone, ``dq = J^+ d goal`` with the
+        damped pseudo-inverse at the solution: the derivative of the solved joints, without a backward
+        through the kinematics of every step.
+        """
         if actions.shape[-1] != self.dim:
             raise ValueError(f"{self.control_mode} plans have {self.dim}-D actions, got shape {tuple(actions.shape)}")
-        q = _joints(observation).to(actions.dtype).expand(*actions.shape[:-2], _NUM_JOINTS)
-        low, high = (b.to(actions) for b in self.kinematics.joint_limits)
-        eye = torch.eye(9, dtype=actions.dtype, device=actions.device)
-        targets = []
-        for step in actions.unbind(-2):
-            goal = None
+        q = _joints(observation).to(actions.dtype).expand(*actions.shape[:-2], _NUM_JOINTS).detach()
+        goals = self._goals(self._pose(q), actions)
+        fixed = goals.detach()
+        length = actions.shape[-2]
+        knots = list(range(self.knot_spacing - 1, length, self.knot_spacing))
+        if not knots or knots[-1] != length - 1:
+            knots.append(length - 1)
+        solved = [q]
+        for k in knots:
             for _ in range(self.iterations):
-                pose, jac = self._pose_and_jacobian(q)
-                if goal is None:
-                    goal = self._goal(pose, step)
-                error = goal - pose
-                gram = jac @ jac.transpose(-1, -2) + self.damping**2 * eye
-                dq = (jac.transpose(-1, -2) @ torch.linalg.solve(gram, error.unsqueeze(-1))).squeeze(-1)
-                q = torch.minimum(torch.maximum(q + dq, low), high)
-            targets.append(torch.cat([q, step[..., -1:]], dim=-1))
-        return torch.stack(targets, dim=-2)
+                q = self._ik_step(q, fixed[..., k, :])
+            solved.append(q)
+        solved = torch.stack(solved, dim=-2)  # [..., 1 + K, 7]: the observed joints, then each knot's
+        starts = [-1] + knots
+        after = [next(i for i, k in enumerate(knots) if k >= j) for j in range(length)]  # the knot at or after j
+        weight = torch.tensor(
+            [(j - starts[a]) / (knots[a] - starts[a]) for j, a in enumerate(after)], dtype=q.dtype, device=q.device
+        ).unsqueeze(-1)
+        below, above = solved[..., after, :], solved[..., [a + 1 for a in after], :]
+        q = below + weight * (above - below)
+        for i in range(self.iterations):
+            q = self._ik_step(q, goals if i == self.iterations - 1 else fixed)
+        return torch.cat([q, actions[..., -1:]], dim=-1)
 
 
 class EEPoseDisplacements(EEDisplacements):

@@ -101,3 +101,37 @@ def test_turn_tokens_carry_gradients_to_the_tcp_orientation(kinematics):
     plan = torch.zeros(2, 7, requires_grad=True)
     _axes(kinematics, space.joint_targets(plan, _READY))[..., 0, 1].sum().backward()  # the x axis's y entry
     assert plan.grad[:, 5].abs().min() > 0  # a turn about z moves it
+
+
+def test_solving_all_tokens_at_once_lands_each_on_its_goal_as_solving_them_one_by_one_does(kinematics):
+    """A 16-token arc of 2-3 cm steps: with knots every 8 tokens every TCP is within 1 mm of the start plus
+    0.1 m times the displacements so far, the orientation kept, and the joints are those of a solve at
+    every token (knot_spacing=1, the arm walked token by token) to 0.05 rad: the arm is redundant, and
+    after 40 cm of arc the two solves hold the same TCP with the elbow about 0.03 rad apart."""
+    angle = torch.linspace(0, 3.0, 16)
+    plan = torch.stack([0.25 * angle.cos(), 0.25 * angle.sin(), torch.full((16,), -0.15), torch.ones(16)], dim=-1)
+    targets = EEDisplacements(kinematics).joint_targets(plan, _READY)
+    expected = kinematics.tcp_position(_READY) + 0.1 * plan[:, :3].cumsum(0)
+    assert (kinematics.tcp_position(targets) - expected).norm(dim=-1).max() < 1e-3
+    assert (_axes(kinematics, targets) - _axes(kinematics, _READY)).abs().max() < 0.01
+    walked = EEDisplacements(kinematics, knot_spacing=1).joint_targets(plan, _READY)
+    assert (targets - walked).abs().max() < 0.05
+    with pytest.raises(ValueError, match="knot_spacing must be >= 1"):
+        EEDisplacements(kinematics, knot_spacing=0)
+
+
+def test_the_gradient_of_the_tcp_path_is_the_displacements_sum(kinematics):
+    """TCP_k = TCP_0 + 0.1 sum_{j <= k} a_j, so dTCP_k / da_j is 0.1 I for j <= k and 0 after: the
+    implicit derivative of the solved joints gives it to 1e-3 (a hand computation, no finite differences)."""
+    plan = torch.tensor([[0.2, 0.1, -0.1, 1.0], [0.1, -0.2, 0.0, 1.0], [0.0, 0.2, 0.1, -1.0]])
+
+    def tcp_path(displacements):
+        return kinematics.tcp_position(EEDisplacements(kinematics).joint_targets(
+            torch.cat([displacements, plan[:, 3:]], dim=-1), _READY))
+
+    jacobian = torch.autograd.functional.jacobian(tcp_path, plan[:, :3])  # [3 tokens, 3, 3 tokens, 3]
+    expected = torch.zeros(3, 3, 3, 3)
+    for k in range(3):
+        for j in range(k + 1):
+            expected[k, :, j, :] = 0.1 * torch.eye(3)
+    assert (jacobian - expected).abs().max() < 1e-3
