@@ -457,3 +457,15 @@ def test_the_stack_pyramid_ee_preset_is_the_stack_cube_recipe_on_200_turning_dem
     same = ("observation_history", "action_frame", "padding")
     assert [pyramid.task[k] for k in same] == [stack.task[k] for k in same]
     assert pyramid.model == stack.model and pyramid.loss == stack.loss and pyramid.train == stack.train
+
+
+def test_the_peg_insertion_side_ee_preset_is_the_stack_cube_recipe_on_the_whole_state():
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        peg = compose(config_name="df_train", overrides=["preset=peg_insertion_side_ee"])
+        stack = compose(config_name="df_train", overrides=["preset=stack_cube_ee"])
+    assert peg.task.name == "PegInsertionSide-v1" and peg.task.demo_dir == "data/demos/PegInsertionSide-v1-ee-pose-200"
+    assert peg.task.max_episodes == 200 and peg.task.observation_features is None
+    assert peg.task.control_mode == "pd_ee_delta_pose"
+    same = ("observation_history", "action_frame", "padding")
+    assert [peg.task[k] for k in same] == [stack.task[k] for k in same]
+    assert peg.model == stack.model and peg.loss == stack.loss and peg.train == stack.train
