@@ -1,12 +1,14 @@
 """Compare evaluation runs episode by episode: successes, depth reached, and paired sign tests.
 
-Each argument is an ``out_dir`` of ``recipes/evaluate.py`` (or of ``merge_results.py``) holding one
-run file. Per run: successes (at any step and at the end), how many episodes ended their best step
+Each argument is a run file of ``recipes/evaluate.py`` (``<out_dir>/<variant>.json``, or
+``<variant>_b<budget>.json``) or an ``out_dir`` (of ``evaluate.py`` or ``merge_results.py``) holding one run
+file. Per run: successes (at any step and at the end), how many episodes ended their best step
 within 9 cm and 5 cm of the target (``best_terminal_error``), and the seeds that succeeded. Per pair
 of runs, over their common seeds: the episodes only one of them solved, and the exact two-sided
 sign test on those.
 
     .venv/bin/python recipes/compare_runs.py results/PegInsertionSide-v1/{dp_eta1,mctd_b16_approach}_2026-12-17
+    .venv/bin/python recipes/compare_runs.py results/PickCube-v1/tuning/<run>/best_of_n.json results/PickCube-v1/tuning/<run>/random_of_n.json
 """
 from __future__ import annotations
 
@@ -16,10 +18,15 @@ import math
 from pathlib import Path
 
 
-def _episodes(directory: Path) -> dict[int, dict]:
-    runs = [p for p in sorted(directory.glob("*.json")) if p.name != "summary.json"]
-    if len(runs) != 1:
-        raise SystemExit(f"{directory} must hold exactly one run file (<variant>.json), found {len(runs)}")
+def _episodes(path: Path) -> dict[int, dict]:
+    if path.is_file():
+        runs = [path]
+    else:
+        runs = [p for p in sorted(path.glob("*.json")) if p.name != "summary.json"]
+        if len(runs) != 1:
+            raise SystemExit(
+                f"{path} must hold exactly one run file (<variant>.json), found {len(runs)}: name the file instead"
+            )
     data = json.loads(runs[0].read_text())
     if not isinstance(data, dict) or "episodes" not in data:
         raise SystemExit(f"{runs[0]} is not a run file of recipes/evaluate.py (no 'episodes')")
@@ -36,7 +43,7 @@ def sign_test(only_a: int, only_b: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("dirs", nargs="+", type=Path, help="out_dirs, one run each")
+    parser.add_argument("dirs", nargs="+", type=Path, help="run files, or out_dirs of one run each")
     args = parser.parse_args()
     runs = {str(d): _episodes(d) for d in args.dirs}
     print("| run | N | success | at the end | best error <= 9 cm | best error <= 5 cm | successful seeds |")

@@ -393,6 +393,20 @@ def test_compare_runs_counts_discordant_seeds_and_the_sign_test(tmp_path):
     assert "| 4 | 3 | 3 | - | - | 1 2 3 |" in result.stdout  # the fake episodes carry no best_terminal_error
 
 
+def test_compare_runs_takes_the_run_files_of_one_out_dir(tmp_path):
+    """evaluate.py writes every variant of one call into its out_dir: the files compare, the directory is refused."""
+    _write_fake_run(tmp_path / "both", [1, 2, 3, 4], [True, True, True, False])
+    _write_fake_run(tmp_path / "both", [1, 2, 3, 4], [False, False, False, True], variant="diffusion_policy")
+    runs = sorted(p for p in (tmp_path / "both").glob("*.json") if p.name != "summary.json")
+    assert len(runs) == 2
+    compare = [sys.executable, str(ROOT / "recipes" / "compare_runs.py")]
+    result = subprocess.run(compare + [str(p) for p in runs], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "| 4 | 1 | 3 | 0.625 |" in result.stdout  # diffusion_policy.json first: 1 against 3
+    refused = subprocess.run(compare + [str(tmp_path / "both")], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert refused.returncode != 0 and "found 2: name the file instead" in refused.stderr
+
+
 def test_merge_results_refuses_repeated_seeds(tmp_path):
     _write_fake_run(tmp_path / "a", [100000, 100001], [True, False])
     _write_fake_run(tmp_path / "b", [100001], [True])
