@@ -50,12 +50,13 @@ replan (8 guided denoising steps, 15 refinement steps) of about 7 ms each, most 
 cost of a few hundred small tensor operations per evaluation, whatever the batch.
 
 Measured 2026-12-25 on the 2 cores with nothing else running, the ``ee`` head (``--heads ee --planners
-diffusion_policy best_of_n mctd --budgets 1 16 --repeats 3 --floor-repeats 3``), before and after
-``EEDisplacements.joint_targets`` solved all tokens at once with the implicit derivative (commit after
-cb5813c; the "before" a checkout of cb5813c on ``PYTHONPATH``): MCTD b1 1663 -> 388 ms per replan
-(``ik`` 527 -> 102, ``guidance bwd`` 799 -> 94), b16 1602 -> 588 ms; the Diffusion Policy 108 and 106 ms
-(ratio 1.2 and 1.1). Both budgets make 9 network calls: the 8 children of the root are visited, and
-the simulations after them return to the whole-window children, which are terminal.
+diffusion_policy best_of_n mctd --budgets 1 16 --repeats 5 --floor-repeats 3``), before and after
+``EEDisplacements.joint_targets`` solved all tokens at once with the implicit derivative (89939ba; the
+"before" a checkout of cb5813c on ``PYTHONPATH``, in the same session): MCTD b1 1288 -> 416 ms per replan
+(``ik`` 404 -> 113, ``guidance bwd`` 626 -> 98), b16 1525 -> 427 ms (``ik`` 494 -> 113, ``guidance bwd``
+725 -> 101, ratio 16.0 -> 8.8); the Diffusion Policy 100 and 118 ms. Both budgets make 9 network calls:
+the 8 children of the root are visited, and the simulations after them return to the whole-window
+children, which are terminal.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_replan_latency.py [--heads transformer unet ee]
         [--budgets 1 4 16 64] [--planners ...] [--repeats 5] [--envs 1] [--refine-steps 15] [--threads 1]
