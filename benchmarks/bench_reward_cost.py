@@ -2,8 +2,9 @@
 
     .venv/bin/python benchmarks/bench_reward_cost.py [--steps 300] [--tasks PickCube-v1 StackCube-v1 PushCube-v1]
 
-One ``ManiSkillEnv`` per task (CPU backend, one thread) under ``SceneGraphReward`` (each mode), random
-actions, the same seed for every row. The transform's own ``_step`` and ``_reset`` are timed inside
+One ``ManiSkillEnv`` per task (CPU backend, one thread, ``reward_mode="sparse"``: the env the transform
+replaces the reward of in :func:`~forge_tree.envs.rl_env.make_rl_env`, so ManiSkill's own dense reward is
+not in the step) under ``SceneGraphReward`` (each mode), random actions, the same seed for every row. The transform's own ``_step`` and ``_reset`` are timed inside
 each env step, so ``env`` (the step without them) and ``reward`` come from the same steps: their ratio,
 ``overhead``, holds on a loaded machine, where timing the env alone and then the transformed env, one
 after the other, compared different moments.
@@ -62,7 +63,7 @@ def main() -> None:
     print("| task | mode | env ms per step | reward ms per step | overhead |")
     print("|---|---|---|---|---|")
     for task in args.tasks:
-        base = ManiSkillEnv(task)
+        base = ManiSkillEnv(task, reward_mode="sparse")
         for mode in ("satisfaction", "shaped"):
             env_ms, reward_ms = ms_per_step(TransformedEnv(base, SceneGraphReward(task, mode=mode)), args.steps)
             print(f"| {task} | {mode} | {env_ms:.2f} | {reward_ms:.2f} | {100 * reward_ms / env_ms:+.0f}% |")

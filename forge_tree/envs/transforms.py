@@ -28,6 +28,11 @@ class MissingSceneError(KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+def _default_dtype(value: torch.Tensor) -> torch.Tensor:
+    dtype = torch.get_default_dtype()
+    return value if value.dtype == dtype else value.to(dtype)
+
+
 class SceneGraphReward(Transform):
     """Reward from the task's goal relations on the ``scene`` entry, shaped by a progress potential.
 
@@ -184,9 +189,8 @@ class SceneGraphReward(Transform):
             "TransformedEnv(env, Compose(SceneState(), SceneGraphReward(...)))"
         )
 
-    @torch.no_grad()
     def _potential(self, tensordict: TensorDictBase, fallback: str | None = None) -> torch.Tensor:
-        """``Phi`` of ``tensordict``'s scene ``[*B, 1]``: read where written, else judged."""
+        """``Phi`` of ``tensordict``'s scene ``[*B, 1]``: read where written, else judged (under ``_write``'s no_grad)."""
         potential = tensordict.get(self.potential_key, None)
         if isinstance(potential, torch.Tensor):
             return potential
@@ -194,7 +198,7 @@ class SceneGraphReward(Transform):
         if scene is None:
             raise self._missing_scene(list(tensordict.keys()), "the transition's first state")
         graph, tolerances = self._graph(scene, self._instruction(tensordict, fallback))
-        return graph.progress_potential(tolerances).unsqueeze(-1).to(torch.get_default_dtype())
+        return _default_dtype(graph.progress_potential(tolerances).unsqueeze(-1))
 
     @torch.no_grad()
     def _write(
@@ -216,13 +220,13 @@ class SceneGraphReward(Transform):
                 f"{self._names}; give the instruction the env was built with"
             )
         violation = graph.violations(tolerances)
-        sat = satisfaction(violation, graph.gammas(tolerances)).unsqueeze(-1).to(torch.get_default_dtype())  # [*B, R, 1]
+        sat = _default_dtype(satisfaction(violation, graph.gammas(tolerances)).unsqueeze(-1))  # [*B, R, 1]
         batch = scene.batch_size
         breakdown = TensorDict({n: sat[..., i, :] for i, n in enumerate(names)}, batch_size=batch)
         tensordict.set(self.breakdown_key, breakdown)
         potential = None
         if self.mode == "shaped":
-            potential = graph.progress_potential(tolerances, violations=violation).unsqueeze(-1).to(sat.dtype)
+            potential = _default_dtype(graph.progress_potential(tolerances, violations=violation).unsqueeze(-1))
         if reward:
             value = self.scale * (sat.mean(-2) if names else sat.new_ones(*batch, 1))
             if potential is not None and previous is not None:

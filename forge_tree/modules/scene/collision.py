@@ -41,7 +41,7 @@ def safe_norm(x: Tensor, *, dim: int = -1, eps: float = 1e-12) -> Tensor:
     """
     squared = (x * x).sum(dim)
     positive = squared > eps
-    return torch.where(positive, squared.clamp_min(eps).sqrt(), torch.zeros_like(squared))
+    return torch.where(positive, squared.clamp_min(eps).sqrt(), 0.0)
 
 
 def _safe_divide(num: Tensor, den: Tensor, valid: Tensor) -> Tensor:

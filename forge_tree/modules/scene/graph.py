@@ -106,11 +106,27 @@ def _check_finite(name: str, key: str, value: Tensor) -> None:
         raise ValueError(f"scene node {name!r} has a non-finite {key}: {value.tolist()}")
 
 
-def _check_all_finite(entries: list[tuple[str, str, Tensor]]) -> None:
-    """:func:`_check_finite` of every ``(name, key, value)``, in one reduction where all are finite."""
-    if entries and not torch.isfinite(torch.cat([value.reshape(-1) for _, _, value in entries])).all():
-        for entry in entries:
-            _check_finite(*entry)
+def _raise_invalid(scene: TensorDictBase, names: Sequence[str], has_goal: bool) -> None:
+    """Raise the ``ValueError`` that names the scene entry :meth:`SceneGraph.from_scene` refuses."""
+    entries = [(name, key, scene.get((name, key))) for key in ("position", "orientation", "half_size") for name in names]
+    entries += [(GRIPPER, key, scene.get(scene_key)) for key, scene_key in (
+        ("position", "tcp_position"), ("orientation", "tcp_orientation"), ("opening", "gripper_opening"),
+    )]
+    if "arm_joints" in scene.keys():
+        entries.append((GRIPPER, "arm_joints", scene.get("arm_joints")))
+    if has_goal:
+        entries.append((GOAL, "position", scene.get("goal_position")))
+    for entry in entries:
+        _check_finite(*entry)
+    for name in names:
+        if (scene.get((name, "half_size")) < 0).any():
+            raise ValueError(f"scene node {name!r} has a negative half_size: {scene.get((name, 'half_size')).tolist()}")
+    for name, quaternion in [(name, scene.get((name, "orientation"))) for name in names] + [
+        (GRIPPER, scene.get("tcp_orientation"))
+    ]:
+        if (quaternion.norm(dim=-1) < 1e-8).any():
+            raise ValueError(f"scene node {name!r} has a zero orientation quaternion")
+    raise AssertionError("from_scene found an invalid entry that _raise_invalid could not name")  # unreachable
 
 
 class SceneGraph:
@@ -238,47 +254,42 @@ class SceneGraph:
                         f"scene node {name!r}: {key} has shape {tuple(value.shape)}, expected [..., {size}]"
                     )
                 values.append(value)
-            fields[key] = torch.stack(values, dim=scene.batch_dims).to(dtype)  # [*S, N, size]
-        if not torch.isfinite(torch.cat([value.flatten() for value in fields.values()])).all():
-            _check_all_finite([(name, key, scene.get((name, key))) for key in fields for name in names])
-        if (fields["half_size"] < 0).any():
-            for name in names:
-                if (scene.get((name, "half_size")) < 0).any():
-                    raise ValueError(
-                        f"scene node {name!r} has a negative half_size: {scene.get((name, 'half_size')).tolist()}"
-                    )
-        norm = fields["orientation"].norm(dim=-1, keepdim=True)
-        if (norm < 1e-8).any():
-            for name in names:
-                _normalized_quaternion(name, scene.get((name, "orientation")))
-        fields["orientation"] = fields["orientation"] / norm
-        objects = TensorDict(fields, batch_size=(*scene.batch_size, len(names)))
+            fields[key] = _as(torch.stack(values, dim=scene.batch_dims), dtype)  # [*S, N, size]
 
-        checked = []
         gripper_entries = {}
         for key, scene_key, size in (
             ("position", "tcp_position", 3),
             ("orientation", "tcp_orientation", 4),
             ("opening", "gripper_opening", 1),
         ):
-            value = scene.get(scene_key).to(dtype)
+            value = _as(scene.get(scene_key), dtype)
             if value.shape[-1:] != torch.Size([size]):
                 raise ValueError(f"scene {scene_key} has shape {tuple(value.shape)}, expected [..., {size}]")
-            checked.append((GRIPPER, key, value))
             gripper_entries[key] = value
-        gripper_entries["opening"] = gripper_entries["opening"][..., 0]
         if "arm_joints" in scene.keys():  # optional: only a tracking rollout reads it
-            value = scene.get("arm_joints").to(dtype)
+            value = _as(scene.get("arm_joints"), dtype)
             if value.shape[-1:] != torch.Size([7]):
                 raise ValueError(f"scene arm_joints has shape {tuple(value.shape)}, expected [..., 7]")
-            checked.append((GRIPPER, "arm_joints", value))
             gripper_entries["arm_joints"] = value
-        goal = None
-        if "goal_position" in scene.keys():
-            goal = scene.get("goal_position").to(dtype)
-            checked.append((GOAL, "position", goal))
-        _check_all_finite(checked)
-        gripper_entries["orientation"] = _normalized_quaternion(GRIPPER, gripper_entries["orientation"])
+        goal = _as(scene.get("goal_position"), dtype) if "goal_position" in scene.keys() else None
+
+        # One sync for every check of a valid scene (the reward rebuilds the
+        # graph at every env step); the entry at fault is looked for only when one fails.
+        object_norm = fields["orientation"].norm(dim=-1, keepdim=True)
+        tcp_norm = gripper_entries["orientation"].norm(dim=-1, keepdim=True)
+        node_values = torch.cat(list(fields.values()), dim=-1)  # [*S, N, 10]
+        # [*S, 8 (+7) (+3)]: a TensorDict's entries all lead with its batch size
+        gripper_values = torch.cat([*gripper_entries.values(), *([] if goal is None else [goal])], dim=-1)
+        valid = (
+            torch.isfinite(node_values).all() & torch.isfinite(gripper_values).all()
+            & (fields["half_size"] >= 0).all() & (object_norm >= 1e-8).all() & (tcp_norm >= 1e-8).all()
+        )
+        if not valid:
+            _raise_invalid(scene, names, goal is not None)
+        fields["orientation"] = fields["orientation"] / object_norm
+        objects = TensorDict(fields, batch_size=(*scene.batch_size, len(names)))
+        gripper_entries["opening"] = gripper_entries["opening"][..., 0]
+        gripper_entries["orientation"] = gripper_entries["orientation"] / tcp_norm
         gripper = TensorDict(gripper_entries, batch_size=scene.batch_size)
 
         return cls(objects, gripper, names, relations, goal_position=goal)
@@ -452,15 +463,13 @@ class SceneGraph:
         """
         state = self.state() if state is None else state
         ndim = state.tcp_position.dim() - 1
-        potential = state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
         if not self.relations:
-            return potential
+            return state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
         violation = self.violations(tolerances, state) if violations is None else violations
         gammas = self.gammas(tolerances)
         unmet = 1.0 - P.satisfaction(violation, gammas)
-        weights = gammas / float(tolerances.gamma)
+        potential = -(violation * (gammas / float(tolerances.gamma))).sum(-1)
         for i, relation in enumerate(self.relations):
-            potential = potential - weights[i] * violation[..., i]
             if relation.a in self._index:
                 reach = safe_norm(self._reach_point(relation, state, ndim) - state.tcp_position)
                 potential = potential - unmet[..., i] * reach
@@ -497,8 +506,19 @@ class SceneGraph:
         return state.object_position[..., self._index[name], :]
 
     def _grasp_point(self, name: str, state: SceneState, ndim: int) -> Tensor:
+        position = self._position(name, state, ndim)
+        if name not in self._elongated_objects:  # a zero grasp axis: the point is the centre, bit for bit
+            return position
         axis = self._object_static(self.grasp_axis, name, ndim)
-        return P.grasp_point(self._position(name, state, ndim), axis, state.tcp_position)
+        return P.grasp_point(position, axis, state.tcp_position)
+
+    @functools.cached_property
+    def _elongated_objects(self) -> frozenset[str]:
+        """Objects whose grasp segment has a length in some scene of the batch (not cubes): the others'
+        grasp point is their centre, without the rotations and the projection."""
+        half_size = self.objects["half_size"]
+        length = (half_size.amax(-1) - half_size.amin(-1)).reshape(-1, len(self.object_names)).amax(0)
+        return frozenset(name for name, long in zip(self.object_names, (length > 0).tolist()) if long)
 
     def _object_static(self, tensor: Tensor, name: str, ndim: int) -> Tensor:
         return self.align(tensor.select(len(self.batch_size), self._index[name]), ndim)
@@ -595,15 +615,13 @@ class SceneGraph:
         )
 
 
+def _as(value: Tensor, dtype: torch.dtype) -> Tensor:
+    """``value`` in ``dtype``, without a call where it is already (``from_scene`` runs at every env step)."""
+    return value if value.dtype == dtype else value.to(dtype)
+
+
 @functools.lru_cache(maxsize=256)
 def _constant(values: tuple, dtype: torch.dtype, device: torch.device) -> Tensor:
     """A tensor of ``values``, made once per (values, dtype, device): graphs are rebuilt at every
     env step, and ``torch.tensor`` costs more than the predicates it feeds. Never written in place."""
     return torch.tensor(values, dtype=dtype, device=device)
-
-
-def _normalized_quaternion(name: str, quaternion: Tensor) -> Tensor:
-    norm = quaternion.norm(dim=-1, keepdim=True)
-    if (norm < 1e-8).any():
-        raise ValueError(f"scene node {name!r} has a zero orientation quaternion")
-    return quaternion / norm

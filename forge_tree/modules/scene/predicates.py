@@ -491,7 +491,7 @@ def push_position(
         tensor([ 0.0000, -0.0250,  0.0200])
     """
     offset = target - position
-    flat = offset * offset.new_tensor([1.0, 1.0, 0.0])
+    flat = torch.nn.functional.pad(offset[..., :2], (0, 1))  # the horizontal part, z = 0
     direction = flat / safe_norm(flat).clamp_min(1e-6).unsqueeze(-1)
     reach = support_extent(rotation, half_size, direction) + standoff
     return position - reach.unsqueeze(-1) * direction

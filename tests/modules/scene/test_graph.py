@@ -98,6 +98,38 @@ class TestFromScene:
         with pytest.raises(ValueError, match="reserved"):
             SceneGraph.from_scene(_scene(table=(0.1, 0.0, 0.02)), [])
 
+    def test_the_grasp_point_of_a_batch_is_each_scene_s_own(self):
+        # "bar" is a cube in one scene and a 10 cm bar in the other; the TCP hovers over one end.
+        cube = _scene(tcp=(0.08, 0.0, 0.05), bar=((0.0, 0.0, 0.02), 0.02))
+        bar = _scene(tcp=(0.08, 0.0, 0.05), bar=((0.0, 0.0, 0.02), (0.1, 0.02, 0.02)))
+        relations = [Relation("grasped", "bar")]
+        alone = [SceneGraph.from_scene(s, relations).violations(TOL) for s in (cube, bar)]
+        both = SceneGraph.from_scene(torch.stack([cube, bar]), relations).violations(TOL)
+        assert torch.equal(both, torch.stack(alone))
+        # the cube is held at its centre (8.6 cm from the TCP), the bar at x = 0.08 (3 cm below it);
+        # both less the 3 cm radius, plus the open gripper's 8 cm less the closed width (4 cm + 1 cm)
+        expected = [math.hypot(0.08, 0.03) - 0.03 + 0.03, 0.0 + 0.03]
+        assert both.flatten().tolist() == pytest.approx(expected, abs=1e-6)
+
+    @pytest.mark.parametrize(
+        "entry, value, match",
+        [
+            (("cubeB", "position"), [0.0, math.nan, 0.02], r"'cubeB' has a non-finite position"),
+            (("cubeA", "orientation"), [math.inf, 0.0, 0.0, 0.0], r"'cubeA' has a non-finite orientation"),
+            ("tcp_position", [0.0, 0.0, math.nan], r"'gripper' has a non-finite position"),
+            ("gripper_opening", [math.inf], r"'gripper' has a non-finite opening"),
+            ("goal_position", [math.nan, 0.0, 0.1], r"'goal' has a non-finite position"),
+            (("cubeB", "half_size"), [0.02, -0.01, 0.02], r"'cubeB' has a negative half_size"),
+            ("tcp_orientation", [0.0, 0.0, 0.0, 0.0], r"'gripper' has a zero orientation"),
+        ],
+    )
+    def test_an_invalid_entry_is_refused_by_name(self, entry, value, match):
+        scene = _scene(goal=(0.1, 0.1, 0.1), cubeA=(0.1, 0.0, 0.02), cubeB=(0.0, 0.1, 0.02))
+        SceneGraph.from_scene(scene, [])  # valid as built
+        scene[entry] = torch.tensor(value)
+        with pytest.raises(ValueError, match=match):
+            SceneGraph.from_scene(scene, [])
+
     @pytest.mark.parametrize(
         "relation, match",
         [
