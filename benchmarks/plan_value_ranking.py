@@ -1,0 +1,276 @@
+"""Can a value learned from the policy's own play-outs rank its candidate plans, where the scene-graph return cannot?
+
+A diagnostic in three steps, for any task and head ``recipes/evaluate.py`` can run (``--task`` and its
+overrides, ``--set key=value``, as on that command line):
+
+1. ``collect``: the plain sampler (``diffusion_policy``) plays ``--episodes`` episodes from ``--seed`` (seeds
+   outside the tuning and evaluation ranges); at every replan it keeps the context the head was conditioned
+   on and the plan it executes (normalized tokens), and each row is labelled with its episode's success.
+2. ``train``: :class:`~forge_tree.modules.planning.plan_value.PlanValue`, ``Q(context, plan) -> logit
+   P(success)``, fitted by :func:`~forge_tree.modules.planning.plan_value.fit_plan_value` on the collected rows, one fifth of the episodes held out for the AUC it prints, once with each row's own plan
+   and once with the plans shuffled between rows (how much of the prediction the plan carries), then
+   refitted on every row.
+3. ``rank``: ``best_of_n`` whose return is ``Q`` instead of the scene graph's (``--candidates`` samples per
+   replan, the one ``Q`` ranks first executed); episodes as ``recipes/evaluate.py`` plays them (the same
+   env, seeding and policy reseeding), so ``--against NAME=run.csv`` pairs them seed by seed with that
+   command's runs and prints the sign test.
+
+The policy's private ``_encode``, ``_replan`` and ``_objectives`` are wrapped: this is a diagnostic, not
+the library's interface.
+
+    B=benchmarks/plan_value_ranking.py; S="--set checkpoint_dir=checkpoints/PickCube-v1/ee100 ..."
+    .venv/bin/python $B collect --task pick_cube $S --seed 10000 --episodes 300 --out runs/plan_value/a.pt
+    .venv/bin/python $B train runs/plan_value/a.pt runs/plan_value/b.pt --out runs/plan_value/q.pt
+    .venv/bin/python $B rank --task pick_cube $S --value runs/plan_value/q.pt --seed 50000 --episodes 50 \\
+        --out runs/plan_value/rank_50000.json --against dp=results/.../diffusion_policy.csv
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from omegaconf import OmegaConf
+from torchrl.envs import TransformedEnv
+
+from forge_tree.envs.history import observation_history
+from forge_tree.envs.maniskill import ManiSkillEnv
+from forge_tree.envs.scenes import scene_graph_for, task_progress
+from forge_tree.envs.task_specs import get_task_spec
+from forge_tree.evaluation.metrics import wilson_interval
+from forge_tree.evaluation.factory import HEAD_FOR_VARIANT, load_head, make_policy, make_rules
+from forge_tree.evaluation.runner import run_episode
+from forge_tree.evaluation.settings import (
+    evaluation_settings,
+    head_expectation,
+    make_scorers,
+    policy_options,
+    rule_options,
+)
+from forge_tree.modules.planning.objectives import PlanObjectives
+from forge_tree.modules.planning.plan_value import PlanValue, fit_plan_value
+
+log = logging.getLogger("plan_value_ranking")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _episode_env_and_policy(args, variant: str, candidates: int | None = None):
+    """``evaluate.py task=<task> <overrides>``'s env, policy and episode options for ``variant``."""
+    cfg = evaluation_settings(args.task)
+    for item in args.set:
+        key, _, value = item.partition("=")
+        OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)  # as hydra reads a value: 2, null, 1.0
+    probe = ManiSkillEnv(cfg.env_id)
+    observation_dim = probe.observation_spec["observation"].shape[-1]
+    probe.close()
+    adapter = scene_graph_for(cfg.env_id)
+    scorer, ranker = make_scorers(cfg, adapter)
+    options = policy_options(cfg, variant)
+    if candidates is not None:
+        options["search"]["candidates"] = candidates
+    head = cfg.get("heads", {}).get(variant, HEAD_FOR_VARIANT[variant])
+    checkpoint = ROOT / cfg.checkpoint_dir / cfg.checkpoints[head]
+    _, ckpt = load_head(checkpoint, env_id=cfg.env_id, observation_dim=observation_dim,
+                        expect=head_expectation(cfg, options))
+    policy = make_policy(
+        variant, checkpoint, env_id=cfg.env_id, observation_dim=observation_dim, scene_builder=adapter,
+        scorer=scorer, ranker=ranker, rules=make_rules(rule_options(cfg), scorer=scorer),
+        execution=options["execution"], sampling=options["sampling"], search=options["search"],
+        seed=options["seed"], expect=head_expectation(cfg, options), episode_resets="manual",
+    )
+    max_steps = int(cfg.max_steps or get_task_spec(cfg.env_id).max_episode_steps)
+    env = ManiSkillEnv(cfg.env_id, max_episode_steps=max_steps, terminate_on_success=False, reward_mode="sparse",
+                       reconfigure_on_reset=bool(cfg.reconfigure_each_episode),
+                       control_mode=str(ckpt.get("control_mode", "pd_joint_pos")))
+    history = int(ckpt.get("encoder", {}).get("history", 1))
+    env = env if history == 1 else TransformedEnv(env, observation_history(history))
+    episode = dict(env_id=cfg.env_id, max_steps=max_steps, metrics_fn=task_progress(cfg.env_id),
+                   success_hold_steps=int(cfg.success_hold_steps), policy_seed=int(cfg.policy.seed))
+    return policy, env, episode
+
+
+def _keep_contexts(policy) -> dict:
+    kept = {}
+    encode = policy._encode
+
+    def _encode(observation, instructions):
+        kept["context"] = encode(observation, instructions)
+        return kept["context"]
+
+    policy._encode = _encode
+    return kept
+
+
+def _save(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def collect(args) -> None:
+    policy, env, episode = _episode_env_and_policy(args, "diffusion_policy")
+    env_id = episode.pop("env_id")
+    kept, rows, episodes = _keep_contexts(policy), [], []
+    replan = policy._replan
+
+    def _replan(due, *rest, **kwargs):
+        replan(due, *rest, **kwargs)
+        for row, i in enumerate(due):
+            rows.append((kept["context"][row].clone(), policy._envs[i].window.x0_hat.clone(), kept["seed"]))
+
+    policy._replan = _replan
+    start = time.perf_counter()
+    for seed in range(args.seed, args.seed + args.episodes):
+        kept["seed"] = seed
+        record = run_episode(env, policy, seed=seed, **episode)
+        episodes.append({"seed": seed, "success": bool(record["success_any"])})
+        if len(episodes) % 25 == 0:
+            log.info("%d episodes, %d solved, %.0f s", len(episodes), sum(e["success"] for e in episodes),
+                     time.perf_counter() - start)
+    env.close()
+    _save({"contexts": torch.stack([r[0] for r in rows]), "plans": torch.stack([r[1] for r in rows]),
+           "seeds": torch.tensor([r[2] for r in rows]), "episodes": episodes, "env_id": env_id}, Path(args.out))
+    print(f"{args.out}: {len(rows)} replans of {len(episodes)} episodes, {sum(e['success'] for e in episodes)} solved")
+
+
+def _auc(score: np.ndarray, label: np.ndarray) -> float:
+    """The probability that a success scores above a failure (ties count half)."""
+    positive, negative = score[label == 1], score[label == 0]
+    if len(positive) == 0 or len(negative) == 0:
+        return float("nan")
+    greater = (positive[:, None] > negative[None, :]).mean()
+    equal = (positive[:, None] == negative[None, :]).mean()
+    return float(greater + 0.5 * equal)
+
+
+def train(args) -> None:
+    data = [torch.load(p) for p in args.rows]
+    contexts = torch.cat([d["contexts"] for d in data]).float()
+    plans = torch.cat([d["plans"] for d in data]).float()
+    seeds = torch.cat([d["seeds"] for d in data])
+    solved = {e["seed"]: e["success"] for d in data for e in d["episodes"]}
+    labels = torch.tensor([float(solved[int(s)]) for s in seeds])
+    generator = torch.Generator().manual_seed(args.fit_seed)
+    episodes = seeds.unique()
+    held = episodes[torch.randperm(len(episodes), generator=generator)[: len(episodes) // 5]]
+    test = torch.isin(seeds, held)
+    fit = torch.nonzero(~test).flatten()
+    model = fit_plan_value(contexts[fit], plans[fit], labels[fit], epochs=args.epochs, seed=args.fit_seed)
+    with torch.no_grad():
+        own = model(contexts[test], plans[test]).numpy()
+        others = model(contexts[test], plans[test][torch.randperm(int(test.sum()), generator=generator)]).numpy()
+    y = labels[test].numpy()
+    print(f"| rows | episodes | solved | held-out AUC | AUC, plans shuffled between rows |")
+    print(f"|---|---|---|---|---|")
+    print(f"| {len(labels)} | {len(solved)} | {np.mean(list(solved.values())):.0%} | {_auc(own, y):.3f} | "
+          f"{_auc(others, y):.3f} |")
+    env_ids = {d["env_id"] for d in data}
+    if len(env_ids) != 1:
+        raise ValueError(f"the rows come from several tasks ({sorted(env_ids)}); fit one value per task")
+    model = fit_plan_value(contexts, plans, labels, epochs=args.epochs, seed=args.fit_seed)
+    model.save(args.out, env_id=env_ids.pop(), rows=[str(p) for p in args.rows], episodes=len(solved))
+    print(f"wrote {args.out}")
+
+
+def _sign_test(a: int, b: int) -> float:
+    n, k = a + b, min(a, b)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
+
+
+def rank(args) -> None:
+    policy, env, episode = _episode_env_and_policy(args, "best_of_n", candidates=args.candidates)
+    value = PlanValue.load(args.value, env_id=episode["env_id"], context_dim=policy.context_dim,
+                           horizon=policy.horizon, action_dim=policy.action_dim)
+    episode.pop("env_id")
+    kept = _keep_contexts(policy)
+    replan = policy._replan
+
+    def _replan(due, *rest, **kwargs):
+        if len(due) != 1:
+            raise RuntimeError("rank plays one env at a time: the value reads the last context")
+        return replan(due, *rest, **kwargs)
+
+    def _objectives(graph, reference, current):
+        def reward_fn(x0):
+            with torch.no_grad():
+                return value(kept["context"][:1].float(), x0.float()).double()
+
+        return PlanObjectives(reward_fn=reward_fn)
+
+    policy._replan, policy._objectives = _replan, _objectives
+    episodes = []
+    for seed in range(args.seed, args.seed + args.episodes):
+        record = run_episode(env, policy, seed=seed, **episode)
+        episodes.append({"seed": seed, "success": bool(record["success_any"]),
+                         "max_lift_height": float(record["max_lift_height"]),
+                         "s_per_replan": float(np.mean(record["plan_times"])) if record["plan_times"] else 0.0})
+    env.close()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(episodes, indent=1))
+    print(f"{args.out}: {sum(e['success'] for e in episodes)} of {len(episodes)}")
+
+
+def compare(args) -> None:
+    records = {e["seed"]: e for p in args.runs for e in json.loads(Path(p).read_text())}
+    ours = {seed: e["success"] for seed, e in records.items()}
+    seeds = sorted(ours)
+
+    def interval(k: int) -> str:
+        low, high = wilson_interval(k, len(seeds))
+        return f"{k} of {len(seeds)} [{low:.0%}, {high:.0%}]"
+
+    replan = np.mean([e["s_per_replan"] for e in records.values()])
+    print(f"| run | seeds | success [95% CI] | value's pick alone / run alone | sign test p |")
+    print(f"|---|---|---|---|---|")
+    print(f"| best of {args.candidates} by the learned value ({replan:.2f} s per replan) | {seeds[0]}-{seeds[-1]} | "
+          f"{interval(sum(ours.values()))} | | |")
+    for item in args.against:
+        name, _, path = item.partition("=")
+        theirs = {int(r["seed"]): r["success_any"] == "True" for r in csv.DictReader(open(path))}
+        missing = [s for s in seeds if s not in theirs]
+        if missing:
+            raise ValueError(f"{path} lacks seeds {missing[:5]}...: pair runs of the same seeds")
+        a = sum(ours[s] and not theirs[s] for s in seeds)
+        b = sum(theirs[s] and not ours[s] for s in seeds)
+        print(f"| {name} | {seeds[0]}-{seeds[-1]} | {interval(sum(theirs[s] for s in seeds))} | {a} / {b} | "
+              f"{_sign_test(a, b):.3f} |")
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    steps = parser.add_subparsers(dest="step", required=True)
+    for name in ("collect", "rank"):
+        step = steps.add_parser(name)
+        step.add_argument("--task", required=True, help="a file of recipes/config/task/")
+        step.add_argument("--set", nargs="*", default=[], help="evaluate.py overrides, key=value")
+        step.add_argument("--seed", type=int, required=True)
+        step.add_argument("--episodes", type=int, required=True)
+        step.add_argument("--out", required=True)
+    steps.choices["rank"].add_argument("--value", required=True)
+    steps.choices["rank"].add_argument("--candidates", type=int, default=8)
+    step = steps.add_parser("train")
+    step.add_argument("rows", nargs="+")
+    step.add_argument("--out", required=True)
+    step.add_argument("--epochs", type=int, default=60)
+    step.add_argument("--fit-seed", type=int, default=0)
+    step = steps.add_parser("compare")
+    step.add_argument("runs", nargs="+", help="rank's json files")
+    step.add_argument("--against", nargs="+", default=[], help="NAME=evaluate.py run csv")
+    step.add_argument("--candidates", type=int, default=8)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    {"collect": collect, "train": train, "rank": rank, "compare": compare}[args.step](args)
+
+
+if __name__ == "__main__":
+    main()
