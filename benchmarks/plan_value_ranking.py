@@ -7,7 +7,7 @@ overrides, ``--set key=value``, as on that command line):
    outside the tuning and evaluation ranges); at every replan it keeps the context the head was conditioned
    on and the plan it executes (normalized tokens), and each row is labelled with its episode's success.
 2. ``train``: :class:`~forge_tree.modules.planning.plan_value.PlanValue`, ``Q(context, plan) -> logit
-   P(success)``, fitted by :func:`~forge_tree.modules.planning.plan_value.fit_plan_value` on the collected rows, one fifth of the episodes held out for the AUC it prints, once with each row's own plan
+   P(success)``, fitted by :func:`~forge_tree.training.plan_value.fit_plan_value` on the collected rows, one fifth of the episodes held out for the AUC it prints, once with each row's own plan
    and once with the plans shuffled between rows (how much of the prediction the plan carries), then
    refitted on every row.
 3. ``rank``: ``best_of_n`` whose return is ``Q`` instead of the scene graph's (``--candidates`` samples per
@@ -56,7 +56,7 @@ from forge_tree.evaluation.settings import (
     rule_options,
 )
 from forge_tree.modules.planning.objectives import PlanObjectives
-from forge_tree.modules.planning.plan_value import PlanValue, fit_plan_value
+from forge_tree.training.plan_value import fit_plan_value, load_plan_value, save_plan_value
 
 log = logging.getLogger("plan_value_ranking")
 ROOT = Path(__file__).resolve().parents[1]
@@ -177,7 +177,7 @@ def train(args) -> None:
     if len(env_ids) != 1:
         raise ValueError(f"the rows come from several tasks ({sorted(env_ids)}); fit one value per task")
     model = fit_plan_value(contexts, plans, labels, epochs=args.epochs, seed=args.fit_seed)
-    model.save(args.out, env_id=env_ids.pop(), rows=[str(p) for p in args.rows], episodes=len(solved))
+    save_plan_value(args.out, model, env_id=env_ids.pop(), rows=[str(p) for p in args.rows], episodes=len(solved))
     print(f"wrote {args.out}")
 
 
@@ -188,7 +188,7 @@ def _sign_test(a: int, b: int) -> float:
 
 def rank(args) -> None:
     policy, env, episode = _episode_env_and_policy(args, "best_of_n", candidates=args.candidates)
-    value = PlanValue.load(args.value, env_id=episode["env_id"], context_dim=policy.context_dim,
+    value = load_plan_value(args.value, env_id=episode["env_id"], context_dim=policy.context_dim,
                            horizon=policy.horizon, action_dim=policy.action_dim)
     episode.pop("env_id")
     kept = _keep_contexts(policy)

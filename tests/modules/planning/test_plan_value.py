@@ -3,8 +3,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from forge_tree.modules.planning.plan_value import PlanValue, PlanValueMismatch, fit_plan_value
+from forge_tree.modules.planning.plan_value import PlanValue
 from forge_tree.training.checkpoint import save_checkpoint
+from forge_tree.training.plan_value import PlanValueMismatch, fit_plan_value, load_plan_value, save_plan_value
 
 
 def _play_outs(n: int = 1024, seed: int = 0):
@@ -67,19 +68,19 @@ def test_mismatched_rows_are_refused():
 
 def test_save_and_load_round_trip(tmp_path):
     value = PlanValue(3, 4, 2, hidden=(16, 8))
-    path = value.save(tmp_path / "value.pt", env_id="PickCube-v1", episodes=600)
-    loaded = PlanValue.load(path, env_id="PickCube-v1", context_dim=3, horizon=4, action_dim=2)
+    path = save_plan_value(tmp_path / "value.pt", value, env_id="PickCube-v1", episodes=600)
+    loaded = load_plan_value(path, env_id="PickCube-v1", context_dim=3, horizon=4, action_dim=2)
     context, plans = torch.randn(1, 3), torch.randn(5, 4, 2)
     assert torch.equal(loaded(context, plans), value.eval()(context, plans))
     assert loaded.hidden == (16, 8) and not loaded.training
 
 
 def test_a_value_of_another_task_or_shape_is_refused_naming_both(tmp_path):
-    path = PlanValue(3, 4, 2).save(tmp_path / "value.pt", env_id="PickCube-v1")
+    path = save_plan_value(tmp_path / "value.pt", PlanValue(3, 4, 2), env_id="PickCube-v1")
     with pytest.raises(PlanValueMismatch, match=r"env_id 'PickCube-v1' \(the policy's: 'StackCube-v1'\)"):
-        PlanValue.load(path, env_id="StackCube-v1", context_dim=3, horizon=4, action_dim=2)
+        load_plan_value(path, env_id="StackCube-v1", context_dim=3, horizon=4, action_dim=2)
     with pytest.raises(PlanValueMismatch, match=r"horizon 4 \(the policy's: 16\)"):
-        PlanValue.load(path, env_id="PickCube-v1", context_dim=3, horizon=16, action_dim=2)
+        load_plan_value(path, env_id="PickCube-v1", context_dim=3, horizon=16, action_dim=2)
     other = save_checkpoint(tmp_path / "head.pt", {"step": 1})
     with pytest.raises(PlanValueMismatch, match="is not a PlanValue checkpoint"):
-        PlanValue.load(other, env_id="PickCube-v1", context_dim=3, horizon=4, action_dim=2)
+        load_plan_value(other, env_id="PickCube-v1", context_dim=3, horizon=4, action_dim=2)
