@@ -3,9 +3,10 @@
 A diagnostic in three steps, for any task and head ``recipes/evaluate.py`` can run (``--task`` and its
 overrides, ``--set key=value``, as on that command line):
 
-1. ``collect``: the plain sampler (``diffusion_policy``) plays ``--episodes`` episodes from ``--seed`` (seeds
-   outside the tuning and evaluation ranges); at every replan it keeps the context the head was conditioned
-   on and the plan it executes (normalized tokens), and each row is labelled with its episode's success.
+1. ``collect``: the plain sampler (``diffusion_policy``; with ``--value``, best-of-N ranked by that value: one
+   more round of policy improvement) plays ``--episodes`` episodes from ``--seed`` (seeds outside the tuning
+   and evaluation ranges); at every replan it keeps the context the head was conditioned on and the plan it
+   executes (normalized tokens), and each row is labelled with its episode's success.
 2. ``train``: :class:`~forge_tree.modules.planning.plan_value.PlanValue`, ``Q(context, plan) -> logit
    P(success)``, fitted by :func:`~forge_tree.training.plan_value.fit_plan_value` on the collected rows, one fifth of the episodes held out for the AUC it prints, once with each row's own plan
    and once with the plans shuffled between rows (how much of the prediction the plan carries), then
@@ -116,10 +117,39 @@ def _save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _playing_policy(args):
+    """The plain sampler, or with ``args.value`` best-of-N ranked by that value; ``(policy, env, episode,
+    kept)`` where ``kept["context"]`` is the context of the last replan."""
+    value_path = getattr(args, "value", None)
+    variant = "diffusion_policy" if value_path is None else "best_of_n"
+    policy, env, episode = _episode_env_and_policy(args, variant, candidates=None if value_path is None else args.candidates)
+    kept = _keep_contexts(policy)
+    if value_path is None:
+        return policy, env, episode, kept
+    value = load_plan_value(value_path, env_id=episode["env_id"], context_dim=policy.context_dim,
+                            horizon=policy.horizon, action_dim=policy.action_dim)
+    replan = policy._replan
+
+    def _replan(due, *rest, **kwargs):
+        if len(due) != 1:
+            raise RuntimeError("the value reads the last replan's context: play one env at a time")
+        return replan(due, *rest, **kwargs)
+
+    def _objectives(graph, reference, current):
+        def reward_fn(x0):
+            with torch.no_grad():
+                return value(kept["context"][:1].float(), x0.float()).double()
+
+        return PlanObjectives(reward_fn=reward_fn)
+
+    policy._replan, policy._objectives = _replan, _objectives
+    return policy, env, episode, kept
+
+
 def collect(args) -> None:
-    policy, env, episode = _episode_env_and_policy(args, "diffusion_policy")
+    policy, env, episode, kept = _playing_policy(args)
     env_id = episode.pop("env_id")
-    kept, rows, episodes = _keep_contexts(policy), [], []
+    rows, episodes = [], []
     replan = policy._replan
 
     def _replan(due, *rest, **kwargs):
@@ -187,26 +217,8 @@ def _sign_test(a: int, b: int) -> float:
 
 
 def rank(args) -> None:
-    policy, env, episode = _episode_env_and_policy(args, "best_of_n", candidates=args.candidates)
-    value = load_plan_value(args.value, env_id=episode["env_id"], context_dim=policy.context_dim,
-                           horizon=policy.horizon, action_dim=policy.action_dim)
+    policy, env, episode, _ = _playing_policy(args)
     episode.pop("env_id")
-    kept = _keep_contexts(policy)
-    replan = policy._replan
-
-    def _replan(due, *rest, **kwargs):
-        if len(due) != 1:
-            raise RuntimeError("rank plays one env at a time: the value reads the last context")
-        return replan(due, *rest, **kwargs)
-
-    def _objectives(graph, reference, current):
-        def reward_fn(x0):
-            with torch.no_grad():
-                return value(kept["context"][:1].float(), x0.float()).double()
-
-        return PlanObjectives(reward_fn=reward_fn)
-
-    policy._replan, policy._objectives = _replan, _objectives
     episodes = []
     for seed in range(args.seed, args.seed + args.episodes):
         record = run_episode(env, policy, seed=seed, **episode)
@@ -257,7 +269,10 @@ def main() -> None:
         step.add_argument("--episodes", type=int, required=True)
         step.add_argument("--out", required=True)
     steps.choices["rank"].add_argument("--value", required=True)
-    steps.choices["rank"].add_argument("--candidates", type=int, default=8)
+    steps.choices["collect"].add_argument("--value", default=None,
+                                          help="play best-of-N ranked by this value instead of the plain sampler")
+    for name in ("collect", "rank"):
+        steps.choices[name].add_argument("--candidates", type=int, default=8)
     step = steps.add_parser("train")
     step.add_argument("rows", nargs="+")
     step.add_argument("--out", required=True)
