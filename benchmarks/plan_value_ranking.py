@@ -246,8 +246,13 @@ def compare(args) -> None:
     print(f"| best of {args.candidates} by the learned value ({replan:.2f} s per replan) | {seeds[0]}-{seeds[-1]} | "
           f"{interval(sum(ours.values()))} | | |")
     for item in args.against:
-        name, _, path = item.partition("=")
-        theirs = {int(r["seed"]): r["success_any"] == "True" for r in csv.DictReader(open(path))}
+        name, _, paths = item.partition("=")
+        theirs = {}
+        for path in paths.split(","):  # an evaluate.py run csv, or rank's json files (comma-separated)
+            if path.endswith(".json"):
+                theirs.update({int(e["seed"]): bool(e["success"]) for e in json.loads(Path(path).read_text())})
+            else:
+                theirs.update({int(r["seed"]): r["success_any"] == "True" for r in csv.DictReader(open(path))})
         missing = [s for s in seeds if s not in theirs]
         if missing:
             raise ValueError(f"{path} lacks seeds {missing[:5]}...: pair runs of the same seeds")
@@ -280,7 +285,8 @@ def main() -> None:
     step.add_argument("--fit-seed", type=int, default=0)
     step = steps.add_parser("compare")
     step.add_argument("runs", nargs="+", help="rank's json files")
-    step.add_argument("--against", nargs="+", default=[], help="NAME=evaluate.py run csv")
+    step.add_argument("--against", nargs="+", default=[],
+                      help="NAME=an evaluate.py run csv, or NAME=rank's json files, comma-separated")
     step.add_argument("--candidates", type=int, default=8)
     args = parser.parse_args()
     torch.set_num_threads(1)
