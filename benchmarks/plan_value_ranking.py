@@ -31,8 +31,7 @@ import argparse
 import csv
 import json
 import logging
-import math
-import os
+import sys
 import time
 from pathlib import Path
 
@@ -46,8 +45,8 @@ from forge_tree.envs.history import observation_history
 from forge_tree.envs.maniskill import ManiSkillEnv
 from forge_tree.envs.scenes import scene_graph_for, task_progress
 from forge_tree.envs.task_specs import get_task_spec
-from forge_tree.evaluation.metrics import wilson_interval
 from forge_tree.evaluation.factory import HEAD_FOR_VARIANT, load_head, make_policy, make_rules
+from forge_tree.evaluation.metrics import wilson_interval
 from forge_tree.evaluation.runner import run_episode
 from forge_tree.evaluation.settings import (
     evaluation_settings,
@@ -57,10 +56,13 @@ from forge_tree.evaluation.settings import (
     rule_options,
 )
 from forge_tree.modules.planning.objectives import PlanObjectives
+from forge_tree.training.checkpoint import save_checkpoint
 from forge_tree.training.plan_value import fit_plan_value, load_plan_value, save_plan_value
 
 log = logging.getLogger("plan_value_ranking")
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+from compare_runs import sign_test  # noqa: E402  (the recipe stays a light, torch-free script)
 
 
 def _episode_env_and_policy(args, variant: str, candidates: int | None = None):
@@ -108,13 +110,6 @@ def _keep_contexts(policy) -> dict:
 
     policy._encode = _encode
     return kept
-
-
-def _save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _playing_policy(args):
@@ -167,8 +162,8 @@ def collect(args) -> None:
             log.info("%d episodes, %d solved, %.0f s", len(episodes), sum(e["success"] for e in episodes),
                      time.perf_counter() - start)
     env.close()
-    _save({"contexts": torch.stack([r[0] for r in rows]), "plans": torch.stack([r[1] for r in rows]),
-           "seeds": torch.tensor([r[2] for r in rows]), "episodes": episodes, "env_id": env_id}, Path(args.out))
+    save_checkpoint(args.out, {"contexts": torch.stack([r[0] for r in rows]), "plans": torch.stack([r[1] for r in rows]),
+           "seeds": torch.tensor([r[2] for r in rows]), "episodes": episodes, "env_id": env_id})
     print(f"{args.out}: {len(rows)} replans of {len(episodes)} episodes, {sum(e['success'] for e in episodes)} solved")
 
 
@@ -209,11 +204,6 @@ def train(args) -> None:
     model = fit_plan_value(contexts, plans, labels, epochs=args.epochs, seed=args.fit_seed)
     save_plan_value(args.out, model, env_id=env_ids.pop(), rows=[str(p) for p in args.rows], episodes=len(solved))
     print(f"wrote {args.out}")
-
-
-def _sign_test(a: int, b: int) -> float:
-    n, k = a + b, min(a, b)
-    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
 
 
 def rank(args) -> None:
@@ -259,7 +249,7 @@ def compare(args) -> None:
         a = sum(ours[s] and not theirs[s] for s in seeds)
         b = sum(theirs[s] and not ours[s] for s in seeds)
         print(f"| {name} | {seeds[0]}-{seeds[-1]} | {interval(sum(theirs[s] for s in seeds))} | {a} / {b} | "
-              f"{_sign_test(a, b):.3f} |")
+              f"{sign_test(a, b):.3f} |")
 
 
 def main() -> None:
