@@ -3,8 +3,15 @@
 from forge_tree.modules.planning.lockstep import Denoise, Predict, run_lockstep, run_one
 from forge_tree.modules.planning.mctd import MCTDPlanner, PlanOutput, PlanState
 from forge_tree.modules.planning.meta_actions import MetaAction, MetaActionBatch, MetaActionSpace
-from forge_tree.modules.planning.objectives import ObjectiveWeights, PlanObjectives, scene_graph_objectives, smoothness_objectives
+from forge_tree.modules.planning.objectives import (
+    ObjectiveWeights,
+    PlanObjectives,
+    plan_value_return,
+    scene_graph_objectives,
+    smoothness_objectives,
+)
 from forge_tree.modules.planning.partial_denoise import DenoiseRequest, PartialDenoise, PartialDenoiseOutput
+from forge_tree.modules.planning.plan_value import PlanValue
 from forge_tree.modules.planning.plan_window import PlanWindow, fresh_window, shift_window
 from forge_tree.modules.planning.replanners import (
     BestOfNReplanner,
@@ -31,6 +38,7 @@ __all__ = [
     "PlanObjectives",
     "PlanOutput",
     "PlanState",
+    "PlanValue",
     "PlanWindow",
     "Predict",
     "ReplanProblem",
@@ -39,6 +47,7 @@ __all__ = [
     "SearchReplanner",
     "StageReplanner",
     "fresh_window",
+    "plan_value_return",
     "run_lockstep",
     "run_one",
     "scene_graph_objectives",

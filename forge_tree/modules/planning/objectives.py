@@ -8,7 +8,10 @@ geometric here de-normalizes them first. Two sets:
   prior ``psi`` (segments whose last token is near a predicted stage boundary, TCP progress towards
   unmet relations) and a fast reward ``r_fast = psi -`` straight-line collision proxy;
 - :func:`smoothness_objectives`: no scene, uniform prior, a return of plan smoothness and a
-  likelihood proxy only (the "no scene graph" ablation).
+  likelihood proxy only (the "no scene graph" ablation);
+- :func:`plan_value_return`: a return learned from play-outs,
+  :class:`~forge_tree.modules.planning.plan_value.PlanValue`'s ``Q(context, plan)``, which replaces
+  either set's ``R`` where a policy ranks by it.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ from forge_tree.modules.planning.meta_actions import MetaAction
 if TYPE_CHECKING:
     from forge_tree.modules.planning.mctd import ActionScoreFn, PlanState, RewardFn
     from forge_tree.modules.planning.partial_denoise import PotentialFn
+    from forge_tree.modules.planning.plan_value import PlanValue
     from forge_tree.modules.scene.graph import SceneGraph
     from forge_tree.modules.scene.scorer import PlanScorer
 
@@ -29,6 +33,7 @@ __all__ = [
     "ObjectiveWeights",
     "PlanObjectives",
     "joint_roughness",
+    "plan_value_return",
     "scene_graph_objectives",
     "smoothness_objectives",
 ]
@@ -104,6 +109,30 @@ def smoothness_objectives(
         return -(weights.smoothness * roughness + weights.likelihood * likelihood)
 
     return PlanObjectives(reward_fn=reward_fn)
+
+
+def plan_value_return(value: PlanValue, context: torch.Tensor) -> RewardFn:
+    """``R(x0_hat [B, L, D]) = Q(context, x0_hat)``: the logits of success a fitted plan value gives the plans.
+
+    One replan's ``context [d_c]`` (or ``[1, d_c]``) scores every candidate; the plans are the
+    normalized tokens the value was fitted on. No gradient is taken (a return ranks, it does not
+    guide); the returns are float64, as the other returns.
+
+    Examples:
+        >>> import torch
+        >>> from forge_tree.modules.planning.plan_value import PlanValue
+        >>> reward_fn = plan_value_return(PlanValue(3, 4, 2), torch.zeros(3))
+        >>> reward_fn(torch.zeros(5, 4, 2)).dtype, reward_fn(torch.zeros(5, 4, 2)).shape
+        (torch.float64, torch.Size([5]))
+    """
+    parameter = next(value.parameters())
+    context = context.reshape(1, -1).to(parameter)
+
+    def reward_fn(x0_hat: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return value(context, x0_hat.to(parameter)).double()
+
+    return reward_fn
 
 
 def _boundary_distance(

@@ -87,6 +87,7 @@ def make_replanner(
     context_dim: int | None,
     scored: bool,
     horizon: int | None = None,
+    ranked: bool = False,
 ) -> Replanner:
     """The replanning strategy ``name`` (one of :data:`PLANNERS`) over ``head``.
 
@@ -104,6 +105,8 @@ def make_replanner(
             ``"mctd"`` searches scene-free (every guidance weight of its grid 0), ``"df"`` may not
             guide and ``"best_of_n"`` has nothing to rank by.
         horizon: the plan window's length (``"best_of_n"`` / ``"random_of_n"`` with ``candidates=None``).
+        ranked: a return of its own ranks the candidates (a learned plan value), so ``"best_of_n"``
+            needs no scorer. Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -126,8 +129,8 @@ def make_replanner(
     if name == "diffusion_policy":
         return FullSequenceReplanner(denoiser(), stride=sampling.stride)
     if name in ("best_of_n", "random_of_n"):
-        if name == "best_of_n" and not scored:
-            raise ValueError("planner 'best_of_n' ranks its samples by a scorer's return: give a scorer.")
+        if name == "best_of_n" and not (scored or ranked):
+            raise ValueError("planner 'best_of_n' ranks its samples by a return: give a scorer or a plan value.")
         candidates = search.candidates
         if candidates is None:
             if horizon is None:

@@ -16,7 +16,13 @@ from forge_tree.modules.diffusion.encoders import FrozenEncoder
 from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.diffusion.schedules import CosineSchedule
 from forge_tree.modules.keys import KeyedModule
-from forge_tree.modules.planning.objectives import PlanObjectives, scene_graph_objectives, smoothness_objectives
+from forge_tree.modules.planning.objectives import (
+    PlanObjectives,
+    plan_value_return,
+    scene_graph_objectives,
+    smoothness_objectives,
+)
+from forge_tree.modules.planning.plan_value import PlanValue
 from forge_tree.modules.planning.plan_window import (
     PlanWindow,
     fresh_window,
@@ -97,9 +103,10 @@ class ForgeTreePolicy(KeyedModule):
       Diffusion Policy samples, the highest return kept) and ``"random_of_n"`` (one of them at
       random). Predicted stage boundaries are gripper switches of the decoded plan ``x0_hat``;
     - the **scorer** (:class:`~forge_tree.modules.scene.scorer.PlanScorer`): its potential guides and
-      refines the plans, its return ranks MCTD's and best-of-N's candidates (a second scorer,
-      ``ranker``, may rank instead), against the scene graph that ``scene_builder`` makes of the
-      ``scene`` entry once per step and env. ``"mctd"`` without a scorer is the "no scene graph"
+      refines the plans, its return ranks MCTD's and best-of-N's candidates, against the scene graph
+      that ``scene_builder`` makes of the ``scene`` entry once per step and env. The ``ranker`` may
+      rank instead: a second scorer, or a :class:`~forge_tree.modules.planning.plan_value.PlanValue`
+      fitted on the policy's own play-outs, ``Q(context, plan)`` under the replan's context. ``"mctd"`` without a scorer is the "no scene graph"
       ablation (a uniform prior, a smoothness / likelihood return, no guidance);
     - the **rules** (:mod:`~forge_tree.modules.policy.rules`), in the order listed: how long a plan
       runs (``CommitThroughRelease``, ``CommitToGoal``) and when to hold instead (``HoldWhenSatisfied``).
@@ -155,9 +162,13 @@ class ForgeTreePolicy(KeyedModule):
             needed by a scorer and by the rules that read the scene.
         scorer (PlanScorer, optional): guides, refines and ranks the plans of ``"mctd"`` and of guided
             ``"df"``. Defaults to ``None`` (scene-free planning).
-        ranker (PlanScorer, optional): ``"mctd"`` and ``"best_of_n"`` only: ranks the candidates (the
-            search's values and the plan it keeps) instead of ``scorer``, whose potential still guides
-            and refines them. Defaults to ``None``.
+        ranker (PlanScorer or PlanValue, optional): ``"mctd"`` and ``"best_of_n"`` only: ranks the
+            candidates (the search's values and the plan it keeps) instead of ``scorer``'s return,
+            whose potential still guides and refines them. A ``PlanScorer`` ranks by its return
+            against the same scene graph; a ``PlanValue`` (of this head's context width, window and
+            token width) by ``Q(context, plan)``
+            (:func:`~forge_tree.modules.planning.objectives.plan_value_return`), so best-of-N ranked by
+            it needs no scorer and reads no scene. Defaults to ``None``.
         rules (sequence of ExecutionRule, optional): execution rules. Defaults to ``()``.
         execution (ExecutionOptions or mapping, optional): the receding horizon.
         sampling (SamplingOptions or mapping, optional): the denoiser.
@@ -240,7 +251,7 @@ class ForgeTreePolicy(KeyedModule):
         planner: str | Replanner = "mctd",
         scene_builder: SceneBuilder | None = None,
         scorer: PlanScorer | None = None,
-        ranker: PlanScorer | None = None,
+        ranker: PlanScorer | PlanValue | None = None,
         rules: Sequence[ExecutionRule] = (),
         execution: ExecutionOptions | dict[str, Any] | None = None,
         sampling: SamplingOptions | dict[str, Any] | None = None,
@@ -318,10 +329,13 @@ class ForgeTreePolicy(KeyedModule):
         if action_frame == "relative" and control_mode != "pd_joint_pos":
             raise ValueError(f"relative tokens are joint targets; {control_mode} heads plan absolute tokens.")
 
+        if isinstance(ranker, PlanValue):
+            self._check_plan_value(ranker)
         if isinstance(planner, str):
             planner = make_replanner(
                 planner, head, self.schedule, sampling=self.sampling, search=self.search,
                 context_dim=self.context_dim, scored=scorer is not None, horizon=self.horizon,
+                ranked=isinstance(ranker, PlanValue),
             )
         self.replanner = planner
         self.scorer, self.ranker, self.scene_builder = scorer, ranker, scene_builder
@@ -331,11 +345,17 @@ class ForgeTreePolicy(KeyedModule):
                 f"the planner {type(planner).__name__} with these options never reads a scorer (the Diffusion "
                 "Policy plans without one, 'df' only with guidance != 0); give the rules their own."
             )
-        if ranker is not None and not (
-            self._plans_with_scene and isinstance(planner, (SearchReplanner, BestOfNReplanner))
-        ):
+        if scorer is not None and isinstance(ranker, PlanValue) and isinstance(planner, BestOfNReplanner):
             raise ValueError(
-                "a ranker ranks MCTD's candidates or best-of-N's: it needs planner 'mctd' or 'best_of_n' and a scorer."
+                "best-of-N ranked by a PlanValue never reads a scorer (it does not guide its samples): give scorer=None."
+            )
+        ranks = isinstance(planner, SearchReplanner) or (
+            isinstance(planner, BestOfNReplanner) and planner.select == "best"
+        )
+        if ranker is not None and not (ranks and (self._plans_with_scene or isinstance(ranker, PlanValue))):
+            raise ValueError(
+                "a ranker ranks MCTD's candidates or best-of-N's: it needs planner 'mctd' or 'best_of_n', and a "
+                "scorer unless it is a PlanValue."
             )
         self._reads_scene = self._plans_with_scene or any(rule.needs_scene for rule in self.rules)
         if self._reads_scene and scene_builder is None:
@@ -534,19 +554,39 @@ class ForgeTreePolicy(KeyedModule):
         start = current.float().to(self.device)
         return lambda tokens: self.action_space.joint_targets(self.denormalize(tokens, reference), start)
 
-    def _objectives(
-        self, graph: SceneGraph | None, reference: torch.Tensor | None, current: torch.Tensor
-    ) -> PlanObjectives | None:
-        denormalize = self._joint_targets(reference, current)
+    def _check_plan_value(self, value: PlanValue) -> None:
+        """Refuse a plan value fitted on other plans or contexts than this policy's, naming both."""
+        wanted = {"horizon": self.horizon, "action_dim": self.action_dim, "context_dim": self.context_dim}
+        differ = [
+            f"{name} {getattr(value, name)} (the policy's: {want})"
+            for name, want in wanted.items() if want is not None and getattr(value, name) != int(want)
+        ]
+        if differ:
+            raise ValueError(f"the ranker PlanValue was fitted for {', '.join(differ)}.")
 
+    def _objectives(
+        self,
+        graph: SceneGraph | None,
+        reference: torch.Tensor | None,
+        current: torch.Tensor,
+        context: torch.Tensor,
+    ) -> PlanObjectives | None:
+        """What the replan of one env optimizes; ``context [d_c]`` is what its head is conditioned on."""
+        denormalize = self._joint_targets(reference, current)
+        value = self.ranker if isinstance(self.ranker, PlanValue) else None
+        objectives = None
         if self._plans_with_scene:
-            return scene_graph_objectives(
+            objectives = scene_graph_objectives(
                 graph, self.scorer, denormalize, self.boundaries, weights=self.search.heuristics,
-                breakdown=self.trace and isinstance(self.replanner, SearchReplanner), ranker=self.ranker,
+                breakdown=self.trace and isinstance(self.replanner, SearchReplanner) and value is None,
+                ranker=None if value is not None else self.ranker,
             )
-        if isinstance(self.replanner, SearchReplanner):
-            return smoothness_objectives(denormalize, weights=self.search.heuristics)
-        return None
+        elif isinstance(self.replanner, SearchReplanner):
+            objectives = smoothness_objectives(denormalize, weights=self.search.heuristics)
+        if value is None:
+            return objectives
+        reward_fn = plan_value_return(value, context)
+        return PlanObjectives(reward_fn=reward_fn) if objectives is None else objectives._replace(reward_fn=reward_fn)
 
     def _next_window(
         self, state: _EnvState, reference: torch.Tensor | None, generator: torch.Generator | None
@@ -594,7 +634,7 @@ class ForgeTreePolicy(KeyedModule):
             reference = self._reference(current[i])
             generator = self._rng(i)
             window = self._next_window(self._envs[i], reference, generator)
-            objectives = self._objectives(graph(i), reference, current[i])
+            objectives = self._objectives(graph(i), reference, current[i], context[row])
             problems.append(ReplanProblem(window, context[row], objectives, self.boundaries, generator))
             references.append(reference)
         if hasattr(self.replanner, "replan_batch"):

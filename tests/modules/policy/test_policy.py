@@ -12,6 +12,7 @@ from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.diffusion.transformer import DiffusionHead
 from forge_tree.modules.diffusion.encoders import StateEncoder
 from forge_tree.modules.planning.meta_actions import MetaAction, MetaActionSpace
+from forge_tree.modules.planning.plan_value import PlanValue
 from forge_tree.modules.planning.plan_window import PlanWindow, predicted_boundaries, shift_window
 from forge_tree.modules.policy import (
     WHOLE_WINDOW_GRID,
@@ -1076,6 +1077,86 @@ def test_best_of_n_ranks_by_the_ranker_where_one_is_given():
     assert kept == pytest.approx(-max(decision["returns"]), abs=1e-6)
 
 
+def _minus_first_token(context_dim: int = D_OBS, *, entry: int = 0, sign: float = -1.0) -> PlanValue:
+    """A hand-set linear plan value: ``Q = -x0[0, entry]``, of the first token's (normalized) entry, lowest wins."""
+    value = PlanValue(context_dim, L, 8, hidden=())
+    with torch.no_grad():
+        value.net[0].weight.zero_()
+        value.net[0].bias.zero_()
+        value.net[0].weight[0, context_dim + entry] = sign  # the plan's entries follow the context in the input
+    return value.eval()
+
+
+class _RecordingValue(PlanValue):
+    """A plan value that keeps the contexts it is asked about."""
+
+    def __init__(self) -> None:
+        super().__init__(D_OBS, L, 8, hidden=(4,))
+        self.contexts: list[torch.Tensor] = []
+
+    def forward(self, context, plans):
+        self.contexts.append(context.clone())
+        return super().forward(context, plans)
+
+
+def test_best_of_n_ranked_by_a_plan_value_keeps_the_plan_it_ranks_first_and_reads_no_scene():
+    minus_first_joint = PlanScorer(terms=[(_FirstJoint(), -1.0)])  # the same order: joints = mean + std * tokens
+    by_value = make_policy("best_of_n", scorer=None, ranker=_minus_first_token(), scene_builder=None,
+                           search={"candidates": 5}, trace=True)
+    by_scorer = make_policy("best_of_n", scorer=minus_first_joint, search={"candidates": 5}, trace=True)
+    td = observation_td((1,))
+    del td["scene"]
+    action = by_value(td.clone())["action"]
+    assert "scene" not in by_value.in_keys
+    torch.testing.assert_close(action, by_scorer(observation_td((1,)))["action"], rtol=0.0, atol=0.0)
+    (decision,) = by_value.stats()[0]["traces"][0]["decisions"]
+    kept = float(by_value.plan_window(0).x[0, 0])
+    assert decision["chosen"] == max(range(5), key=decision["returns"].__getitem__)
+    assert kept == pytest.approx(-max(decision["returns"]), abs=1e-6)
+
+
+def test_a_plan_value_ranks_under_the_context_the_head_was_conditioned_on():
+    value = _RecordingValue()
+    policy = make_policy("best_of_n", scorer=None, ranker=value, scene_builder=None, search={"candidates": 3})
+    td = observation_td((2,), seed=1)
+    policy(td.clone())
+    expected = policy.encoder(td["observation"], None)  # the policy's encoder, as the head sees it
+    assert len(value.contexts) == 2  # one call per env, all its candidates together
+    for row, context in enumerate(value.contexts):
+        torch.testing.assert_close(context, expected[row : row + 1])
+
+
+def test_mctd_ranked_by_a_plan_value_keeps_the_scorer_s_guidance():
+    search = dict(num_simulations=4, meta_actions=MetaActionSpace(lengths=(L,), strides=(4,), guidance=(0.0, 1.0),
+                                                                  temperatures=(1.0, 0.5), start_window=0))
+    def kept_plan(variant: str = "mctd", **options) -> torch.Tensor:
+        policy = make_policy(variant, search=search, **options)
+        policy(observation_td((1,)))
+        return policy.plan_window(0).x
+
+    by_value = kept_plan(ranker=_minus_first_token())
+    torch.testing.assert_close(by_value, kept_plan(ranker=PlanScorer(terms=[(_FirstJoint(), -1.0)])), rtol=0.0, atol=0.0)
+    plus = _minus_first_token(sign=1.0)
+    torch.testing.assert_close(kept_plan(ranker=plus), kept_plan(ranker=PlanScorer(terms=[(_FirstJoint(), 1.0)])),
+                               rtol=0.0, atol=0.0)
+    # an entry no guided child saturates: the two orders keep different plans, with and without a scene
+    for variant, options in (("mctd", {}), ("mctd_no_scene_graph", {"scene_builder": None})):
+        lowest = kept_plan(variant, ranker=_minus_first_token(entry=4), **options)[0, 4]
+        highest = kept_plan(variant, ranker=_minus_first_token(entry=4, sign=1.0), **options)[0, 4]
+        assert float(lowest) < float(highest)
+
+
+def test_a_plan_value_of_other_shapes_or_beside_an_unused_scorer_is_refused():
+    with pytest.raises(ValueError, match=r"horizon 16 \(the policy's: 32\)"):
+        make_policy("best_of_n", scorer=None, scene_builder=None, ranker=PlanValue(D_OBS, 16, 8))
+    with pytest.raises(ValueError, match=r"context_dim 3 \(the policy's: 10\)"):
+        make_policy("best_of_n", scorer=None, scene_builder=None, ranker=PlanValue(3, L, 8))
+    with pytest.raises(ValueError, match="best-of-N ranked by a PlanValue never reads a scorer"):
+        make_policy("best_of_n", ranker=PlanValue(D_OBS, L, 8))
+    with pytest.raises(ValueError, match="a ranker ranks MCTD's candidates"):
+        make_policy("random_of_n", scene_builder=None, ranker=PlanValue(D_OBS, L, 8))
+
+
 @pytest.mark.parametrize("variant", ["best_of_n", "random_of_n"])
 def test_one_candidate_is_the_diffusion_policy(variant):
     def actions(variant_: str, **options) -> torch.Tensor:
@@ -1097,7 +1178,7 @@ def test_random_of_n_is_reproducible_per_seed_and_reads_no_scene():
 
 
 def test_the_baselines_are_validated():
-    with pytest.raises(ValueError, match="best_of_n' ranks its samples by a scorer"):
+    with pytest.raises(ValueError, match="best_of_n' ranks its samples by a return"):
         make_policy("best_of_n", scorer=None)
     with pytest.raises(ValueError, match="never reads a scorer"):
         make_policy("random_of_n", scorer=PlanScorer())
