@@ -35,6 +35,7 @@ the ones its process played before it) and no ``num_workers`` or ``video``.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -57,7 +58,14 @@ from forge_tree.envs.scenes import scene_graph_for, task_progress
 from forge_tree.envs.task_specs import get_task_spec
 from forge_tree.evaluation.distributed import run_episodes_on_ray
 from forge_tree.evaluation.episode_log import EpisodeLog
-from forge_tree.evaluation.factory import EVALUATION_VARIANTS, HEAD_FOR_VARIANT, load_head, make_policy, make_rules
+from forge_tree.evaluation.factory import (
+    EVALUATION_VARIANTS,
+    HEAD_FOR_VARIANT,
+    load_head,
+    load_ranker_value,
+    make_policy,
+    make_rules,
+)
 from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import plot_success, summary_markdown, write_run
 from forge_tree.evaluation.runner import run_episodes
@@ -69,6 +77,7 @@ from forge_tree.evaluation.settings import (
     make_scorers,
     policy_options,
     ranking_overrides,
+    ranking_value,
     rule_options,
     with_task_settings,
 )
@@ -139,14 +148,18 @@ def main(cfg: DictConfig) -> None:
     adapter = scene_graph_for(cfg.env_id)
     scorer, ranker = make_scorers(cfg, adapter)  # fail before any episode: unknown tolerances, dynamics,
     rules = make_rules(rule_options(cfg), scorer=scorer)  # weights or ranking options, and unknown rules
+    value_path = ranking_value(cfg)
+    value_path = None if value_path is None else to_absolute_path(value_path)
     histories = {}  # observations per encoder input, as each variant's head was trained
     control_modes = {}  # the env's action space, as each variant's head was trained
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints and bad policy options
-        _policy_options(cfg, variant)
-        _, ckpt = load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
-                            expect=head_expectation(cfg, _policy_options(cfg, variant)))
+        options = _policy_options(cfg, variant)
+        head, ckpt = load_head(_checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
+                               expect=head_expectation(cfg, options))
         histories[variant] = int(ckpt.get("encoder", {}).get("history", 1))
         control_modes[variant] = str(ckpt.get("control_mode", "pd_joint_pos"))
+        if value_path is not None and _ranks(variant):  # a value of another task or head: refused here
+            load_ranker_value(value_path, env_id=cfg.env_id, head=head, horizon=options["execution"]["horizon"])
     out_dir = Path(to_absolute_path(cfg.out_dir))
     metrics_fn = task_progress(cfg.env_id)
     rows, finished_logs = [], []
@@ -157,7 +170,8 @@ def main(cfg: DictConfig) -> None:
             options["search"]["num_simulations"] = budget
         policy = make_policy(
             variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
-            scene_builder=adapter, scorer=scorer, ranker=ranker, rules=rules, execution=options["execution"],
+            scene_builder=adapter, scorer=scorer, ranker=value_path if value_path is not None else ranker,
+            rules=rules, execution=options["execution"],
             sampling=options["sampling"], search=options["search"], seed=options["seed"],
             expect=head_expectation(cfg, options), episode_resets="manual",  # run_episodes resets it
         )
@@ -165,7 +179,8 @@ def main(cfg: DictConfig) -> None:
             "task": cfg.env_id, "variant": variant, "budget": budget, "checkpoint": _checkpoint(cfg, variant).name,
         }
         read = _options_read(options, EVALUATION_VARIANTS[variant].planner)
-        run_options = _run_options(cfg, read, max_steps, ranks=policy.ranker is not None)
+        run_options = _run_options(cfg, read, max_steps, ranks=policy.ranker is not None,
+                                   value=value_path if _ranks(variant) else None)
         episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
             **identity, "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": run_options,
         }, notes={"processes": processes})  # processes: recorded, not compared (the episodes do not depend on it)
@@ -320,9 +335,22 @@ def _policy_options(cfg: DictConfig, variant: str) -> dict[str, Any]:
     return policy_options(cfg, variant)
 
 
-def _run_options(cfg: DictConfig, read: dict, max_steps: int, *, ranks: bool = False) -> dict:
+def _ranks(variant: str) -> bool:
+    """The variant ranks candidates by ``ranking`` (MCTD's, best-of-N's; not the scene-free search's)."""
+    planner, _, scored = EVALUATION_VARIANTS[variant]
+    return scored and planner in ("mctd", "best_of_n")
+
+
+def _value_identity(path: str) -> dict[str, str]:
+    """A plan value file as a run's identity: its path and the SHA-256 of its bytes (another fit, another run)."""
+    return {"value": path, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
+
+
+def _run_options(
+    cfg: DictConfig, read: dict, max_steps: int, *, ranks: bool = False, value: str | None = None
+) -> dict:
     """What, besides the variant, budget and checkpoint, decides a run's episodes (kept in its json);
-    ``ranks``: the run's policy ranks by ``ranking``'s scorer."""
+    ``ranks``: the run's policy ranks by ``ranking``'s scorer, ``value``: by that plan value file."""
     return {"policy": read, "rules": rule_options(cfg),
             "predicates": checked_options(cfg.predicates, PredicateOptions, prefix="predicates"),
             "dynamics": checked_options(cfg.dynamics, RolloutDynamics, prefix="dynamics"),
@@ -330,7 +358,7 @@ def _run_options(cfg: DictConfig, read: dict, max_steps: int, *, ranks: bool = F
             "success_hold_steps": int(cfg.success_hold_steps),
             "reseed_policy_each_episode": bool(cfg.reseed_policy_each_episode),
             "reconfigure_each_episode": bool(cfg.reconfigure_each_episode),
-            **({"ranking": ranking_overrides(cfg)} if ranks else {})}
+            **({"ranking": _value_identity(value) if value is not None else ranking_overrides(cfg)} if ranks else {})}
 
 
 def _write_video(path: Path, frames) -> None:

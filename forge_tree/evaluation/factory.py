@@ -17,6 +17,7 @@ from forge_tree.evaluation.settings import (
     make_scorers,
     policy_options,
     ranker_for,
+    ranking_value,
     rule_options,
 )
 from forge_tree.modules.diffusion.encoders import StateEncoder
@@ -27,7 +28,9 @@ from forge_tree.modules.policy.rules import RULES, CommitToGoal, ExecutionRule, 
 from forge_tree.modules.robot.action_frames import ACTION_FRAMES
 from forge_tree.modules.robot.kinematics import PandaKinematics
 from forge_tree.modules.scene.scorer import PlanScorer
+from forge_tree.modules.planning.plan_value import PlanValue
 from forge_tree.training.checkpoint import load_diffusion_head
+from forge_tree.training.plan_value import load_plan_value
 
 __all__ = [
     "EVALUATION_VARIANTS",
@@ -37,6 +40,7 @@ __all__ = [
     "from_checkpoint",
     "head_settings",
     "load_head",
+    "load_ranker_value",
     "make_policy",
     "make_rules",
 ]
@@ -177,7 +181,7 @@ def make_policy(
     observation_dim: int,
     scene_builder: SceneBuilder | None = None,
     scorer: PlanScorer | None = None,
-    ranker: PlanScorer | None = None,
+    ranker: PlanScorer | PlanValue | str | os.PathLike | None = None,
     rules: Sequence[ExecutionRule] = (),
     execution: ExecutionOptions | Mapping[str, Any] | None = None,
     sampling: SamplingOptions | Mapping[str, Any] | None = None,
@@ -192,7 +196,10 @@ def make_policy(
     The head and its statistics come from ``checkpoint`` (the encoder stacks as many observations as
     the head was trained on). ``scorer`` guides and ranks the variants that plan with one (``"mctd"``,
     ``"mctd_no_stage"``, ``"best_of_n"``, and ``"df"`` where ``sampling.guidance != 0``), ``ranker``
-    ranks instead where they rank candidates (MCTD's, best-of-N's); the others get neither
+    ranks instead where they rank candidates (MCTD's, best-of-N's): another scorer, or a learned
+    :class:`~forge_tree.modules.planning.plan_value.PlanValue` (or the path of one, loaded by
+    :func:`load_ranker_value` for this task and head; best-of-N ranked by it gets no scorer, as it
+    neither guides nor reads the scene); the others get neither
     (``"mctd_no_scene_graph"``: MCTD with every guidance weight 0 and a scene-free return;
     ``"random_of_n"``: best-of-N's samples, one kept at random). ``"best_of_n"`` and ``"random_of_n"``
     sample ``search.candidates`` windows per replan, by default as many as spend the plan evaluations
@@ -221,6 +228,11 @@ def make_policy(
     expect = {"horizon": execution.horizon, **(expect or {})}
     head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim, expect=expect)
     norm = ckpt["normalization"]
+    ranks = scored and planner in ("mctd", "best_of_n")
+    if ranks and isinstance(ranker, (str, os.PathLike)):
+        ranker = load_ranker_value(ranker, env_id=env_id, head=head, horizon=execution.horizon)
+    if ranks and planner == "best_of_n" and isinstance(ranker, PlanValue):
+        scored = False  # the value ranks; nothing guides best-of-N's samples
     reads_scene = scored or any(rule.needs_scene for rule in rules)
     return ForgeTreePolicy(
         head,
@@ -229,7 +241,7 @@ def make_policy(
         planner=planner,
         scene_builder=scene_builder if reads_scene else None,
         scorer=scorer if scored else None,
-        ranker=ranker if scored and planner in ("mctd", "best_of_n") else None,
+        ranker=ranker if ranks else None,
         rules=rules,
         execution=execution,
         sampling=sampling,
@@ -240,6 +252,29 @@ def make_policy(
         kinematics=kinematics,
         seed=seed,
         episode_resets=episode_resets,
+    )
+
+
+def load_ranker_value(
+    path: str | os.PathLike, *, env_id: str, head: Any, horizon: int | None = None
+) -> PlanValue:
+    """The :class:`~forge_tree.modules.planning.plan_value.PlanValue` at ``path``, fitted for ``env_id`` and ``head``.
+
+    Its context width and token width must be ``head``'s, its plan length ``horizon`` (the policy's
+    window; ``None``: the head's).
+
+    Raises:
+        CheckpointError: no file at ``path``.
+        PlanValueMismatch: the value was fitted for another task or shape (both named).
+    """
+    if not Path(path).is_file():
+        raise CheckpointError(
+            f"plan value not found: {path} (fit one with benchmarks/plan_value_ranking.py train)"
+        )
+    config = head.config
+    return load_plan_value(
+        path, env_id=env_id, context_dim=int(config.context_dim),
+        horizon=int(horizon if horizon is not None else config.horizon), action_dim=int(config.action_dim),
     )
 
 
@@ -268,7 +303,7 @@ def from_checkpoint(
     the library's defaults, ``evaluate.yaml``, the task file's ``evaluate:`` block; ``task`` names the
     file, else the one whose ``name`` is the env id): its ``policy`` groups (with ``variant_policy``),
     its ``rules``, its scorer and ranker (the task's scene adapter with ``predicates``, ``dynamics``,
-    ``weights`` and ``ranking``), its seed. MCTD's budget is ``search.num_simulations`` (evaluate.py
+    ``weights`` and ``ranking``, or ``ranking.value``'s plan value), its seed. MCTD's budget is ``search.num_simulations`` (evaluate.py
     runs one per entry of ``budgets``): give ``search={"num_simulations": 16}``.
 
     Args:
@@ -332,7 +367,8 @@ def from_checkpoint(
         scorer, _ = make_scorers(settings, adapter)
         options.setdefault("scorer", scorer)
         judge = options["scorer"] if options["scorer"] is not None else scorer
-        options.setdefault("ranker", ranker_for(settings, judge))  # the planner's scorer with ranking's overrides
+        value = ranking_value(settings)  # a learned plan value, or the planner's scorer with ranking's overrides
+        options.setdefault("ranker", value if value is not None else ranker_for(settings, judge))
         options.setdefault("rules", make_rules(rule_options(settings), scorer=judge))  # they judge as the planner
         options.setdefault("scene_builder", adapter)
     return make_policy(

@@ -32,6 +32,7 @@ __all__ = [
     "policy_options",
     "ranker_for",
     "ranking_overrides",
+    "ranking_value",
     "rule_options",
     "task_file",
     "with_task_settings",
@@ -175,17 +176,39 @@ def checked_weights(values: Any, *, prefix: str) -> dict[str, float]:
 
 
 def ranking_overrides(settings: DictConfig) -> dict[str, dict[str, Any]]:
-    """``ranking.predicates`` / ``ranking.dynamics`` / ``ranking.weights``, the non-empty ones only."""
+    """``ranking.predicates`` / ``ranking.dynamics`` / ``ranking.weights``, the non-empty ones only.
+
+    Raises:
+        ValueError: an unknown key in ``ranking``, or overrides beside ``ranking.value`` (a learned
+            value ranks instead of any scorer, so they would be ignored).
+    """
     ranking = settings.get("ranking") or OmegaConf.create({})
-    unknown = sorted(set(ranking) - {"predicates", "dynamics", "weights"})
+    unknown = sorted(set(ranking) - {"predicates", "dynamics", "weights", "value"})
     if unknown:
-        raise ValueError(f"ranking: unknown group(s) {unknown}; it takes 'predicates', 'dynamics' and 'weights'")
+        raise ValueError(
+            f"ranking: unknown group(s) {unknown}; it takes 'predicates', 'dynamics', 'weights' and 'value'"
+        )
     groups = {
         "predicates": checked_options(ranking.get("predicates"), PredicateOptions, prefix="ranking.predicates"),
         "dynamics": checked_options(ranking.get("dynamics"), RolloutDynamics, prefix="ranking.dynamics"),
         "weights": checked_weights(ranking.get("weights"), prefix="ranking.weights"),
     }
-    return {group: values for group, values in groups.items() if values}
+    overrides = {group: values for group, values in groups.items() if values}
+    if overrides and ranking.get("value") is not None:
+        clear = " ".join(f"ranking.{group}={{}}" for group in sorted(overrides))
+        raise ValueError(
+            f"ranking.value ranks by a learned plan value, so ranking's scorer overrides {sorted(overrides)} (the task "
+            f"file's or the command line's) would be unused: clear them ({clear}) or drop ranking.value."
+        )
+    return overrides
+
+
+def ranking_value(settings: DictConfig) -> str | None:
+    """``ranking.value``: the path of a :class:`~forge_tree.modules.planning.plan_value.PlanValue` that ranks
+    the candidates of MCTD and best-of-N instead of the scene graph's return, or ``None``."""
+    ranking_overrides(settings)  # validates the group
+    value = (settings.get("ranking") or {}).get("value")
+    return None if value is None else str(value)
 
 
 def make_scorers(settings: DictConfig, adapter: Any) -> tuple[PlanScorer, PlanScorer | None]:

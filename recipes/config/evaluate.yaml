@@ -47,10 +47,12 @@ rules:                    # execution rules (forge_tree/modules/policy/rules.py)
 predicates: {}            # overrides of the task's planner tolerances (PredicateOptions: +predicates.<name>=...)
 # weights: the plan score's term weights, the library's (DEFAULT_WEIGHTS) unless changed, e.g. weights.approach=10.0
 dynamics: {}              # overrides of the task's rollout dynamics (RolloutDynamics: tracking_gain, drag_*)
-ranking:                  # what ranks MCTD's candidates (mctd, mctd_no_stage): the planner's scorer with these
-  predicates: {}          # overrides on top, e.g. +ranking.dynamics.tracking_gain=0.4; the planner's scorer
-  dynamics: {}            # still guides and refines. All empty: the planner's scorer ranks as it guides
+ranking:                  # what ranks the candidates of mctd, mctd_no_stage and best_of_n: the planner's scorer
+  predicates: {}          # with these overrides on top, e.g. +ranking.dynamics.tracking_gain=0.4; the planner's
+  dynamics: {}            # scorer still guides and refines. All empty: the planner's scorer ranks as it guides
   weights: {}
+  value: null             # or a PlanValue file (benchmarks/plan_value_ranking.py train), Q(context, plan) fitted
+                          # on the policy's play-outs, instead of any scorer's return (not with the overrides)
 success_hold_steps: 10
 reseed_policy_each_episode: true  # the policy's generator restarts at every episode from its seed + policy.seed:
                           # runs that differ in one option are paired episode by episode, and a run split

@@ -112,6 +112,42 @@ def test_the_equal_compute_baselines_sample_n_and_best_of_n_ranks_by_the_ranker(
         make_policy("best_of_n", path, **options)
 
 
+def test_a_plan_value_file_ranks_best_of_n_without_a_scorer_and_one_of_another_task_is_refused(tmp_path):
+    from forge_tree.modules.planning.plan_value import PlanValue
+    from forge_tree.training.plan_value import PlanValueMismatch, save_plan_value
+
+    path, scorer = _checkpoint(tmp_path), PlanScorer()
+    options = dict(env_id="StackCube-v1", observation_dim=48, execution={"n_exec": 8}, scene_builder=lambda s, i: None,
+                   scorer=scorer)
+    value = save_plan_value(tmp_path / "q.pt", PlanValue(96, 16, 8), env_id="StackCube-v1")
+    best = make_policy("best_of_n", path, ranker=value, **options)
+    assert isinstance(best.ranker, PlanValue) and best.scorer is None and "scene" not in best.in_keys
+    searched = make_policy("mctd", path, ranker=str(value), **options)
+    assert isinstance(searched.ranker, PlanValue) and searched.scorer is scorer  # the scorer still guides MCTD
+    other = save_plan_value(tmp_path / "pick.pt", PlanValue(96, 16, 8), env_id="PickCube-v1")
+    with pytest.raises(PlanValueMismatch, match=r"env_id 'PickCube-v1' \(the policy's: 'StackCube-v1'\)"):
+        make_policy("best_of_n", path, ranker=other, **options)
+    wider = save_plan_value(tmp_path / "wide.pt", PlanValue(48, 16, 8), env_id="StackCube-v1")
+    with pytest.raises(PlanValueMismatch, match=r"context_dim 48 \(the policy's: 96\)"):
+        make_policy("best_of_n", path, ranker=wider, **options)
+    with pytest.raises(CheckpointError, match="plan value not found: .*missing.pt"):
+        make_policy("best_of_n", path, ranker=tmp_path / "missing.pt", **options)
+
+
+def test_ranking_value_is_refused_beside_scorer_overrides_and_unknown_ranking_keys_are_named():
+    from omegaconf import OmegaConf
+
+    from forge_tree.evaluation.settings import ranking_value
+
+    settings = OmegaConf.create({"ranking": {"value": "q.pt", "weights": {}, "predicates": {}, "dynamics": {}}})
+    assert ranking_value(settings) == "q.pt" and ranking_overrides(settings) == {}
+    settings.ranking.weights = {"collision": 0.0}
+    with pytest.raises(ValueError, match=r"ranking.value ranks by a learned plan value.*\['weights'\]"):
+        ranking_value(settings)
+    with pytest.raises(ValueError, match=r"unknown group\(s\) \['values'\]"):
+        ranking_overrides(OmegaConf.create({"ranking": {"values": "q.pt"}}))
+
+
 # ------------------------------------------------------------------------------ from_checkpoint
 def _head_in(directory, **options):
     directory.mkdir(exist_ok=True)

@@ -179,6 +179,28 @@ def test_ranking_options_reach_the_searching_variants_only_and_are_recorded_ther
     assert mctd["options"]["predicates"] == {} and mctd["options"]["dynamics"] == {}  # the planner's scorer's own
 
 
+def test_a_plan_value_ranks_best_of_n_is_recorded_and_one_of_another_task_is_refused(tmp_path):
+    value = "checkpoints/StackCube-v1/ee100/plan_value.pt"  # fitted on that head's play-outs (docs/results.md)
+    result = _evaluate("variants=[best_of_n]", *EE100_EVALUATION, "policy.search.candidates=2", f"ranking.value={value}",
+                       "episodes=1", "max_steps=8", f"out_dir={tmp_path / 'overrides'}", timeout=120)
+    assert result.returncode != 0  # the task file's ranking overrides would be unused beside a value
+    assert "clear them (ranking.dynamics={} ranking.predicates={}) or drop ranking.value" in result.stderr.replace("\n", " ")
+    result = _evaluate("variants=[best_of_n]", *EE100_EVALUATION, "policy.search.candidates=2", f"ranking.value={value}",
+                       "ranking.predicates={}", "ranking.dynamics={}", "episodes=1", "max_steps=8", f"out_dir={tmp_path}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    (row,) = json.loads((tmp_path / "summary.json").read_text())
+    ranking = row["options"]["ranking"]
+    assert ranking["value"] == str(ROOT / value) and len(ranking["sha256"]) == 64  # another fit: another run
+    (episode,) = json.loads((tmp_path / "best_of_n.json").read_text())["episodes"]
+    assert episode["plan_nfe"] == 2 * episode["nfe"]  # two candidates per network call
+    other = tmp_path / "other"
+    result = _evaluate("variants=[best_of_n]", *EE100_EVALUATION, "ranking.value=checkpoints/PickCube-v1/ee100/plan_value.pt",
+                       "ranking.predicates={}", "ranking.dynamics={}", "episodes=1", f"out_dir={other}", timeout=120)
+    assert result.returncode != 0
+    assert "was fitted for env_id 'PickCube-v1' (the policy's: 'StackCube-v1')" in result.stderr
+    assert not (other / "summary.json").exists()
+
+
 def test_missing_checkpoint_fails_before_any_episode(tmp_path):
     result = _evaluate(f"checkpoint_dir={tmp_path}", f"out_dir={tmp_path}", timeout=120)
     assert result.returncode != 0
