@@ -1,6 +1,6 @@
 """Can a value learned from the policy's own play-outs rank its candidate plans, where the scene-graph return cannot?
 
-A diagnostic in three steps, for any task and head ``recipes/evaluate.py`` can run (``--task`` and its
+A diagnostic in steps, for any task and head ``recipes/evaluate.py`` can run (``--task`` and its
 overrides, ``--set key=value``, as on that command line):
 
 1. ``collect``: the plain sampler (``diffusion_policy``; with ``--value``, best-of-N ranked by that value: one
@@ -11,19 +11,28 @@ overrides, ``--set key=value``, as on that command line):
    P(success)``, fitted by :func:`~forge_tree.training.plan_value.fit_plan_value` on the collected rows, one fifth of the episodes held out for the AUC it prints, once with each row's own plan
    and once with the plans shuffled between rows (how much of the prediction the plan carries), then
    refitted on every row.
-3. ``rank``: ``best_of_n`` whose return is ``Q`` instead of the scene graph's (``--candidates`` samples per
-   replan, the one ``Q`` ranks first executed); episodes as ``recipes/evaluate.py`` plays them (the same
-   env, seeding and policy reseeding), so ``--against NAME=run.csv`` pairs them seed by seed with that
-   command's runs and prints the sign test.
+3. ``rank``: ``best_of_n`` ranked by ``Q`` (the policy's ranker, as ``recipes/evaluate.py variants=[best_of_n]
+   ranking.value=<q.pt>`` plays it: the same episodes seed by seed), ``--candidates`` samples per replan,
+   the one ``Q`` ranks first executed; ``compare`` pairs its episodes with that command's runs
+   (``--against NAME=run.csv``) and prints the sign test.
+4. ``playouts`` then ``concordance``: the ranking judged against the simulator on tuning states. One
+   replan per episode draws the ``N`` candidates, each is executed and the sampler plays on to the
+   episode's end (``--repeats`` times); ``concordance`` prints the success of ``Q``'s top pick against a
+   random pick, the sampler's own and the best candidate (the oracle), and how often ``Q`` orders two
+   candidates as their outcomes do.
 
-The policy's private ``_encode``, ``_replan`` and ``_objectives`` are wrapped: this is a diagnostic, not
-the library's interface.
+``collect`` and ``playouts`` wrap the policy's private ``_encode``, ``_replan`` and ``_objectives`` (to keep
+the contexts, and to force a candidate): this is a diagnostic, not the library's interface.
 
     B=benchmarks/plan_value_ranking.py; S="--set checkpoint_dir=checkpoints/PickCube-v1/ee100 ..."
     .venv/bin/python $B collect --task pick_cube $S --seed 10000 --episodes 300 --out runs/plan_value/a.pt
     .venv/bin/python $B train runs/plan_value/a.pt runs/plan_value/b.pt --out runs/plan_value/q.pt
     .venv/bin/python $B rank --task pick_cube $S --value runs/plan_value/q.pt --seed 50000 --episodes 50 \\
-        --out runs/plan_value/rank_50000.json --against dp=results/.../diffusion_policy.csv
+        --out runs/plan_value/rank_50000.json
+    .venv/bin/python $B compare runs/plan_value/rank_50000.json --against dp=results/.../diffusion_policy.csv
+    .venv/bin/python $B playouts --task pick_cube $S --value runs/plan_value/q.pt --seed 50000 --episodes 40 \\
+        --repeats 2 --out runs/plan_value/playouts.jsonl
+    .venv/bin/python $B concordance runs/plan_value/playouts.jsonl
 """
 from __future__ import annotations
 
@@ -55,9 +64,8 @@ from forge_tree.evaluation.settings import (
     policy_options,
     rule_options,
 )
-from forge_tree.modules.planning.objectives import PlanObjectives
 from forge_tree.training.checkpoint import save_checkpoint
-from forge_tree.training.plan_value import fit_plan_value, load_plan_value, save_plan_value
+from forge_tree.training.plan_value import fit_plan_value, save_plan_value
 
 log = logging.getLogger("plan_value_ranking")
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,12 +73,13 @@ sys.path.insert(0, str(ROOT / "recipes"))
 from compare_runs import sign_test  # noqa: E402  (the recipe stays a light, torch-free script)
 
 
-def _episode_env_and_policy(args, variant: str, candidates: int | None = None):
-    """``evaluate.py task=<task> <overrides>``'s env, policy and episode options for ``variant``."""
+def _episode_env_and_policy(args, variant: str, candidates: int | None = None, value: str | None = None):
+    """``evaluate.py task=<task> <overrides>``'s env, policy and episode options for ``variant``
+    (with ``value``: as ``ranking.value=<value>`` ranks)."""
     cfg = evaluation_settings(args.task)
     for item in args.set:
-        key, _, value = item.partition("=")
-        OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)  # as hydra reads a value: 2, null, 1.0
+        key, _, text = item.partition("=")
+        OmegaConf.update(cfg, key, yaml.safe_load(text), merge=False)  # as hydra reads a value: 2, null, 1.0
     probe = ManiSkillEnv(cfg.env_id)
     observation_dim = probe.observation_spec["observation"].shape[-1]
     probe.close()
@@ -85,7 +94,7 @@ def _episode_env_and_policy(args, variant: str, candidates: int | None = None):
                         expect=head_expectation(cfg, options))
     policy = make_policy(
         variant, checkpoint, env_id=cfg.env_id, observation_dim=observation_dim, scene_builder=adapter,
-        scorer=scorer, ranker=ranker, rules=make_rules(rule_options(cfg), scorer=scorer),
+        scorer=scorer, ranker=ranker if value is None else value, rules=make_rules(rule_options(cfg), scorer=scorer),
         execution=options["execution"], sampling=options["sampling"], search=options["search"],
         seed=options["seed"], expect=head_expectation(cfg, options), episode_resets="manual",
     )
@@ -113,32 +122,15 @@ def _keep_contexts(policy) -> dict:
 
 
 def _playing_policy(args):
-    """The plain sampler, or with ``args.value`` best-of-N ranked by that value; ``(policy, env, episode,
-    kept)`` where ``kept["context"]`` is the context of the last replan."""
+    """The plain sampler, or with ``args.value`` best-of-N ranked by that value (the policy's ranker, as
+    ``evaluate.py ranking.value=`` plays it); ``(policy, env, episode, kept)`` where ``kept["context"]`` is
+    the context of the last replan."""
     value_path = getattr(args, "value", None)
     variant = "diffusion_policy" if value_path is None else "best_of_n"
-    policy, env, episode = _episode_env_and_policy(args, variant, candidates=None if value_path is None else args.candidates)
-    kept = _keep_contexts(policy)
-    if value_path is None:
-        return policy, env, episode, kept
-    value = load_plan_value(value_path, env_id=episode["env_id"], context_dim=policy.context_dim,
-                            horizon=policy.horizon, action_dim=policy.action_dim)
-    replan = policy._replan
-
-    def _replan(due, *rest, **kwargs):
-        if len(due) != 1:
-            raise RuntimeError("the value reads the last replan's context: play one env at a time")
-        return replan(due, *rest, **kwargs)
-
-    def _objectives(graph, reference, current):
-        def reward_fn(x0):
-            with torch.no_grad():
-                return value(kept["context"][:1].float(), x0.float()).double()
-
-        return PlanObjectives(reward_fn=reward_fn)
-
-    policy._replan, policy._objectives = _replan, _objectives
-    return policy, env, episode, kept
+    policy, env, episode = _episode_env_and_policy(
+        args, variant, candidates=None if value_path is None else args.candidates, value=value_path
+    )
+    return policy, env, episode, _keep_contexts(policy)
 
 
 def collect(args) -> None:
@@ -221,14 +213,114 @@ def rank(args) -> None:
     print(f"{args.out}: {sum(e['success'] for e in episodes)} of {len(episodes)}")
 
 
+def playouts(args) -> None:
+    """Every candidate of one replan per episode, played out: what the value's ranking is judged against.
+
+    Episode ``seed`` runs best-of-N ranked by ``args.value`` as ``rank`` plays it, except that only its
+    replan number ``seed % args.spread`` draws ``N`` candidates; every other replan draws one (the
+    sampler itself, candidate 0 of the same generator), so the state of that decision is the same for
+    every candidate. The episode is played ``N x args.repeats`` times: at the decision candidate ``c``
+    is executed whatever ``Q`` says (``Q``'s scores are recorded), and the sampler plays on (repeat
+    ``r > 0`` reseeds it after the decision with ``seed * 1000 + r``). One JSON line per state, appended
+    as each ends: a killed run resumes at the next seed.
+    """
+    policy, env, episode, _ = _playing_policy(args)
+    episode.pop("env_id")
+    out = Path(args.out)
+    done = {json.loads(line)["seed"] for line in out.read_text().splitlines()} if out.is_file() else set()
+    state = {}
+    objectives, replan = policy._objectives, policy._replan
+
+    def _objectives(*inputs):
+        base = objectives(*inputs)
+        if state["replan"] != state["decision"]:
+            return base  # one candidate: nothing to rank
+
+        def reward_fn(x0):
+            state["q"] = base.reward_fn(x0).tolist()
+            forced = torch.full((len(x0),), -1.0, dtype=torch.float64)
+            forced[state["candidate"]] = 0.0
+            return forced
+
+        return base._replace(reward_fn=reward_fn)
+
+    def _replan(due, *rest, **kwargs):
+        deciding = state["replan"] == state["decision"]
+        policy.replanner.candidates = args.candidates if deciding else 1
+        replan(due, *rest, **kwargs)
+        if deciding:
+            state["decided"] = True
+            if state["repeat"] > 0:
+                policy.manual_seed(state["seed"] * 1000 + state["repeat"])
+        state["replan"] += 1
+
+    policy._objectives, policy._replan = _objectives, _replan
+    start = time.perf_counter()
+    for seed in range(args.seed, args.seed + args.episodes):
+        if seed in done:
+            continue
+        success = np.zeros((args.candidates, args.repeats), dtype=bool)
+        q = None
+        for candidate in range(args.candidates):
+            for repeat in range(args.repeats):
+                state.update(replan=0, decision=seed % args.spread, candidate=candidate, repeat=repeat, seed=seed,
+                             decided=False)
+                record = run_episode(env, policy, seed=seed, **episode)
+                success[candidate, repeat] = bool(record["success_any"])
+                q = state.get("q", q)
+        if not state["decided"]:
+            log.info("seed %d ended before replan %d: no state", seed, seed % args.spread)
+            continue
+        row = {"seed": seed, "decision": seed % args.spread, "q": q, "success": success.astype(int).tolist()}
+        with out.open("a") as handle:
+            handle.write(json.dumps(row) + "\n")
+        log.info("seed %d: successes per candidate %s, Q's pick %d (%.0f s)", seed, success.mean(1).tolist(),
+                 int(np.argmax(q)), time.perf_counter() - start)
+    env.close()
+
+
+def _ranking_scores(success: np.ndarray, q: np.ndarray) -> tuple[float, float]:
+    """``(oracle gap in points, concordance)`` of ``Q [states, N]`` against play-out success ``[states, N]``."""
+    top = success[np.arange(len(q)), q.argmax(1)]
+    better = success[:, :, None] > success[:, None, :]
+    wins = ((q[:, :, None] > q[:, None, :]) & better).sum() + 0.5 * ((q[:, :, None] == q[:, None, :]) & better).sum()
+    return 100 * (success.max(1).mean() - top.mean()), wins / better.sum() if better.any() else float("nan")
+
+
+def concordance(args) -> None:
+    """How well ``Q`` ranks the played-out candidates: its top pick against a random one, the sampler's own
+    (candidate 0) and the best (the oracle), and the concordance over pairs whose outcomes differ; 95%
+    intervals of the last two from a bootstrap over states (2000 resamples, seed 0)."""
+    rows = [json.loads(line) for path in args.playouts for line in Path(path).read_text().splitlines()]
+    success = np.array([np.mean(r["success"], axis=1) for r in rows])  # [states, candidates]
+    q = np.array([r["q"] for r in rows])
+    top = success[np.arange(len(rows)), q.argmax(1)]
+    gap, agree = _ranking_scores(success, q)
+    pairs = int((success[:, :, None] > success[:, None, :]).sum())
+    rng = np.random.default_rng(0)
+    draws = np.array([_ranking_scores(success[i], q[i]) for i in rng.integers(0, len(rows), (2000, len(rows)))])
+    low, high = np.nanpercentile(draws, 2.5, axis=0), np.nanpercentile(draws, 97.5, axis=0)
+    repeats = {len(r["success"][0]) for r in rows}
+    differ = int((success.max(1) > success.min(1)).sum())
+    print(f"{len(rows)} states, {q.shape[1]} candidates, {sorted(repeats)} play-out(s) each; in {differ} of them "
+          f"the candidates' outcomes differ (all fail in {int((success.max(1) == 0).sum())}, all succeed in "
+          f"{int((success.min(1) == 1).sum())})")
+    print("| random pick | the sampler's (candidate 0) | top by Q | oracle (best of the candidates) | oracle gap "
+          "| concordance of Q (pairs) |")
+    print("|---|---|---|---|---|---|")
+    print(f"| {success.mean():.1%} | {success[:, 0].mean():.1%} | {top.mean():.1%} | {success.max(1).mean():.1%} | "
+          f"{gap:.1f} points [{low[0]:.1f}, {high[0]:.1f}] | {agree:.3f} [{low[1]:.3f}, {high[1]:.3f}] ({pairs}) |")
+
+
 def compare(args) -> None:
     records = {e["seed"]: e for p in args.runs for e in json.loads(Path(p).read_text())}
     ours = {seed: e["success"] for seed, e in records.items()}
     seeds = sorted(ours)
 
-    def interval(k: int) -> str:
-        low, high = wilson_interval(k, len(seeds))
-        return f"{k} of {len(seeds)} [{low:.0%}, {high:.0%}]"
+    def interval(k: int, n: int | None = None) -> str:
+        n = len(seeds) if n is None else n
+        low, high = wilson_interval(k, n)
+        return f"{k} of {n} [{low:.0%}, {high:.0%}]"
 
     replan = np.mean([e["s_per_replan"] for e in records.values()])
     print(f"| run | seeds | success [95% CI] | value's pick alone / run alone | sign test p |")
@@ -244,11 +336,13 @@ def compare(args) -> None:
             else:
                 theirs.update({int(r["seed"]): r["success_any"] == "True" for r in csv.DictReader(open(path))})
         missing = [s for s in seeds if s not in theirs]
-        if missing:
-            raise ValueError(f"{path} lacks seeds {missing[:5]}...: pair runs of the same seeds")
-        a = sum(ours[s] and not theirs[s] for s in seeds)
-        b = sum(theirs[s] and not ours[s] for s in seeds)
-        print(f"| {name} | {seeds[0]}-{seeds[-1]} | {interval(sum(theirs[s] for s in seeds))} | {a} / {b} | "
+        if missing and not args.common_seeds:
+            raise ValueError(f"{path} lacks seeds {missing[:5]}...: pair runs of the same seeds (or --common-seeds)")
+        paired = [s for s in seeds if s in theirs]
+        a = sum(ours[s] and not theirs[s] for s in paired)
+        b = sum(theirs[s] and not ours[s] for s in paired)
+        mine = f" (this run: {sum(ours[s] for s in paired)})" if missing else ""
+        print(f"| {name} | {paired[0]}-{paired[-1]} | {interval(sum(theirs[s] for s in paired), len(paired))}{mine} | {a} / {b} | "
               f"{sign_test(a, b):.3f} |")
 
 
@@ -268,6 +362,18 @@ def main() -> None:
                                           help="play best-of-N ranked by this value instead of the plain sampler")
     for name in ("collect", "rank"):
         steps.choices[name].add_argument("--candidates", type=int, default=8)
+    step = steps.add_parser("playouts")
+    step.add_argument("--task", required=True, help="a file of recipes/config/task/")
+    step.add_argument("--set", nargs="*", default=[], help="evaluate.py overrides, key=value")
+    step.add_argument("--value", required=True)
+    step.add_argument("--seed", type=int, required=True)
+    step.add_argument("--episodes", type=int, required=True)
+    step.add_argument("--candidates", type=int, default=8)
+    step.add_argument("--repeats", type=int, default=1, help="play-outs per candidate")
+    step.add_argument("--spread", type=int, default=3, help="the decision is replan number seed %% spread")
+    step.add_argument("--out", required=True, help="a JSON-lines file (appended; a rerun resumes)")
+    step = steps.add_parser("concordance")
+    step.add_argument("playouts", nargs="+", help="playouts' JSON-lines files")
     step = steps.add_parser("train")
     step.add_argument("rows", nargs="+")
     step.add_argument("--out", required=True)
@@ -277,10 +383,13 @@ def main() -> None:
     step.add_argument("runs", nargs="+", help="rank's json files")
     step.add_argument("--against", nargs="+", default=[],
                       help="NAME=an evaluate.py run csv, or NAME=rank's json files, comma-separated")
+    step.add_argument("--common-seeds", action="store_true", help="pair the seeds both runs played, not all of ours")
     step.add_argument("--candidates", type=int, default=8)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    {"collect": collect, "train": train, "rank": rank, "compare": compare}[args.step](args)
+    steps_ = {"collect": collect, "train": train, "rank": rank, "compare": compare, "playouts": playouts,
+              "concordance": concordance}
+    steps_[args.step](args)
 
 
 if __name__ == "__main__":
