@@ -1023,6 +1023,18 @@ def test_envs_planned_together_plan_as_each_env_alone(variant):
     assert not torch.equal(together["action"][:, 0], together["action"][:, 1])
 
 
+def test_envs_ranked_by_a_plan_value_plan_together_as_each_env_alone():
+    """Best-of-N ranked by a fitted-size value: each env's candidates ranked under its own context."""
+    torch.manual_seed(0)
+    options = dict(scorer=None, scene_builder=None, ranker=PlanValue(D_OBS, L, 8, hidden=(16,)).eval(),
+                   search={"candidates": 4})
+    steps, n = N_EXEC + 2, 3
+    policy = make_policy("best_of_n", **options)
+    together = torch.stack([policy(observation_td((n,), seed=step))["action"] for step in range(steps)])
+    for i, alone in enumerate(_envs_alone("best_of_n", steps, n, **options)):
+        torch.testing.assert_close(together[:, i], alone["action"], rtol=0.0, atol=1e-5)
+
+
 @pytest.mark.parametrize("variant", ["diffusion_policy", "best_of_n", "random_of_n"])
 def test_envs_planned_together_share_each_network_call(variant):
     def calls(n: int) -> tuple[int, int]:
