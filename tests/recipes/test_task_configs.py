@@ -97,7 +97,8 @@ def test_a_task_brings_its_chosen_settings():
     assert peg.checkpoint_dir == "checkpoints/PegInsertionSide-v1" and peg.task.name == "PegInsertionSide-v1"
     cube = _config("task=stack_cube")
     assert OmegaConf.to_container(cube.ranking) == {
-        "predicates": {"on_top_horizontal_tolerance": 0.01}, "dynamics": {"tracking_gain": 0.4}, "weights": {}
+        "predicates": {"on_top_horizontal_tolerance": 0.01}, "dynamics": {"tracking_gain": 0.4}, "weights": {},
+        "value": None,  # evaluate.yaml's: no learned plan value ranks
     }
     pick = _config("task=pick_cube")
     assert pick.rules.commit_through_release is None and pick.variant_policy.diffusion_policy.sampling.eta == 0.0
