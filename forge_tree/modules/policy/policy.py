@@ -106,8 +106,9 @@ class ForgeTreePolicy(KeyedModule):
       refines the plans, its return ranks MCTD's and best-of-N's candidates, against the scene graph
       that ``scene_builder`` makes of the ``scene`` entry once per step and env. The ``ranker`` may
       rank instead: a second scorer, or a :class:`~forge_tree.modules.planning.plan_value.PlanValue`
-      fitted on the policy's own play-outs, ``Q(context, plan)`` under the replan's context. ``"mctd"`` without a scorer is the "no scene graph"
-      ablation (a uniform prior, a smoothness / likelihood return, no guidance);
+      fitted on the policy's own play-outs, ``Q(context, plan)`` under the replan's context.
+      ``"mctd"`` without a scorer is the "no scene graph" ablation (a uniform prior, a smoothness /
+      likelihood return, no guidance);
     - the **rules** (:mod:`~forge_tree.modules.policy.rules`), in the order listed: how long a plan
       runs (``CommitThroughRelease``, ``CommitToGoal``) and when to hold instead (``HoldWhenSatisfied``).
 
