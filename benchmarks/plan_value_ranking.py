@@ -337,7 +337,7 @@ def compare(args) -> None:
                 theirs.update({int(r["seed"]): r["success_any"] == "True" for r in csv.DictReader(open(path))})
         missing = [s for s in seeds if s not in theirs]
         if missing and not args.common_seeds:
-            raise ValueError(f"{path} lacks seeds {missing[:5]}...: pair runs of the same seeds (or --common-seeds)")
+            raise ValueError(f"{paths} lacks seeds {missing[:5]}...: pair runs of the same seeds (or --common-seeds)")
         paired = [s for s in seeds if s in theirs]
         a = sum(ours[s] and not theirs[s] for s in paired)
         b = sum(theirs[s] and not ours[s] for s in paired)

@@ -65,6 +65,7 @@ from forge_tree.evaluation.factory import (
     load_ranker_value,
     make_policy,
     make_rules,
+    ranks_candidates,
 )
 from forge_tree.evaluation.metrics import summarize_episodes
 from forge_tree.evaluation.report import plot_success, summary_markdown, write_run
@@ -150,6 +151,7 @@ def main(cfg: DictConfig) -> None:
     rules = make_rules(rule_options(cfg), scorer=scorer)  # weights or ranking options, and unknown rules
     value_path = ranking_value(cfg)
     value_path = None if value_path is None else to_absolute_path(value_path)
+    values = {}  # the plan value each ranking variant ranks by, loaded and checked against its head
     histories = {}  # observations per encoder input, as each variant's head was trained
     control_modes = {}  # the env's action space, as each variant's head was trained
     for variant, _ in runs:  # fail before any episode: missing / wrong checkpoints and bad policy options
@@ -158,8 +160,9 @@ def main(cfg: DictConfig) -> None:
                                expect=head_expectation(cfg, options))
         histories[variant] = int(ckpt.get("encoder", {}).get("history", 1))
         control_modes[variant] = str(ckpt.get("control_mode", "pd_joint_pos"))
-        if value_path is not None and _ranks(variant):  # a value of another task or head: refused here
-            load_ranker_value(value_path, env_id=cfg.env_id, head=head, horizon=options["execution"]["horizon"])
+        if value_path is not None and ranks_candidates(variant):  # a value of another task or head: refused here
+            values[variant] = load_ranker_value(value_path, env_id=cfg.env_id, head=head,
+                                                horizon=options["execution"]["horizon"])
     out_dir = Path(to_absolute_path(cfg.out_dir))
     metrics_fn = task_progress(cfg.env_id)
     rows, finished_logs = [], []
@@ -170,8 +173,8 @@ def main(cfg: DictConfig) -> None:
             options["search"]["num_simulations"] = budget
         policy = make_policy(
             variant, _checkpoint(cfg, variant), env_id=cfg.env_id, observation_dim=observation_dim,
-            scene_builder=adapter, scorer=scorer, ranker=value_path if value_path is not None else ranker,
-            rules=rules, execution=options["execution"],
+            scene_builder=adapter, scorer=scorer, ranker=values.get(variant, ranker), rules=rules,
+            execution=options["execution"],
             sampling=options["sampling"], search=options["search"], seed=options["seed"],
             expect=head_expectation(cfg, options), episode_resets="manual",  # run_episodes resets it
         )
@@ -180,7 +183,7 @@ def main(cfg: DictConfig) -> None:
         }
         read = _options_read(options, EVALUATION_VARIANTS[variant].planner)
         run_options = _run_options(cfg, read, max_steps, ranks=policy.ranker is not None,
-                                   value=value_path if _ranks(variant) else None)
+                                   value=value_path if variant in values else None)
         episode_log = EpisodeLog(out_dir / f"{name}.episodes.jsonl", {
             **identity, "seed": int(cfg.seed), "num_workers": int(cfg.num_workers), "options": run_options,
         }, notes={"processes": processes})  # processes: recorded, not compared (the episodes do not depend on it)
@@ -333,12 +336,6 @@ def _resumed(episode_log: EpisodeLog, cfg: DictConfig) -> list[dict]:
 def _policy_options(cfg: DictConfig, variant: str) -> dict[str, Any]:
     """The policy's option groups for ``variant`` (:func:`~forge_tree.evaluation.settings.policy_options`)."""
     return policy_options(cfg, variant)
-
-
-def _ranks(variant: str) -> bool:
-    """The variant ranks candidates by ``ranking`` (MCTD's, best-of-N's; not the scene-free search's)."""
-    planner, _, scored = EVALUATION_VARIANTS[variant]
-    return scored and planner in ("mctd", "best_of_n")
 
 
 def _value_identity(path: str) -> dict[str, str]:

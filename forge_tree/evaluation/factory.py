@@ -43,6 +43,7 @@ __all__ = [
     "load_ranker_value",
     "make_policy",
     "make_rules",
+    "ranks_candidates",
 ]
 
 
@@ -67,6 +68,17 @@ EVALUATION_VARIANTS: dict[str, EvaluationVariant] = {
     "random_of_n": EvaluationVariant("random_of_n", "stage", False),
 }
 HEAD_FOR_VARIANT = {name: variant.head for name, variant in EVALUATION_VARIANTS.items()}
+
+
+def ranks_candidates(variant: str) -> bool:
+    """``variant`` ranks candidates by a return (MCTD's and best-of-N's): what ``ranking`` and a ranker act on.
+
+    Examples:
+        >>> ranks_candidates("best_of_n"), ranks_candidates("mctd_no_scene_graph"), ranks_candidates("df")
+        (True, False, False)
+    """
+    planner, _, scored = EVALUATION_VARIANTS[variant]
+    return scored and planner in ("mctd", "best_of_n")
 
 
 class CheckpointError(ValueError):
@@ -228,7 +240,7 @@ def make_policy(
     expect = {"horizon": execution.horizon, **(expect or {})}
     head, ckpt = load_head(checkpoint, env_id=env_id, observation_dim=observation_dim, expect=expect)
     norm = ckpt["normalization"]
-    ranks = scored and planner in ("mctd", "best_of_n")
+    ranks = ranks_candidates(variant)
     if ranks and isinstance(ranker, (str, os.PathLike)):
         ranker = load_ranker_value(ranker, env_id=env_id, head=head, horizon=execution.horizon)
     if ranks and planner == "best_of_n" and isinstance(ranker, PlanValue):
