@@ -71,14 +71,17 @@ HEAD_FOR_VARIANT = {name: variant.head for name, variant in EVALUATION_VARIANTS.
 
 
 def ranks_candidates(variant: str) -> bool:
-    """``variant`` ranks candidates by a return (MCTD's and best-of-N's): what ``ranking`` and a ranker act on.
+    """``variant`` ranks candidates by a return (MCTD's and best-of-N's): what a ranker acts on.
+
+    A learned :class:`~forge_tree.modules.planning.plan_value.PlanValue` ranks any of them; a scorer
+    (``ranking``'s scene-graph options) only those that read the scene, so ``"mctd_no_scene_graph"``
+    ranks by a value or by its own scene-free return.
 
     Examples:
         >>> ranks_candidates("best_of_n"), ranks_candidates("mctd_no_scene_graph"), ranks_candidates("df")
-        (True, False, False)
+        (True, True, False)
     """
-    planner, _, scored = EVALUATION_VARIANTS[variant]
-    return scored and planner in ("mctd", "best_of_n")
+    return EVALUATION_VARIANTS[variant].planner in ("mctd", "best_of_n")
 
 
 class CheckpointError(ValueError):
@@ -211,9 +214,10 @@ def make_policy(
     ranks instead where they rank candidates (MCTD's, best-of-N's): another scorer, or a learned
     :class:`~forge_tree.modules.planning.plan_value.PlanValue` (or the path of one, loaded by
     :func:`load_ranker_value` for this task and head; best-of-N ranked by it gets no scorer, as it
-    neither guides nor reads the scene); the others get neither
-    (``"mctd_no_scene_graph"``: MCTD with every guidance weight 0 and a scene-free return;
-    ``"random_of_n"``: best-of-N's samples, one kept at random). ``"best_of_n"`` and ``"random_of_n"``
+    neither guides nor reads the scene). ``"mctd_no_scene_graph"`` gets no scorer: MCTD with every
+    guidance weight 0, ranked by a ``PlanValue`` ranker where one is given (a scorer ranker is
+    dropped, being a scene graph), else by a scene-free return; ``"random_of_n"`` gets neither
+    (best-of-N's samples, one kept at random). ``"best_of_n"`` and ``"random_of_n"``
     sample ``search.candidates`` windows per replan, by default as many as spend the plan evaluations
     of one MCTD decision of ``search``'s grid (:func:`~forge_tree.modules.policy.planners.matched_candidates`). Every variant gets the same ``rules`` and, where the scorer or a rule
     reads the scene, ``scene_builder``. A checkpoint whose head differs from ``expect`` (see
@@ -245,6 +249,8 @@ def make_policy(
         ranker = load_ranker_value(ranker, env_id=env_id, head=head, horizon=execution.horizon)
     if ranks and planner == "best_of_n" and isinstance(ranker, PlanValue):
         scored = False  # the value ranks; nothing guides best-of-N's samples
+    if not (ranks and (scored or isinstance(ranker, PlanValue))):
+        ranker = None  # a scene-free search is ranked by a learned value only, never by a scene-graph scorer
     reads_scene = scored or any(rule.needs_scene for rule in rules)
     return ForgeTreePolicy(
         head,
@@ -253,7 +259,7 @@ def make_policy(
         planner=planner,
         scene_builder=scene_builder if reads_scene else None,
         scorer=scorer if scored else None,
-        ranker=ranker if ranks else None,
+        ranker=ranker,
         rules=rules,
         execution=execution,
         sampling=sampling,

@@ -134,6 +134,21 @@ def test_a_plan_value_file_ranks_best_of_n_without_a_scorer_and_one_of_another_t
         make_policy("best_of_n", path, ranker=tmp_path / "missing.pt", **options)
 
 
+def test_the_scene_free_search_ranks_by_a_plan_value_and_reads_no_scene(tmp_path):
+    from forge_tree.modules.planning.plan_value import PlanValue
+    from forge_tree.training.plan_value import save_plan_value
+
+    path, scorer = _checkpoint(tmp_path), PlanScorer()
+    options = dict(env_id="StackCube-v1", observation_dim=48, execution={"n_exec": 8}, scene_builder=lambda s, i: None,
+                   scorer=scorer)
+    value = save_plan_value(tmp_path / "q.pt", PlanValue(96, 16, 8), env_id="StackCube-v1")
+    free = make_policy("mctd_no_scene_graph", path, ranker=str(value), **options)
+    assert isinstance(free.ranker, PlanValue) and free.scorer is None and "scene" not in free.in_keys
+    assert set(free.replanner.planner.meta_actions.guidance) == {0.0}
+    dropped = make_policy("mctd_no_scene_graph", path, ranker=scorer.replace(weights={"collision": 0.0}), **options)
+    assert dropped.ranker is None and dropped.scorer is None  # a scorer ranker is a scene graph: not this variant's
+
+
 def test_ranking_value_is_refused_beside_scorer_overrides_and_unknown_ranking_keys_are_named():
     from omegaconf import OmegaConf
 
