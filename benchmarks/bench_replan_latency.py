@@ -19,7 +19,9 @@ commit-through-release and hold rules). Two heads of the shipped sizes:
 
 Rows: the Diffusion Policy (``diffusion_policy``), best-of-N and random-of-N at the N that matches
 MCTD's plan evaluations (``best_of_n``, ``random_of_n``, where the library has them), and MCTD at
-each budget. Columns: the median wall time of the replanning call (with ``--envs E``, one call that
+each budget; with ``--planners ... mctd_no_scene_graph``, also MCTD without the scene graph (no guidance,
+prior or fast reward from it; ranked by ``--value`` where given, as ``evaluate.py
+variants=[mctd_no_scene_graph] ranking.value=...`` builds it). Columns: the median wall time of the replanning call (with ``--envs E``, one call that
 plans ``E`` envs; ``per env`` divides it by ``E``) and its breakdown, each the median over repeats
 of the time spent, exclusive of what the other columns count:
 
@@ -27,6 +29,8 @@ of the time spent, exclusive of what the other columns count:
 - ``ik``: the ee head's plans turned into joint targets (``EEDisplacements.joint_targets``);
 - ``scoring``: forward kinematics and the scene graph (the scorer's return, potential and terms, the
   prior's and fast reward's TCP positions), forward passes only;
+- ``value``: the learned plan value's forward passes (with ``--value``: ``Q(context, plan)`` ranks instead of
+  the scene-graph return);
 - ``guidance bwd``: ``torch.autograd.grad`` (the backward of guidance and refinement);
 - ``tree``: MCTD's bookkeeping (selection, backup, expansion records, candidates, the result);
 - ``sampler``: the DDIM arithmetic, masks and grids of ``PartialDenoise`` around the network;
@@ -79,6 +83,7 @@ from forge_tree.modules.diffusion.normalizer import Normalizer
 from forge_tree.modules.diffusion.unet import UNetHead
 from forge_tree.modules.planning import mctd as mctd_module
 from forge_tree.modules.planning import partial_denoise as pd_module
+from forge_tree.modules.planning.plan_value import PlanValue
 from forge_tree.modules.planning import search_tree as tree_module
 from forge_tree.modules.policy import ForgeTreePolicy
 from forge_tree.modules.policy.planners import PLANNERS
@@ -94,7 +99,7 @@ EE_META_ACTIONS = {
     "lengths": [8, 16], "strides": [4], "guidance": [0.0, 1.0], "temperatures": [1.0, 0.5], "start_window": 0,
 }
 """MCTD's grid on the ee head: segments of 8 or 16 tokens from the frontier, guided or not, at two temperatures."""
-COLUMNS = ("network", "ik", "scoring", "guidance bwd", "tree", "sampler", "other")
+COLUMNS = ("network", "ik", "scoring", "value", "guidance bwd", "tree", "sampler", "other")
 
 
 class Breakdown:
@@ -158,6 +163,7 @@ def instrument(breakdown: Breakdown) -> None:
     for name in ("tcp_position", "arm_geometry", "link_capsules", "tcp_pose"):
         breakdown.patch(PandaKinematics, name, "scoring")
     breakdown.patch(EEDisplacements, "joint_targets", "ik")
+    breakdown.patch(PlanValue, "forward", "value")
     torch.autograd.grad = breakdown.wrap(torch.autograd.grad, "guidance bwd")
     for name in ("select", "update", "expand", "add_children", "child", "puct"):
         breakdown.patch(tree_module.SearchNode, name, "tree")
@@ -216,10 +222,11 @@ def stack_cube_input(history: int, envs: int):
 
 def build_policy(
     head_kind: str, planner: str, budget: int | None, breakdown: Breakdown, *, candidates: int | None,
-    refine_steps: int,
+    refine_steps: int, value: Path | None = None, grid: str = "segments",
 ):
     from forge_tree.envs.scenes import scene_graph_for
     from forge_tree.training.checkpoint import load_diffusion_head
+    from forge_tree.training.plan_value import load_plan_value
 
     adapter = scene_graph_for(ENV_ID)
     scorer = adapter.scorer()
@@ -238,7 +245,7 @@ def build_policy(
         if head_kind == "ee":
             n_exec, rules, control_mode = 8, [], ckpt["control_mode"]
             sampling["stride"] = 1
-            if planner == "mctd":  # best-of-N samples whole windows: N is the whole-window grid's 8
+            if planner in ("mctd", "mctd_no_scene_graph") and grid == "segments":  # else the whole-window grid of policy.search
                 search["meta_actions"] = EE_META_ACTIONS
     else:
         torch.manual_seed(0)
@@ -246,15 +253,24 @@ def build_policy(
         action_normalizer = Normalizer(torch.tensor([0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8, 0.0]), torch.full((8,), 0.3))
         observation_normalizer, history, n_exec, frame, observation_dim = None, 2, 8, "relative", 48
         encoder = {"history": history}
-    scored = planner in ("mctd", "best_of_n")  # random_of_n reads no scene (its rules do)
+    scene_free = planner == "mctd_no_scene_graph"  # MCTD without guidance, prior or fast reward from the scene graph
+    planner = "mctd" if scene_free else planner
+    scored = planner in ("mctd", "best_of_n") and not scene_free  # random_of_n reads no scene (its rules do)
+    if not scored:
+        scorer = ranker = None
+    if value is not None and planner in ("mctd", "best_of_n"):  # the learned value ranks
+        ranker = load_plan_value(
+            value, env_id=ENV_ID, context_dim=head.config.context_dim, horizon=head.config.horizon,
+            action_dim=head.config.action_dim,
+        )
+        scorer = scorer if planner == "mctd" else None  # best-of-N ranked by a value reads no scene graph at all
     if budget is not None:
         search["num_simulations"] = budget
     if candidates is not None:
         search["candidates"] = candidates
     policy = ForgeTreePolicy(
         TimedHead(head, breakdown), StateEncoder.from_config(encoder, observation_dim=observation_dim), action_normalizer,
-        planner=planner, scene_builder=adapter, scorer=scorer if scored else None,
-        ranker=ranker if scored else None,
+        planner=planner, scene_builder=adapter if scorer is not None or rules else None, scorer=scorer, ranker=ranker,
         rules=rules, execution={"n_exec": n_exec}, sampling=sampling, search=search,
         observation_normalizer=observation_normalizer, action_frame=frame, control_mode=control_mode, seed=0,
         episode_resets="manual",
@@ -295,13 +311,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--heads", nargs="+", default=["transformer", "unet"], choices=["transformer", "unet", "ee"])
     parser.add_argument("--budgets", type=int, nargs="+", default=[1, 4, 16, 64])
-    parser.add_argument("--planners", nargs="+", default=None, help="default: every one the library has")
+    parser.add_argument("--planners", nargs="+", default=None,
+                        help="default: every one the library has; also mctd_no_scene_graph (the ablation variant)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--floor-repeats", type=int, default=5)
     parser.add_argument("--envs", type=int, default=1, help="envs planned by one policy call")
     parser.add_argument("--candidates", type=int, default=None, help="best-of-N's N (default: MCTD's plan NFE)")
     parser.add_argument("--refine-steps", type=int, default=15, help="StackCube's setting: 15")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--value", type=Path, default=None,
+                        help="a PlanValue fitted for StackCube (e.g. checkpoints/StackCube-v1/ee100/plan_value.pt): "
+                             "the ranker of best-of-N and MCTD instead of the scene-graph return")
+    parser.add_argument("--grid", choices=["segments", "whole"], default="segments",
+                        help="the ee head's MCTD grid: segment edits from the frontier (EE_META_ACTIONS) or "
+                             "policy.search's whole windows (8 children of stride 4)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     breakdown = Breakdown()
@@ -311,20 +334,24 @@ def main() -> None:
     for head_kind in args.heads:
         rows = []
         for planner in planners:
-            budgets = args.budgets if planner == "mctd" else [None]
+            budgets = args.budgets if planner.startswith("mctd") else [None]
             for budget in budgets:
                 policy, head, history = build_policy(
-                    head_kind, planner, budget, breakdown, candidates=args.candidates, refine_steps=args.refine_steps
+                    head_kind, planner, budget, breakdown, candidates=args.candidates, refine_steps=args.refine_steps,
+                    value=args.value, grid=args.grid,
                 )
                 if history not in inputs:
                     inputs[history] = stack_cube_input(history, args.envs)
                 result = measure(policy, head, inputs[history], breakdown, args.repeats, args.floor_repeats)
-                label = planner if budget is None else f"mctd b{budget}"
+                label = planner if budget is None else f"{planner} b{budget}"
                 if planner in ("best_of_n", "random_of_n"):
                     label += f" N={policy.replanner.candidates}"
                 rows.append((label, result))
+        ranked_by = f"the plan value {args.value}" if args.value is not None else "the scene-graph return"
+        grid = f", MCTD grid: {args.grid}" if head_kind == "ee" else ""
         print(f"\n{head_kind} head, {ENV_ID} scene, {args.envs} env(s) per call, refine_steps={args.refine_steps}, "
-              f"threads={args.threads}, median of {args.repeats} replans (ms per replanning call)\n")
+              f"threads={args.threads}, ranked by {ranked_by}{grid}, median of {args.repeats} replans "
+              f"(ms per replanning call)\n")
         print("| planner | NFE | plan NFE | wall | per env | " + " | ".join(COLUMNS) + " | floor | ratio |")
         print("|---|---:|---:|---:|---:|" + "---:|" * len(COLUMNS) + "---:|---:|")
         for label, r in rows:
