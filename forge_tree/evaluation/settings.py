@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -54,11 +55,24 @@ def library_defaults() -> dict[str, Any]:
 
 
 def task_file(env_id: str, *, config_dir: str | os.PathLike = CONFIG_DIR) -> Path | None:
-    """The file of ``<config_dir>/task/`` whose ``name`` is ``env_id`` (``None`` without one)."""
+    """The file of ``<config_dir>/task/`` whose ``name`` is ``env_id`` (``None`` without one).
+
+    Where several name it (``stack_cube.yaml`` and ``stack_cube_ee.yaml``, the settings of another head
+    of the task), the one named after the task (``StackCube-v1`` -> ``stack_cube.yaml``); the others
+    are picked with ``task=``.
+
+    Examples:
+        >>> task_file("StackCube-v1").name, task_file("PushCube-v1")
+        ('stack_cube.yaml', None)
+    """
     paths = sorted((Path(config_dir) / "task").glob("*.yaml"))
     found = [path for path in paths if OmegaConf.load(path).get("name") == env_id]
     if len(found) > 1:
-        raise ValueError(f"several task files name {env_id}: {[p.name for p in found]}; pick one with task=")
+        stem = re.sub(r"(?<!^)(?=[A-Z])", "_", env_id.rsplit("-v", 1)[0]).lower()
+        named = [path for path in found if path.stem == stem]
+        if not named:
+            raise ValueError(f"several task files name {env_id}: {[p.name for p in found]}; pick one with task=")
+        return named[0]
     return found[0] if found else None
 
 

@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = ROOT / "recipes" / "config"
 TASK_FILES = sorted((CONFIG_DIR / "task").glob("*.yaml"))
 EVALUATED = ("stack_cube", "stack_pyramid", "peg_insertion_side", "plug_charger", "pick_cube")
+EE_TASKS = ("stack_cube_ee", "pick_cube_ee", "stack_pyramid_ee", "peg_insertion_side_ee")  # preset=<name>'s demos
 
 
 def _evaluate_module():
@@ -86,6 +87,29 @@ def test_each_task_s_settings_are_options_the_library_knows(stem):
     make_rules(OmegaConf.to_container(cfg.rules), scorer=scorer)
 
 
+def test_the_ee_task_files_carry_their_preset_s_demos_and_their_shipped_head_s_settings():
+    for stem in EE_TASKS:
+        task = OmegaConf.load(CONFIG_DIR / "task" / f"{stem}.yaml")
+        preset = OmegaConf.load(CONFIG_DIR / "preset" / f"{stem}.yaml")
+        assert {"override /task": stem} in OmegaConf.to_container(preset.defaults)  # df_train preset=<stem> trains on it
+        assert task.control_mode.startswith("pd_ee_delta_pos") and task.observation_history == 2
+        assert task.demo_dir.startswith(f"data/demos/{task.name}-ee-")
+    cube = _config("task=stack_cube_ee")
+    assert cube.env_id == "StackCube-v1" and cube.checkpoint_dir == "checkpoints/StackCube-v1/ee100"
+    assert cube.ranking.value == "checkpoints/StackCube-v1/ee100/plan_value.pt" and not cube.ranking.predicates
+    assert cube.policy.execution.n_exec == 8 and cube.policy.sampling.stride == 1 and cube.heads.best_of_n == "full_sequence"
+    assert cube.rules.commit_through_release is None and cube.rules.hold_when_satisfied is None
+    assert cube.task.control_mode == "pd_ee_delta_pos" and cube.task.action_frame == "absolute"
+    pick = _config("task=pick_cube_ee")
+    assert pick.env_id == "PickCube-v1" and pick.ranking.value.startswith("checkpoints/PickCube-v1/ee100/")
+    assert _evaluate_module()._policy_options(pick, "diffusion_policy")["sampling"]["eta"] == 1.0
+    assert _config("task=stack_pyramid_ee").task.control_mode == "pd_ee_delta_pose"
+    for stem in ("stack_cube_ee", "pick_cube_ee", "stack_pyramid_ee"):  # what they name is shipped
+        cfg = _config(f"task={stem}")
+        assert (ROOT / cfg.checkpoint_dir / cfg.checkpoints.full_sequence).is_file()
+        assert (ROOT / cfg.ranking.value).is_file()
+
+
 def test_a_task_brings_its_chosen_settings():
     pyramid = _config("task=stack_pyramid")
     assert pyramid.env_id == "StackPyramid-v1" and pyramid.checkpoint_dir == "checkpoints/StackPyramid-v1/demos205"
@@ -107,7 +131,8 @@ def test_a_task_brings_its_chosen_settings():
 
 
 @pytest.mark.parametrize(
-    "override", [f"task={stem}" for stem in EVALUATED] + ["env_id=PegInsertionSide-v1", "env_id=PushCube-v1"]
+    "override",
+    [f"task={stem}" for stem in EVALUATED + EE_TASKS] + ["env_id=PegInsertionSide-v1", "env_id=PushCube-v1"],
 )
 def test_the_library_composes_the_settings_evaluate_py_runs_with(override):
     """``evaluation_settings`` (``from_checkpoint``'s defaults) is what hydra and evaluate.py compose."""
@@ -130,7 +155,7 @@ def test_make_demo_needs_at_most_two_overrides():
     makefile = (ROOT / "Makefile").read_text()
     (line,) = [line for line in makefile.splitlines() if "recipes/evaluate.py" in line and "demo" in line]
     overrides = [arg for arg in line.split("recipes/evaluate.py", 1)[1].split() if "=" in arg]
-    assert "task=stack_cube" in overrides and len([o for o in overrides if not o.startswith("task=")]) <= 2
+    assert "task=pick_cube_ee" in overrides and len([o for o in overrides if not o.startswith("task=")]) <= 2
     assert not re.search(r"policy\.|ranking\.|heads\.", line)  # the task's file carries its settings
 
 

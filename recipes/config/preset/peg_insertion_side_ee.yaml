@@ -8,9 +8,4 @@
 #   python recipes/df_train.py preset=peg_insertion_side_ee out_dir=runs/peginsertionside/peg_insertion_side_ee
 defaults:
   - stack_cube_ee
-  - override /task: peg_insertion_side
-task:
-  demo_dir: data/demos/PegInsertionSide-v1-ee-pose-200
-  max_episodes: 200
-  control_mode: pd_ee_delta_pose
-  observation_features: null
+  - override /task: peg_insertion_side_ee

@@ -8,6 +8,4 @@
 # on these features 60 (docs/results.md).
 defaults:
   - stack_cube_ee
-  - override /task: pick_cube
-task:
-  demo_dir: data/demos/PickCube-v1-ee-100
+  - override /task: pick_cube_ee

@@ -9,17 +9,9 @@
 # features. Evaluated with 8 of 16 tokens executed, all 32 levels of the sampler's grid (policy.sampling.stride=1)
 # and no execution rules: benchmarks/success_vs_training_time.py's EVALUATION, docs/results.md.
 defaults:
-  - override /task: stack_cube
+  - override /task: stack_cube_ee  # the demos, their action space, 2 observations, the placement-invariant features
   - override /model: unet
   - override /loss: full_sequence
-task:
-  demo_dir: data/demos/StackCube-v1-ee-100
-  max_episodes: 100
-  padding: hold
-  action_frame: absolute
-  control_mode: pd_ee_delta_pos
-  observation_history: 2
-  observation_features: placement_invariant
 model:
   widths: [32, 64, 128]
 loss:  # noise MSE only, whatever the loss's levels (loss=stage, loss=random_all): the eot and stage terms place

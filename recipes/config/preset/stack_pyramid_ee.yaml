@@ -8,8 +8,4 @@
 #   python recipes/df_train.py preset=stack_pyramid_ee out_dir=runs/stackpyramid/stack_pyramid_ee
 defaults:
   - stack_cube_ee
-  - override /task: stack_pyramid
-task:
-  demo_dir: data/demos/StackPyramid-v1-ee-pose-200
-  max_episodes: 200
-  control_mode: pd_ee_delta_pose
+  - override /task: stack_pyramid_ee
