@@ -6,11 +6,12 @@ PY := .venv/bin/python
 setup:
 	bash scripts/setup.sh
 
-# FORGE-Tree (DF+MCTD, budgets 1 and 16) against the Diffusion Policy baseline on StackCube, shipped checkpoints,
-# with StackCube's chosen settings (recipes/config/task/stack_cube.yaml).
+# FORGE-Tree (MCTD at budgets 1 and 16, guided by the scene graph, its candidates ranked by the shipped plan value)
+# against the Diffusion Policy baseline (the same head's plain sampler) on PickCube, with the shipped ee100 head's
+# settings (recipes/config/task/pick_cube_ee.yaml); 20 evaluation episodes each.
 # One torch thread: the head is small, and more threads than free cores made planning ~10x slower.
 demo: setup
-	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py task=stack_cube episodes=6 out_dir=results/demo
+	OMP_NUM_THREADS=1 $(PY) recipes/evaluate.py task=pick_cube_ee episodes=20 out_dir=results/demo
 
 test: setup
 	$(PY) -m pytest -q
