@@ -1,6 +1,7 @@
 """``SceneGraphReward``: a dense relation-satisfaction reward as a TorchRL transform any agent can reuse."""
 from __future__ import annotations
 
+import functools
 from typing import Literal, Sequence
 
 import torch
@@ -26,6 +27,12 @@ class MissingSceneError(KeyError):
 
     def __str__(self) -> str:  # a KeyError quotes its message; this one is a sentence
         return str(self.args[0]) if self.args else ""
+
+
+@functools.lru_cache(maxsize=64)
+def _relation_names(relations: tuple[Relation, ...]) -> tuple[str, ...]:
+    """The breakdown entry names of ``relations``, made once per relation set (the reward runs per step)."""
+    return tuple(relation_name(r) for r in relations)
 
 
 def _default_dtype(value: torch.Tensor) -> torch.Tensor:
@@ -155,7 +162,7 @@ class SceneGraphReward(Transform):
         self.mode = mode
         self.discount = float(discount)
         self.potential_scale = float(potential_scale)
-        self._names: list[str] | None = None
+        self._names: tuple[str, ...] | None = None  # the breakdown entries of the specs
 
     # ------------------------------------------------------------------------------------ graphs
     def _instruction(self, tensordict: TensorDictBase, fallback: str | None) -> str | None:
@@ -177,8 +184,8 @@ class SceneGraphReward(Transform):
     def relation_names(self, instruction: str | None = None) -> list[str]:
         """Breakdown entry names, one per goal relation."""
         if self.fixed_relations is not None:
-            return [relation_name(r) for r in self.fixed_relations]
-        return [relation_name(r) for r in self.adapter.relations(instruction or self.instruction)]
+            return list(_relation_names(tuple(self.fixed_relations)))
+        return list(_relation_names(tuple(self.adapter.relations(instruction or self.instruction))))
 
     def _missing_scene(self, keys: list, where: str) -> MissingSceneError:
         shown = sorted(str(k) for k in keys)
@@ -213,22 +220,26 @@ class SceneGraphReward(Transform):
         if scene is None:
             raise self._missing_scene(list(tensordict.keys()), "the data")
         graph, tolerances = self._graph(scene, self._instruction(tensordict, fallback))
-        names = [relation_name(r) for r in graph.relations]
+        names = _relation_names(graph.relations)
         if self._names is not None and names != self._names:
             raise ValueError(
-                f"{type(self).__name__}: the data's relations {names} differ from those of the specs "
-                f"{self._names}; give the instruction the env was built with"
+                f"{type(self).__name__}: the data's relations {list(names)} differ from those of the specs "
+                f"{list(self._names)}; give the instruction the env was built with"
             )
         violation = graph.violations(tolerances)
-        sat = _default_dtype(satisfaction(violation, graph.gammas(tolerances)).unsqueeze(-1))  # [*B, R, 1]
+        sat = satisfaction(violation, graph.gammas(tolerances))  # [*B, R]
         batch = scene.batch_size
-        breakdown = TensorDict({n: sat[..., i, :] for i, n in enumerate(names)}, batch_size=batch)
-        tensordict.set(self.breakdown_key, breakdown)
+        breakdown = _default_dtype(sat.unsqueeze(-1))  # [*B, R, 1]
+        tensordict.set(
+            self.breakdown_key,
+            TensorDict(dict(zip(names, breakdown.unbind(-2))), batch_size=batch, device=tensordict.device),
+        )
         potential = None
         if self.mode == "shaped":
-            potential = _default_dtype(graph.progress_potential(tolerances, violations=violation).unsqueeze(-1))
+            phi = graph.progress_potential(tolerances, violations=violation, satisfaction=sat)
+            potential = _default_dtype(phi.unsqueeze(-1))
         if reward:
-            value = self.scale * (sat.mean(-2) if names else sat.new_ones(*batch, 1))
+            value = self.scale * (breakdown.mean(-2) if names else breakdown.new_ones(*batch, 1))
             if potential is not None and previous is not None:
                 before = self._potential(previous, fallback).reshape(potential.shape).to(potential)
                 value = value + self.potential_scale * (self.discount * potential - before)
@@ -297,7 +308,7 @@ class SceneGraphReward(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         self._check_scene_spec(observation_spec)
         names = self.relation_names(self._spec_instruction(observation_spec))
-        self._names = names
+        self._names = tuple(names)
         batch = observation_spec.shape
         device = observation_spec.device
         leaves = {

@@ -223,3 +223,30 @@ def test_predicates_given_with_a_task_are_honoured():
     )(scene.clone())
     assert default["scene_reward", "on_top_cubeA_cubeB"].item() == pytest.approx(1.0)
     assert strict["scene_reward", "on_top_cubeA_cubeB"].item() < 0.1
+
+
+@pytest.mark.parametrize("task", ["StackCube-v1", "PushCube-v1"])
+def test_env_steps_are_rewarded_as_the_scene_graph_judges_them(task):
+    """The transform's reward, breakdown and potential on real steps equal the scene graph's own
+    ``satisfaction`` and ``progress_potential`` of each step's scenes (on_top and released; near, with
+    the push point behind the cube)."""
+    env = TransformedEnv(ManiSkillEnv(task), SceneGraphReward(task))
+    try:
+        env.set_seed(0)
+        torch.manual_seed(0)
+        td = env.rollout(12, break_when_any_done=False)
+    finally:
+        env.close()
+    adapter = env.transform.adapter
+    tolerances = adapter.success_predicates
+    names = env.transform.relation_names()
+    for t in range(td.shape[-1]):
+        before, after = (adapter(s[0, t], None) for s in (td["scene"], td["next", "scene"]))
+        phi = [g.progress_potential(tolerances) for g in (before, after)]
+        sat = after.satisfaction(tolerances)
+        assert torch.allclose(td["scene_potential"][0, t, 0], phi[0], atol=1e-6)
+        assert torch.allclose(td["next", "scene_potential"][0, t, 0], phi[1], atol=1e-6)
+        for i, name in enumerate(names):
+            assert torch.allclose(td["next", "scene_reward", name][0, t, 0], sat[i], atol=1e-6)
+        expected = sat.mean() + 10.0 * (phi[1] - phi[0])
+        assert torch.allclose(td["next", "reward"][0, t, 0], expected, atol=1e-5)

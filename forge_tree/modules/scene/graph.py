@@ -187,8 +187,7 @@ class SceneGraph:
         self.goal_position = goal_position
         self.relations = tuple(Relation(*r) for r in relations)
         self._index = {name: i for i, name in enumerate(self.object_names)}
-        for relation in self.relations:
-            self._validate(relation)
+        _check_relations(self.object_names, goal_position is not None, self.relations)
 
     # Derived from the poses on first use: a graph is rebuilt at every env step, and a reward that
     # judges positions only (near, on_top of cubes) should not pay for rotations it never reads.
@@ -234,14 +233,15 @@ class SceneGraph:
             KeyError: a required entry is missing, or a relation names a node the scene lacks.
             ValueError: a pose or size is NaN/inf, a quaternion is zero, or a relation is malformed.
         """
-        names = [key for key in scene.keys() if isinstance(scene.get(key), TensorDictBase)]
+        entries = dict(scene.items())  # one pass over the scene, not a lookup per entry
+        names = [key for key, value in entries.items() if isinstance(value, TensorDictBase)]
         if not names:
-            raise ValueError(f"scene has no object sub-TensorDict; its keys are {sorted(scene.keys())}")
+            raise ValueError(f"scene has no object sub-TensorDict; its keys are {sorted(entries)}")
         for key in ("tcp_position", "tcp_orientation", "gripper_opening"):
-            if key not in scene.keys():
-                raise KeyError(f"scene lacks {key!r}; its keys are {sorted(scene.keys())}")
-        dtype = scene.get(names[0]).get("position").dtype
-        nodes = [scene.get(name) for name in names]
+            if key not in entries:
+                raise KeyError(f"scene lacks {key!r}; its keys are {sorted(entries)}")
+        nodes = [entries[name] for name in names]
+        dtype = nodes[0].get("position").dtype
         fields = {}
         for key, size in (("position", 3), ("orientation", 4), ("half_size", 3)):
             values = []
@@ -262,66 +262,39 @@ class SceneGraph:
             ("orientation", "tcp_orientation", 4),
             ("opening", "gripper_opening", 1),
         ):
-            value = _as(scene.get(scene_key), dtype)
+            value = _as(entries[scene_key], dtype)
             if value.shape[-1:] != torch.Size([size]):
                 raise ValueError(f"scene {scene_key} has shape {tuple(value.shape)}, expected [..., {size}]")
             gripper_entries[key] = value
-        if "arm_joints" in scene.keys():  # optional: only a tracking rollout reads it
-            value = _as(scene.get("arm_joints"), dtype)
+        if "arm_joints" in entries:  # optional: only a tracking rollout reads it
+            value = _as(entries["arm_joints"], dtype)
             if value.shape[-1:] != torch.Size([7]):
                 raise ValueError(f"scene arm_joints has shape {tuple(value.shape)}, expected [..., 7]")
             gripper_entries["arm_joints"] = value
-        goal = _as(scene.get("goal_position"), dtype) if "goal_position" in scene.keys() else None
+        goal = _as(entries["goal_position"], dtype) if "goal_position" in entries else None
 
-        # One sync for every check of a valid scene (the reward rebuilds the
-        # graph at every env step); the entry at fault is looked for only when one fails.
-        object_norm = fields["orientation"].norm(dim=-1, keepdim=True)
-        tcp_norm = gripper_entries["orientation"].norm(dim=-1, keepdim=True)
-        node_values = torch.cat(list(fields.values()), dim=-1)  # [*S, N, 10]
-        # [*S, 8 (+7) (+3)]: a TensorDict's entries all lead with its batch size
-        gripper_values = torch.cat([*gripper_entries.values(), *([] if goal is None else [goal])], dim=-1)
-        valid = (
-            torch.isfinite(node_values).all() & torch.isfinite(gripper_values).all()
-            & (fields["half_size"] >= 0).all() & (object_norm >= 1e-8).all() & (tcp_norm >= 1e-8).all()
+        # One sync for every check of a valid scene (the reward rebuilds the graph at every env
+        # step), over one tensor of every value: the entry at fault is looked for only when one fails.
+        n = len(names)
+        quaternions = torch.cat([fields["orientation"], gripper_entries["orientation"].unsqueeze(-2)], dim=-2)
+        norms = torch.linalg.vector_norm(quaternions, dim=-1, keepdim=True)  # [*S, N + 1, 1]
+        values = torch.cat(
+            [fields["position"].flatten(-2), fields["half_size"].flatten(-2), quaternions.flatten(-2),
+             *(v for k, v in gripper_entries.items() if k != "orientation"), *([] if goal is None else [goal])],
+            dim=-1,
         )
-        if not valid:
+        # finite, and each half size and quaternion norm above its bound (a NaN fails both)
+        bounds = torch.cat([fields["half_size"].flatten(-2), norms.flatten(-2) - 1e-8], dim=-1)
+        if not bool(torch.isfinite(values).all() & (bounds.amin() >= 0)):
             _raise_invalid(scene, names, goal is not None)
-        fields["orientation"] = fields["orientation"] / object_norm
-        objects = TensorDict(fields, batch_size=(*scene.batch_size, len(names)))
+        quaternions = quaternions / norms
+        fields["orientation"] = quaternions[..., :n, :]
+        objects = TensorDict(fields, batch_size=(*scene.batch_size, n))
         gripper_entries["opening"] = gripper_entries["opening"][..., 0]
-        gripper_entries["orientation"] = gripper_entries["orientation"] / tcp_norm
+        gripper_entries["orientation"] = quaternions[..., n, :]
         gripper = TensorDict(gripper_entries, batch_size=scene.batch_size)
 
         return cls(objects, gripper, names, relations, goal_position=goal)
-
-    # ----------------------------------------------------------------------------------- validation
-    def _node_type(self, name: str | None) -> str:
-        if name in self._index:
-            return _OBJECT
-        if name in (GRIPPER, TABLE) or (name == GOAL and self.goal_position is not None):
-            return name
-        present = list(self.object_names) + [GRIPPER, TABLE]
-        if self.goal_position is not None:
-            present.append(GOAL)
-        raise KeyError(f"relation names node {name!r}, which the scene lacks; present nodes: {present}")
-
-    def _validate(self, relation: Relation) -> None:
-        if relation.kind not in RELATION_KINDS:
-            raise ValueError(
-                f"unknown relation kind {relation.kind!r} in {relation}; known: {list(RELATION_KINDS)}"
-            )
-        reference = GRIPPER if relation.kind in _GRIPPER_RELATIONS and relation.b is None else relation.b
-        if reference is None:
-            raise ValueError(f"relation {relation} needs a reference node b")
-        for role, name, allowed in (("a", relation.a, _SUBJECTS), ("b", reference, _REFERENCES)):
-            node_type = self._node_type(name)
-            if node_type not in allowed[relation.kind]:
-                raise ValueError(
-                    f"relation {relation}: {role}={name!r} is a {node_type} node; {relation.kind} accepts "
-                    f"{sorted(allowed[relation.kind])} there"
-                )
-        if relation.a == reference:
-            raise ValueError(f"relation {relation} relates a node to itself")
 
     # -------------------------------------------------------------------------------------- access
     def index(self, name: str) -> int:
@@ -425,7 +398,12 @@ class SceneGraph:
         return P.satisfaction(self.violations(tolerances, state), self.gammas(tolerances))
 
     def progress_potential(
-        self, tolerances: PredicateOptions, state: SceneState | None = None, *, violations: Tensor | None = None
+        self,
+        tolerances: PredicateOptions,
+        state: SceneState | None = None,
+        *,
+        violations: Tensor | None = None,
+        satisfaction: Tensor | None = None,
     ) -> Tensor:
         """``Phi = -sum_r (w_r phi_r + (1 - sat_r) d_r)``, ``[...]``: how far the scene is from the goal.
 
@@ -448,6 +426,7 @@ class SceneGraph:
         Keyword Args:
             violations: :meth:`violations` of that state with these tolerances, where the caller
                 has them already.
+            satisfaction: :meth:`satisfaction` of those violations, likewise (with ``violations``).
 
         Examples:
             >>> import torch
@@ -465,9 +444,11 @@ class SceneGraph:
         ndim = state.tcp_position.dim() - 1
         if not self.relations:
             return state.tcp_position.new_zeros(state.tcp_position.shape[:-1])
+        if violations is None and satisfaction is not None:
+            raise ValueError("progress_potential takes `satisfaction` only with the `violations` it was made from")
         violation = self.violations(tolerances, state) if violations is None else violations
         gammas = self.gammas(tolerances)
-        unmet = 1.0 - P.satisfaction(violation, gammas)
+        unmet = 1.0 - (P.satisfaction(violation, gammas) if satisfaction is None else satisfaction)
         potential = -(violation * (gammas / float(tolerances.gamma))).sum(-1)
         for i, relation in enumerate(self.relations):
             if relation.a in self._index:
@@ -613,6 +594,40 @@ class SceneGraph:
             f"SceneGraph(objects={list(self.object_names)}, relations=[{relations}], "
             f"batch_size={tuple(self.batch_size)})"
         )
+
+
+@functools.lru_cache(maxsize=256)
+def _check_relations(object_names: tuple[str, ...], has_goal: bool, relations: tuple[Relation, ...]) -> None:
+    """Raise where a relation is malformed or names a node the scene lacks; once per (scene nodes,
+    relations), as a graph is rebuilt at every env step with the same ones (a raise is not cached)."""
+    for relation in relations:
+        _check_relation(object_names, has_goal, relation)
+
+
+def _node_type(object_names: tuple[str, ...], has_goal: bool, name: str | None) -> str:
+    if name in object_names:
+        return _OBJECT
+    if name in (GRIPPER, TABLE) or (name == GOAL and has_goal):
+        return name
+    present = list(object_names) + [GRIPPER, TABLE] + ([GOAL] if has_goal else [])
+    raise KeyError(f"relation names node {name!r}, which the scene lacks; present nodes: {present}")
+
+
+def _check_relation(object_names: tuple[str, ...], has_goal: bool, relation: Relation) -> None:
+    if relation.kind not in RELATION_KINDS:
+        raise ValueError(f"unknown relation kind {relation.kind!r} in {relation}; known: {list(RELATION_KINDS)}")
+    reference = GRIPPER if relation.kind in _GRIPPER_RELATIONS and relation.b is None else relation.b
+    if reference is None:
+        raise ValueError(f"relation {relation} needs a reference node b")
+    for role, name, allowed in (("a", relation.a, _SUBJECTS), ("b", reference, _REFERENCES)):
+        node_type = _node_type(object_names, has_goal, name)
+        if node_type not in allowed[relation.kind]:
+            raise ValueError(
+                f"relation {relation}: {role}={name!r} is a {node_type} node; {relation.kind} accepts "
+                f"{sorted(allowed[relation.kind])} there"
+            )
+    if relation.a == reference:
+        raise ValueError(f"relation {relation} relates a node to itself")
 
 
 def _as(value: Tensor, dtype: torch.dtype) -> Tensor:
