@@ -242,7 +242,8 @@ class SceneGraphReward(Transform):
             value = self.scale * (breakdown.mean(-2) if names else breakdown.new_ones(*batch, 1))
             if potential is not None and previous is not None:
                 before = self._potential(previous, fallback).reshape(potential.shape).to(potential)
-                value = value + self.potential_scale * (self.discount * potential - before)
+                shaping = potential - before if self.discount == 1.0 else self.discount * potential - before
+                value = value + self.potential_scale * shaping
             env_reward = tensordict.get(self.reward_key, None)  # keep the env's reward shape
             if isinstance(env_reward, torch.Tensor) and env_reward.numel() == value.numel():
                 value = value.reshape(env_reward.shape)

@@ -249,7 +249,7 @@ class SceneGraph:
                 value = node.get(key, None)
                 if value is None:
                     raise KeyError(f"scene node {name!r} lacks {key!r}; it holds {sorted(node.keys())}")
-                if value.shape[-1:] != torch.Size([size]):
+                if value.shape[-1:] != (size,):
                     raise ValueError(
                         f"scene node {name!r}: {key} has shape {tuple(value.shape)}, expected [..., {size}]"
                     )
@@ -263,12 +263,12 @@ class SceneGraph:
             ("opening", "gripper_opening", 1),
         ):
             value = _as(entries[scene_key], dtype)
-            if value.shape[-1:] != torch.Size([size]):
+            if value.shape[-1:] != (size,):
                 raise ValueError(f"scene {scene_key} has shape {tuple(value.shape)}, expected [..., {size}]")
             gripper_entries[key] = value
         if "arm_joints" in entries:  # optional: only a tracking rollout reads it
             value = _as(entries["arm_joints"], dtype)
-            if value.shape[-1:] != torch.Size([7]):
+            if value.shape[-1:] != (7,):
                 raise ValueError(f"scene arm_joints has shape {tuple(value.shape)}, expected [..., 7]")
             gripper_entries["arm_joints"] = value
         goal = _as(entries["goal_position"], dtype) if "goal_position" in entries else None
@@ -283,9 +283,10 @@ class SceneGraph:
              *(v for k, v in gripper_entries.items() if k != "orientation"), *([] if goal is None else [goal])],
             dim=-1,
         )
-        # finite, and each half size and quaternion norm above its bound (a NaN fails both)
+        # finite (x - x is 0 exactly there, NaN at a NaN or inf), and each half size and quaternion
+        # norm above its bound (a NaN fails both)
         bounds = torch.cat([fields["half_size"].flatten(-2), norms.flatten(-2) - 1e-8], dim=-1)
-        if not bool(torch.isfinite(values).all() & (bounds.amin() >= 0)):
+        if not bool((values - values == 0).all() & (bounds.amin() >= 0)):
             _raise_invalid(scene, names, goal is not None)
         quaternions = quaternions / norms
         fields["orientation"] = quaternions[..., :n, :]
@@ -314,11 +315,17 @@ class SceneGraph:
             raise ValueError(
                 f"a batch of {batch_ndim} dims cannot hold the scene batch {tuple(self.batch_size)}"
             )
+        if extra == 0:  # the scene's own batch (the reward's): nothing to insert
+            return tensor
         shape = tensor.shape
         return tensor.reshape(shape[:scene_ndim] + (1,) * extra + shape[scene_ndim:])
 
     def state(self) -> SceneState:
         """The scene's current :class:`SceneState`."""
+        return self._state
+
+    @functools.cached_property
+    def _state(self) -> SceneState:
         return SceneState(self.objects["position"], self.gripper["position"], self.gripper["opening"])
 
     def object_mask(self, names: Sequence[str] | set[str]) -> Tensor:
@@ -449,12 +456,24 @@ class SceneGraph:
         violation = self.violations(tolerances, state) if violations is None else violations
         gammas = self.gammas(tolerances)
         unmet = 1.0 - (P.satisfaction(violation, gammas) if satisfaction is None else satisfaction)
-        potential = -(violation * (gammas / float(tolerances.gamma))).sum(-1)
+        potential = (violation * self._negative_weights(tolerances)).sum(-1)
+        reaches: dict[tuple, Tensor] = {}  # relations that move one object the same way share its reach
         for i, relation in enumerate(self.relations):
             if relation.a in self._index:
-                reach = safe_norm(self._reach_point(relation, state, ndim) - state.tcp_position)
-                potential = potential - unmet[..., i] * reach
+                key = (relation.a, relation.b) if relation.kind == "near" else (relation.a,)
+                if key not in reaches:
+                    reaches[key] = safe_norm(self._reach_point(relation, state, ndim) - state.tcp_position)
+                potential = potential - unmet[..., i] * reaches[key]
         return potential
+
+    def _negative_weights(self, tolerances: PredicateOptions) -> Tensor:
+        """``[R]`` ``-w_r = -gamma_r / tolerances.gamma`` of :meth:`progress_potential`."""
+        position = self.objects["position"]
+        gamma = float(tolerances.gamma)
+        values = tuple(
+            -(tolerances.angular_gamma if r.kind in _ANGULAR else tolerances.gamma) / gamma for r in self.relations
+        )
+        return _constant(values, position.dtype, position.device)
 
     def _reach_point(self, relation: Relation, state: SceneState, ndim: int) -> Tensor:
         """Where the TCP goes to move ``relation.a``: its grasp point, or for a ``near`` goal no
@@ -497,9 +516,9 @@ class SceneGraph:
     def _elongated_objects(self) -> frozenset[str]:
         """Objects whose grasp segment has a length in some scene of the batch (not cubes): the others'
         grasp point is their centre, without the rotations and the projection."""
-        half_size = self.objects["half_size"]
-        length = (half_size.amax(-1) - half_size.amin(-1)).reshape(-1, len(self.object_names)).amax(0)
-        return frozenset(name for name, long in zip(self.object_names, (length > 0).tolist()) if long)
+        shortest, longest = self.objects["half_size"].aminmax(dim=-1)
+        long = (longest > shortest).reshape(-1, len(self.object_names)).any(0)
+        return frozenset(name for name, flag in zip(self.object_names, long.tolist()) if flag)
 
     def _object_static(self, tensor: Tensor, name: str, ndim: int) -> Tensor:
         return self.align(tensor.select(len(self.batch_size), self._index[name]), ndim)

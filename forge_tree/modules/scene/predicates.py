@@ -111,8 +111,9 @@ def on_top_violation(
         >>> on_top_violation(a, torch.tensor(0.02), b, torch.tensor(0.02))  # 1 cm off, on height
         tensor(0.0100)
     """
-    horizontal = safe_norm(position_a[..., :2] - position_b[..., :2])
-    vertical = (position_a[..., 2] - position_b[..., 2]) - (half_height_a + half_height_b)
+    offset = position_a - position_b
+    horizontal = safe_norm(offset[..., :2])
+    vertical = offset[..., 2] - (half_height_a + half_height_b)
     return torch.relu(horizontal - horizontal_tolerance) + torch.relu(vertical.abs() - vertical_tolerance)
 
 
