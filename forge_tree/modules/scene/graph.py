@@ -240,20 +240,21 @@ class SceneGraph:
         for key in ("tcp_position", "tcp_orientation", "gripper_opening"):
             if key not in entries:
                 raise KeyError(f"scene lacks {key!r}; its keys are {sorted(entries)}")
-        nodes = [entries[name] for name in names]
-        dtype = nodes[0].get("position").dtype
+        nodes = [dict(entries[name].items()) for name in names]
         fields = {}
         for key, size in (("position", 3), ("orientation", 4), ("half_size", 3)):
             values = []
             for name, node in zip(names, nodes):
                 value = node.get(key, None)
                 if value is None:
-                    raise KeyError(f"scene node {name!r} lacks {key!r}; it holds {sorted(node.keys())}")
+                    raise KeyError(f"scene node {name!r} lacks {key!r}; it holds {sorted(node)}")
                 if value.shape[-1:] != (size,):
                     raise ValueError(
                         f"scene node {name!r}: {key} has shape {tuple(value.shape)}, expected [..., {size}]"
                     )
                 values.append(value)
+            if key == "position":
+                dtype = values[0].dtype  # every entry in the first node's position dtype
             fields[key] = _as(torch.stack(values, dim=scene.batch_dims), dtype)  # [*S, N, size]
 
         gripper_entries = {}
