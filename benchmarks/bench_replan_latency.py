@@ -62,8 +62,16 @@ diffusion_policy best_of_n mctd --budgets 1 16 --repeats 5 --floor-repeats 3``),
 the 8 children of the root are visited, and the simulations after them return to the whole-window
 children, which are terminal.
 
+Measured 2026-12-25 on the 2 cores with nothing else running, ranked by StackCube's plan value (``--heads ee
+--planners diffusion_policy best_of_n mctd mctd_no_scene_graph --budgets 1 4 16 64 --repeats 5 --floor-repeats 3
+--value checkpoints/StackCube-v1/ee100/plan_value.pt --grid whole``): MCTD without the scene graph 40-42 ms per
+replan at every budget (ratio 1.27-1.36; with ``--envs 4`` 20-23 ms per env, ratio 1.42-1.53), with it 232-242 ms
+(ratio 7.1-7.4; ``ik`` 70-73, ``scoring`` 60-63, ``guidance bwd`` 47-50), the Diffusion Policy 73 ms (1.24). The
+value's own forward is 0.1-0.2 ms (docs/results.md).
+
     OMP_NUM_THREADS=1 python benchmarks/bench_replan_latency.py [--heads transformer unet ee]
         [--budgets 1 4 16 64] [--planners ...] [--repeats 5] [--envs 1] [--refine-steps 15] [--threads 1]
+        [--value PLAN_VALUE] [--grid segments|whole]
 """
 from __future__ import annotations
 
