@@ -144,19 +144,14 @@ class MetaActionSpace:
     token after the executed prefix). With ``include_frontier`` the frontier itself is a start too,
     so a child can always advance the clean part of the plan; it is the only start when no other
     fits. Segments are clipped to the window, duplicates removed, and segments without a noisy
-    token dropped. Every start is combined with every length, stride, guidance weight,
-    temperature and level of the grid, in that nesting order; a level applies to a segment with a
-    token above it.
+    token dropped. Every start is combined with every length, stride, guidance weight and
+    temperature of the grid, in that nesting order.
 
     Keyword Args:
         lengths (Sequence[int], optional): segment lengths ``m``. Defaults to ``(8, 12, 16)``.
         strides (Sequence[int], optional): grid strides ``s``. Defaults to ``(2, 4, 8)``.
         guidance (Sequence[float], optional): guidance weights ``w``. Defaults to ``(0.0, 1.0)``.
         temperatures (Sequence[float], optional): temperatures ``tau``. Defaults to ``(1.0,)``.
-        to_levels (Sequence[int], optional): the levels a segment is brought to (``to_level``):
-            ``0`` finishes it; a level above 0 leaves a child whose segment is partly denoised, so
-            the tree branches again below it (a search over denoising depth as well as segments).
-            Defaults to ``(0,)``.
         start_window (int, optional): how far before the boundary a segment may start.
             Defaults to ``16``.
         start_step (int, optional): spacing of the starts. Defaults to ``4``.
@@ -170,9 +165,6 @@ class MetaActionSpace:
         >>> t = torch.tensor([0] * 4 + [1000] * 60)
         >>> [a.start for a in space.candidates(t, prefix_len=4, boundaries=[30])]
         [4, 14, 18, 22, 26]
-        >>> levels = MetaActionSpace(lengths=(64,), strides=(4,), guidance=(0.0,), start_window=0, to_levels=(500, 0))
-        >>> [a.to_level for a in levels.candidates(t)], [a.to_level for a in levels.candidates(t.clamp(max=500))]
-        ([500, 0], [0])
     """
 
     def __init__(
@@ -182,7 +174,6 @@ class MetaActionSpace:
         strides: Sequence[int] = (2, 4, 8),
         guidance: Sequence[float] = (0.0, 1.0),
         temperatures: Sequence[float] = (1.0,),
-        to_levels: Sequence[int] = (0,),
         start_window: int = 16,
         start_step: int = 4,
         include_frontier: bool = True,
@@ -192,7 +183,6 @@ class MetaActionSpace:
             ("strides", strides),
             ("guidance", guidance),
             ("temperatures", temperatures),
-            ("to_levels", to_levels),
         ):
             if len(grid) == 0:
                 raise ValueError(f"MetaActionSpace {name} is empty; the meta-action set would be empty.")
@@ -205,7 +195,6 @@ class MetaActionSpace:
         self.strides = tuple(int(s) for s in strides)
         self.guidance = tuple(float(w) for w in guidance)
         self.temperatures = tuple(float(tau) for tau in temperatures)
-        self.to_levels = tuple(int(level) for level in to_levels)
         self.start_window = int(start_window)
         self.start_step = int(start_step)
         self.include_frontier = include_frontier
@@ -217,13 +206,11 @@ class MetaActionSpace:
         for w in self.guidance:
             for tau in self.temperatures:
                 MetaAction(0, self.lengths[0], self.strides[0], w, tau)
-        for level in self.to_levels:
-            MetaAction(0, self.lengths[0], self.strides[0], to_level=level)
 
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(lengths={self.lengths}, strides={self.strides}, "
-            f"guidance={self.guidance}, temperatures={self.temperatures}, to_levels={self.to_levels}, "
+            f"guidance={self.guidance}, temperatures={self.temperatures}, "
             f"start_window={self.start_window}, start_step={self.start_step}, "
             f"include_frontier={self.include_frontier})"
         )
@@ -266,19 +253,17 @@ class MetaActionSpace:
         if isinstance(boundaries, torch.Tensor):
             boundaries = boundaries.flatten().tolist()
         boundary = next_boundary(boundaries or (), frontier, horizon)
-        levels = t.tolist()
+        noisy = (t > 0).tolist()
         segments: list[tuple[int, int]] = []
         for k in self.starts(frontier, boundary):
             for m in self.lengths:
                 segment = (k, min(k + m, horizon) - k)
-                if segment not in segments and max(levels[k : k + segment[1]]) > 0:
+                if segment not in segments and any(noisy[k : k + segment[1]]):
                     segments.append(segment)
         return [
-            MetaAction(k, m, s, w, tau, level)
+            MetaAction(k, m, s, w, tau)
             for k, m in segments
             for s in self.strides
             for w in self.guidance
             for tau in self.temperatures
-            for level in self.to_levels
-            if max(levels[k : k + m]) > level
         ]

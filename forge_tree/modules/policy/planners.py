@@ -184,6 +184,6 @@ def _grid(meta_actions: Any, scored: bool) -> Any:
 def _unguided(space: MetaActionSpace) -> MetaActionSpace:
     return MetaActionSpace(
         lengths=space.lengths, strides=space.strides, guidance=[0.0] * len(space.guidance),
-        temperatures=space.temperatures, to_levels=space.to_levels, start_window=space.start_window,
-        start_step=space.start_step, include_frontier=space.include_frontier,
+        temperatures=space.temperatures, start_window=space.start_window, start_step=space.start_step,
+        include_frontier=space.include_frontier,
     )

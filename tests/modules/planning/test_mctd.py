@@ -383,23 +383,3 @@ def test_fresh_noise_makes_deterministic_children_differ(schedule, mixture_eps):
     assert torch.equal(search_x[:, :4], x[:4].expand(2, -1, -1))
     assert torch.equal(search_x[:, 12:], x[12:].expand(2, -1, -1))
     assert not torch.equal(search_x[0, 4:12], x[4:12]) and not torch.equal(search_x[0, 4:12], search_x[1, 4:12])
-
-
-def test_a_level_grid_branches_at_a_partial_level_and_spends_more_budget_below_it(denoiser):
-    x, t = _noisy_plan(2)
-    space = MetaActionSpace(lengths=(L,), strides=(4,), guidance=(0.0,), temperatures=(1.0, 0.5), start_window=0,
-                            to_levels=(500, 0))
-    assert [(a.temperature, a.to_level) for a in space.candidates(t)] == [(1.0, 500), (1.0, 0), (0.5, 500), (0.5, 0)]
-    assert [a.to_level for a in space.candidates(t.clamp(max=500))] == [0, 0]  # below 500 only 0 applies
-    outs = {}
-    for budget in (4, 16, 64):
-        planner = MCTDPlanner(denoiser, meta_actions=space, num_simulations=budget)
-        outs[budget] = planner.plan(x, t, torch.zeros(1), reward_fn=mean_token,
-                                    generator=torch.Generator().manual_seed(0), trace=True)
-        assert len(outs[budget].trace) == 4  # the root's children; deeper nodes hang below the partial ones
-    assert outs[4].nfe == 4  # the root's one batched expansion (to 0: 4 jumps of stride 4 on 16 levels)
-    assert outs[4].nfe < outs[16].nfe < outs[64].nfe  # every further budget buys expansions below the root
-    assert outs[4].best_ret < outs[16].best_ret <= outs[64].best_ret
-    best = outs[64]
-    assert best.action.to_level == 500 and bool((best.t == 500).all())  # a partly denoised plan, committed
-    assert max(best.trace, key=lambda e: e["visits"])["to_level"] == 500
